@@ -1,0 +1,44 @@
+"""Where the package's installed files are: share dir, default config and model.
+
+Resolution goes through the ament index first (what ``ros2 run`` uses, and what a colcon
+or pip install provides), then falls back to the source tree this module lives in, so a
+checkout works before anything is installed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+PACKAGE = "eqdrive_ros"
+DEFAULT_MODEL_NAME = "eqdrive_av1.pt"
+DEFAULT_PARAMS_NAME = "predictor.yaml"
+
+
+def source_root() -> Path:
+    """The repository root when running from a checkout (parent of the package dir)."""
+    return Path(__file__).resolve().parent.parent
+
+
+def share_dir() -> Path:
+    """``share/eqdrive_ros`` of the install, or the source root of a checkout."""
+    try:
+        from ament_index_python.packages import (
+            PackageNotFoundError,
+            get_package_share_directory,
+        )
+    except ImportError:  # ament_index_python not installed: source checkout only
+        return source_root()
+    try:
+        return Path(get_package_share_directory(PACKAGE))
+    except (PackageNotFoundError, ValueError, LookupError):
+        return source_root()
+
+
+def default_model_path() -> Path:
+    """The shipped weights (``models/eqdrive_av1.pt``)."""
+    return share_dir() / "models" / DEFAULT_MODEL_NAME
+
+
+def default_params_path() -> Path:
+    """The node's default parameter file (``config/predictor.yaml``)."""
+    return share_dir() / "config" / DEFAULT_PARAMS_NAME

@@ -1,0 +1,33 @@
+"""Test-wide setup: ROS environment defaults and the location of the shared real data.
+
+``make test`` sets the ROS environment; these defaults make a bare ``pytest`` run safe
+too (DDS on localhost only, a random domain id, logs in a temp dir). They must be set
+before rclpy is first initialised, hence at import time of this conftest.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
+os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="eqdrive-roslog-"))
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """``../shared/data`` (real Argoverse data); skips the test when it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real Argoverse data not found at {SHARED_DATA} (../shared/data beside the repo)")
+    return SHARED_DATA
