@@ -1,0 +1,1 @@
+"""Reference predictors scored beside EqDrive on the same scenes."""

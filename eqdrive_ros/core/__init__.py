@@ -1,0 +1,1 @@
+"""The ROS-free core shared by training, evaluation and the node (numpy only)."""

@@ -1,0 +1,199 @@
+"""SceneBuilder: tracks + lanes at one time t0 -> model input, one scene per focal agent.
+
+This is the ONLY place where model inputs are made: training, offline evaluation and the
+ROS node all call :meth:`SceneBuilder.build` (no train/serve skew).
+
+A scene for focal agent f (DESIGN §2): slot 0 = f, slots 1..A-1 = the nearest other
+agents present at t0 (by distance at t0), padded slots masked; the L nearest lanes, each
+clipped to an arc-length window around the agent and resampled to K points. Positions
+stay float64 until they are centred on f's position at t0, then become float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Sequence
+
+import numpy as np
+
+from eqdrive_ros.core.lane_map import LaneMap
+from eqdrive_ros.data.records import Scene
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Geometry of a model input (paper values)."""
+
+    t_in: int = 20  # observed steps (2 s at 10 Hz)
+    t_out: int = 30  # predicted steps (3 s)
+    num_agents: int = 4  # A: focal + 3 neighbours
+    num_lanes: int = 10  # L
+    lane_points: int = 100  # K
+    lane_radius_m: float = 50.0  # lanes farther than this from the agent are ignored
+    lane_behind_m: float = 30.0  # clip window along the lane behind the closest point
+    lane_ahead_m: float = 90.0  # ... and ahead of it (3 s at 30 m/s)
+    min_valid_steps: int = 2  # a focal agent needs at least this many observed steps
+
+
+@dataclass
+class AgentWindow:
+    """All tracks on the model's time grid around t0 (the last observed step)."""
+
+    track_ids: list[str]  # [N]
+    xy: np.ndarray  # [N, T_in, 2] float64, map frame
+    valid: np.ndarray  # [N, T_in] bool
+    future: np.ndarray | None = None  # [N, T_out, 2] float64 (ground truth), if known
+    future_valid: np.ndarray | None = None  # [N, T_out] bool
+
+    def eligible_focals(self, min_valid_steps: int) -> np.ndarray:
+        """Indices of tracks that can be predicted: seen at t0 with enough history."""
+        ok = self.valid[:, -1] & (self.valid.sum(axis=1) >= min_valid_steps)
+        return np.flatnonzero(ok)
+
+    def full_length(self) -> np.ndarray:
+        """Indices of tracks observed at every past and future step (training focals)."""
+        ok = self.valid.all(axis=1)
+        if self.future_valid is not None:
+            ok &= self.future_valid.all(axis=1)
+        return np.flatnonzero(ok)
+
+
+@dataclass
+class SceneBatch:
+    """Model input for B focal agents (numpy). Centred coordinates are float32 metres."""
+
+    focal_ids: list[str]  # [B]
+    origin: np.ndarray  # [B, 2] float64: focal position at t0 in the map frame
+    agent_index: np.ndarray  # [B, A] int64 index into the window's tracks, -1 = padded
+    agents: np.ndarray  # [B, A, T_in, 2] float32, centred; 0 where masked
+    agent_mask: np.ndarray  # [B, A, T_in] bool
+    lanes: np.ndarray  # [B, L, K, 2] float32, centred; 0 where masked
+    lane_mask: np.ndarray  # [B, L] bool
+    future: np.ndarray | None = None  # [B, A, T_out, 2] float32, centred
+    future_mask: np.ndarray | None = None  # [B, A, T_out] bool
+
+    def __len__(self) -> int:
+        return len(self.focal_ids)
+
+    @staticmethod
+    def concat(batches: Sequence["SceneBatch"]) -> "SceneBatch":
+        """Stack several batches along B (all with or all without futures)."""
+        out = {}
+        for f in fields(SceneBatch):
+            parts = [getattr(b, f.name) for b in batches]
+            if f.name == "focal_ids":
+                out[f.name] = [i for p in parts for i in p]
+            elif any(p is None for p in parts):
+                out[f.name] = None
+            else:
+                out[f.name] = np.concatenate(parts, axis=0)
+        return SceneBatch(**out)
+
+    def select(self, index: np.ndarray) -> "SceneBatch":
+        """Rows ``index`` of every array."""
+        out = {}
+        for f in fields(SceneBatch):
+            value = getattr(self, f.name)
+            if f.name == "focal_ids":
+                out[f.name] = [value[i] for i in index]
+            else:
+                out[f.name] = None if value is None else value[index]
+        return SceneBatch(**out)
+
+
+def window_from_scene(scene: Scene, cfg: SceneConfig) -> AgentWindow:
+    """Cut the model's window out of a dataset scene: t0 = the last observed step.
+
+    Argoverse 1 observes 20 steps (all of them are used); Argoverse 2 observes 50 (the
+    last 20 are used) and has 60 future steps (the first 30 are the target).
+    """
+    t0 = scene.num_observed
+    start = t0 - cfg.t_in
+    if start < 0:
+        raise ValueError(f"scene {scene.scene_id} observes {t0} steps, the model needs {cfg.t_in}")
+    past = slice(start, t0)
+    future = future_valid = None
+    if scene.num_steps >= t0 + cfg.t_out:
+        fut = slice(t0, t0 + cfg.t_out)
+        future, future_valid = scene.xy[:, fut], scene.valid[:, fut]
+    return AgentWindow(list(scene.track_ids), scene.xy[:, past], scene.valid[:, past], future, future_valid)
+
+
+class SceneBuilder:
+    """Builds :class:`SceneBatch` es from an :class:`AgentWindow` and a :class:`LaneMap`."""
+
+    def __init__(self, cfg: SceneConfig | None = None):
+        self.cfg = cfg or SceneConfig()
+
+    def select_agents(self, window: AgentWindow, focal: np.ndarray) -> np.ndarray:
+        """Slots per focal: itself, then the nearest others present at t0. [F, A], -1 = pad."""
+        cfg = self.cfg
+        last = np.where(window.valid[:, -1:], window.xy[:, -1], np.inf)  # [N, 2]
+        diff = last[focal][:, None, :] - last[None, :, :]  # [F, N, 2]
+        with np.errstate(invalid="ignore"):
+            dist = np.sqrt((diff * diff).sum(-1))  # [F, N], inf / nan for absent
+        dist[~np.isfinite(dist)] = np.inf
+        dist[np.arange(len(focal)), focal] = -1.0  # the focal agent always goes first
+        count = min(cfg.num_agents, dist.shape[1])
+        order = np.argsort(dist, axis=1, kind="stable")[:, :count]  # [F, count]
+        chosen_dist = np.take_along_axis(dist, order, axis=1)
+        order = np.where(np.isfinite(chosen_dist), order, -1)
+        if count < cfg.num_agents:
+            order = np.pad(order, ((0, 0), (0, cfg.num_agents - count)), constant_values=-1)
+        return order.astype(np.int64)
+
+    def lanes_for(self, lane_map: LaneMap | None, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The L nearest lane windows around ``point``: ([L, K, 2] float64 map frame, [L] mask)."""
+        cfg = self.cfg
+        lanes = np.zeros((cfg.num_lanes, cfg.lane_points, 2), dtype=np.float64)
+        mask = np.zeros(cfg.num_lanes, dtype=bool)
+        if lane_map is None:
+            return lanes, mask
+        for slot, hit in enumerate(lane_map.nearest(point, cfg.num_lanes, cfg.lane_radius_m)):
+            lanes[slot] = lane_map.window(
+                hit.lane, hit.arc - cfg.lane_behind_m, hit.arc + cfg.lane_ahead_m, cfg.lane_points
+            )
+            mask[slot] = True
+        return lanes, mask
+
+    def build(
+        self, window: AgentWindow, focal: Sequence[int] | np.ndarray, lane_map: LaneMap | None
+    ) -> SceneBatch:
+        """One scene per focal index (each must be valid at t0)."""
+        cfg = self.cfg
+        focal = np.asarray(focal, dtype=np.int64)
+        if focal.size and not window.valid[focal, -1].all():
+            raise ValueError("every focal agent must be observed at t0")
+        slots = self.select_agents(window, focal)  # [B, A]
+        origin = window.xy[focal, -1].astype(np.float64)  # [B, 2]
+        present = slots >= 0
+        safe = np.where(present, slots, 0)
+
+        mask = window.valid[safe] & present[:, :, None]  # [B, A, T_in]
+        centred = window.xy[safe] - origin[:, None, None, :]  # [B, A, T_in, 2] float64
+        agents = np.where(mask[..., None], centred, 0.0).astype(np.float32)
+
+        lanes = np.zeros((len(focal), cfg.num_lanes, cfg.lane_points, 2), dtype=np.float32)
+        lane_mask = np.zeros((len(focal), cfg.num_lanes), dtype=bool)
+        for b in range(len(focal)):
+            xy, m = self.lanes_for(lane_map, origin[b])
+            lanes[b] = np.where(m[:, None, None], xy - origin[b], 0.0)
+            lane_mask[b] = m
+
+        future = future_mask = None
+        if window.future is not None and window.future_valid is not None:
+            future_mask = window.future_valid[safe] & present[:, :, None]  # [B, A, T_out]
+            fut = window.future[safe] - origin[:, None, None, :]
+            future = np.where(future_mask[..., None], fut, 0.0).astype(np.float32)
+
+        return SceneBatch(
+            focal_ids=[window.track_ids[i] for i in focal],
+            origin=origin,
+            agent_index=slots,
+            agents=agents,
+            agent_mask=mask,
+            lanes=lanes,
+            lane_mask=lane_mask,
+            future=future,
+            future_mask=future_mask,
+        )

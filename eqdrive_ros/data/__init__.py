@@ -1,0 +1,1 @@
+"""ROS-free readers for Argoverse scenes and maps (numpy only)."""
