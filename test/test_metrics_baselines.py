@@ -79,3 +79,19 @@ def test_lane_following_ignores_opposite_lane() -> None:
     b = SceneBuilder().build(_straight_window(1.5), [0], lm)
     traj, probs = predict_lane_following(b, 30)
     np.testing.assert_allclose(traj[0, 0, -1], [45.0, 0.0], atol=1e-5)  # CV, not backwards
+
+
+def test_lane_following_branches_into_successors() -> None:
+    # The agent's lane ends at x=10; two lanes start there: straight on and left.
+    base = np.array([500.0, 500.0])
+    lanes = [
+        Centerline("in", np.array([[-40.0, 0.0], [10.0, 0.0]]) + base + [28.5, 0.0]),
+        Centerline("straight", np.array([[10.0, 0.0], [200.0, 0.0]]) + base + [28.5, 0.0]),
+        Centerline("left", np.array([[10.0, 0.0], [10.0, 200.0]]) + base + [28.5, 0.0]),
+    ]
+    b = SceneBuilder().build(_straight_window(1.5), [0], LaneMap(lanes))
+    traj, probs = predict_lane_following(b, 30)
+    ends = {tuple(np.round(traj[0, h, -1], 1)) for h in range(2)}
+    # 45 m travelled: 10 m to the junction then 35 m straight or left.
+    assert ends == {(45.0, 0.0), (10.0, 35.0)}
+    assert probs[0, :2].sum() == pytest.approx(1.0)

@@ -1,10 +1,13 @@
 """Lane-following baseline: keep the current speed along each nearby lane.
 
 For each lane of the scene (nearest first) whose direction agrees with the agent's
-motion, the agent is projected onto the lane and advanced along it at its current speed
-(extrapolating straight past the lane's end); its lateral offset from the centerline
-fades out over the horizon. Up to H lanes give H modes, weighted by proximity; with no
-usable lane the prediction falls back to constant velocity.
+motion, the agent is projected onto the lane and advanced along it at its current speed.
+Where the lane ends within the horizon, the path continues into every lane of the scene
+that starts where it ends (successors found geometrically: the scene has no topology),
+so one lane can give several modes (straight / left / right at a junction); past the
+last lane it goes straight on. The lateral offset from the centerline fades out over the
+horizon. Up to H paths give H modes, weighted by proximity; with no usable lane the
+prediction falls back to constant velocity.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ class LaneFollowingConfig:
     min_alignment: float = 0.0  # cos(angle) between motion and lane direction
     moving_speed_mps_per_step: float = 0.1  # below this (1 m/s) any direction is accepted
     proximity_scale_m: float = 1.5  # mode weight ∝ exp(-distance / scale)
+    successor_gap_m: float = 2.0  # a lane starting this close to a lane's end continues it
+    max_successor_depth: int = 3
 
 
 def _project(point: np.ndarray, lane: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
@@ -53,6 +58,31 @@ def _advance(lane: np.ndarray, arcs: np.ndarray) -> np.ndarray:
     return out
 
 
+def _successors(lanes: np.ndarray, valid: np.ndarray, lane: np.ndarray, gap: float) -> list[int]:
+    """Slots of lanes whose first point is within ``gap`` of ``lane``'s last point."""
+    d = np.sqrt(((lanes[:, 0] - lane[-1]) ** 2).sum(-1))  # [L]
+    return [int(i) for i in np.flatnonzero(valid & (d <= gap))]
+
+
+def _paths(lanes: np.ndarray, valid: np.ndarray, start: np.ndarray, start_slot: int, need: float,
+           cfg: LaneFollowingConfig) -> list[np.ndarray]:
+    """Polylines from ``start`` (a lane piece) extended through successors until ``need`` m."""
+    out: list[np.ndarray] = []
+    stack = [(start, (start_slot,))]
+    while stack and len(out) < cfg.num_modes:
+        poly, visited = stack.pop()
+        length = float(np.sqrt((np.diff(poly, axis=0) ** 2).sum(-1)).sum())
+        nxt = []
+        if length < need and len(visited) <= cfg.max_successor_depth:
+            nxt = [i for i in _successors(lanes, valid, poly, cfg.successor_gap_m) if i not in visited]
+        if not nxt:
+            out.append(poly)
+            continue
+        for i in reversed(nxt):
+            stack.append((np.vstack([poly, lanes[i][1:]]), visited + (i,)))
+    return out
+
+
 def predict_lane_following(
     batch: SceneBatch, t_out: int, cfg: LaneFollowingConfig | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -77,9 +107,19 @@ def predict_lane_following(
             moving = speed[b] > cfg.moving_speed_mps_per_step
             if moving and float(vel[b] @ tangent) / speed[b] < cfg.min_alignment:
                 continue
-            path = _advance(lane, arc + speed[b] * steps)  # [T, 2]
-            modes.append(path + (pos[b] - closest)[None, :] * fade[:, None])
-            weights.append(np.exp(-dist / cfg.proximity_scale_m))
+            # The lane from the agent's projection on, then through its successors.
+            seg = np.diff(lane, axis=0)
+            cum = np.concatenate([[0.0], np.cumsum(np.sqrt((seg * seg).sum(-1)))])
+            ahead = np.vstack([closest[None], lane[cum > arc]])
+            if len(ahead) < 2:
+                ahead = np.vstack([closest[None], closest[None] + tangent])
+            lanes_b = batch.lanes[b].astype(np.float64)
+            for poly in _paths(lanes_b, batch.lane_mask[b], ahead, int(lane_slot), speed[b] * t_out, cfg):
+                if len(modes) == cfg.num_modes:
+                    break
+                path = _advance(poly, speed[b] * steps)  # [T, 2]
+                modes.append(path + (pos[b] - closest)[None, :] * fade[:, None])
+                weights.append(np.exp(-dist / cfg.proximity_scale_m))
         if modes:
             traj[b, : len(modes)] = np.stack(modes)
             probs[b, : len(modes)] = np.asarray(weights) / np.sum(weights)

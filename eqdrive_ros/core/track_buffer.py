@@ -1,0 +1,185 @@
+"""TrackBuffer: recent observations of every tracked agent, resampled on demand.
+
+Observations arrive one at a time (one message per agent per observation, stamps from
+the tracker). The buffer validates each one, keeps a bounded history per track, forgets
+tracks not seen for ``timeout_s``, and bounds the number of tracks (a flood of ids evicts
+the least recently seen). :meth:`TrackBuffer.window` resamples every live track onto the
+model's 0.1 s grid ending at t0, with a validity mask, as an :class:`AgentWindow`.
+
+Stamps are integer nanoseconds (as in ROS headers): at epoch magnitudes (~1.7e9 s) a
+float64 of seconds only resolves ~0.2 µs, which at 20 m/s is already a visible error.
+Internally stamps are float seconds relative to the first stamp the buffer saw.
+
+Pure Python/numpy: no ROS, no torch (DESIGN §1).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, OrderedDict
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from eqdrive_ros.core.scene_builder import AgentWindow
+
+
+class Rejection(str, Enum):
+    """Why an observation was not buffered (counted by reason in diagnostics)."""
+
+    NON_FINITE = "non_finite"
+    EMPTY_ID = "empty_id"
+    OUT_OF_ORDER = "out_of_order"
+    DUPLICATE = "duplicate"
+    STALE = "stale"  # older than the track timeout relative to the newest data
+
+
+@dataclass(frozen=True)
+class BufferConfig:
+    step_s: float = 0.1  # grid spacing (10 Hz)
+    history_steps: int = 20  # T_in
+    timeout_s: float = 2.0  # forget a track unseen for longer than this
+    max_tracks: int = 512  # bound on live tracks; more evicts the least recently seen
+    max_observations: int = 64  # per track (6.4 s at 10 Hz: more than the window needs)
+    max_interp_gap_s: float = 0.35  # interpolate between observations at most this far apart
+
+    def __post_init__(self) -> None:
+        for name in ("step_s", "timeout_s", "max_interp_gap_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("history_steps", "max_tracks", "max_observations"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name} must be >= 2, got {getattr(self, name)}")
+
+    @property
+    def tolerance_s(self) -> float:
+        """A grid step counts as observed if an observation lies within half a step."""
+        return self.step_s / 2
+
+
+@dataclass
+class _Track:
+    stamps: list[float] = field(default_factory=list)
+    xy: list[tuple[float, float]] = field(default_factory=list)
+
+
+class TrackBuffer:
+    def __init__(self, cfg: BufferConfig | None = None):
+        self.cfg = cfg or BufferConfig()
+        self._tracks: OrderedDict[str, _Track] = OrderedDict()  # least recently seen first
+        self.rejected: Counter[str] = Counter()
+        self.evicted = 0
+        self.expired = 0
+        self.newest_stamp = -math.inf  # seconds relative to _epoch_ns
+        self._epoch_ns: int | None = None
+
+    def __len__(self) -> int:
+        return len(self._tracks)
+
+    @property
+    def track_ids(self) -> list[str]:
+        return list(self._tracks)
+
+    def clear(self) -> None:
+        """Forget everything (e.g. the clock jumped backwards: a bag looped)."""
+        self._tracks.clear()
+        self.newest_stamp = -math.inf
+        self._epoch_ns = None
+
+    def _seconds(self, stamp_ns: int) -> float:
+        if self._epoch_ns is None:
+            self._epoch_ns = int(stamp_ns)
+        return (int(stamp_ns) - self._epoch_ns) * 1e-9
+
+    def add(self, track_id: str, stamp_ns: int, x: float, y: float) -> Rejection | None:
+        """Buffer one observation (stamp in integer ns); returns why it was rejected, or None."""
+        stamp = self._seconds(stamp_ns)
+        reason = self._check(track_id, stamp, x, y)
+        if reason is not None:
+            self.rejected[reason.value] += 1
+            return reason
+        track = self._tracks.get(track_id)
+        if track is None:
+            if len(self._tracks) >= self.cfg.max_tracks:
+                self._tracks.popitem(last=False)
+                self.evicted += 1
+            track = self._tracks[track_id] = _Track()
+        else:
+            self._tracks.move_to_end(track_id)
+        track.stamps.append(stamp)
+        track.xy.append((x, y))
+        if len(track.stamps) > self.cfg.max_observations:
+            del track.stamps[0], track.xy[0]
+        self.newest_stamp = max(self.newest_stamp, stamp)
+        return None
+
+    def _check(self, track_id: str, stamp: float, x: float, y: float) -> Rejection | None:
+        if not track_id or not track_id.strip():
+            return Rejection.EMPTY_ID
+        if not (math.isfinite(stamp) and math.isfinite(x) and math.isfinite(y)):
+            return Rejection.NON_FINITE
+        if stamp < self.newest_stamp - self.cfg.timeout_s:
+            return Rejection.STALE
+        track = self._tracks.get(track_id)
+        if track is not None and track.stamps:
+            last = track.stamps[-1]
+            if stamp == last:
+                return Rejection.DUPLICATE
+            if stamp < last:
+                return Rejection.OUT_OF_ORDER
+        return None
+
+    def expire(self, now_ns: int) -> int:
+        """Drop tracks whose last observation is older than ``now - timeout``."""
+        if self._epoch_ns is None:
+            return 0
+        cutoff = self._seconds(now_ns) - self.cfg.timeout_s
+        dead = [tid for tid, tr in self._tracks.items() if tr.stamps[-1] < cutoff]
+        for tid in dead:
+            del self._tracks[tid]
+        self.expired += len(dead)
+        return len(dead)
+
+    def window(self, t0_ns: int) -> AgentWindow:
+        """All live tracks on the grid t0 - (T-1)·dt, ..., t0 ([N, T, 2] float64, [N, T])."""
+        cfg = self.cfg
+        t0 = self._seconds(t0_ns)
+        grid = t0 - cfg.step_s * np.arange(cfg.history_steps - 1, -1, -1, dtype=np.float64)  # [T]
+        ids = list(self._tracks)
+        xy = np.full((len(ids), cfg.history_steps, 2), np.nan)
+        valid = np.zeros((len(ids), cfg.history_steps), dtype=bool)
+        horizon = t0 + cfg.tolerance_s
+        for i, tid in enumerate(ids):
+            tr = self._tracks[tid]
+            stamps = np.asarray(tr.stamps)
+            keep = stamps <= horizon
+            if not keep.any():
+                continue
+            stamps = stamps[keep]
+            pts = np.asarray(tr.xy)[keep]
+            xy[i], valid[i] = resample(stamps, pts, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
+        return AgentWindow(ids, xy, valid)
+
+
+def resample(stamps: np.ndarray, xy: np.ndarray, grid: np.ndarray, tolerance: float, max_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Observations (sorted stamps [n], xy [n, 2]) -> grid positions [T, 2] and mask [T].
+
+    A grid time is valid when an observation lies within ``tolerance``; its position is
+    interpolated linearly between the bracketing observations when they are at most
+    ``max_gap`` apart, else it is the nearest observation.
+    """
+    right = np.searchsorted(stamps, grid)  # first observation at or after each grid time
+    left = np.clip(right - 1, 0, len(stamps) - 1)
+    right_c = np.clip(right, 0, len(stamps) - 1)
+    d_left = np.abs(grid - stamps[left])
+    d_right = np.abs(stamps[right_c] - grid)
+    nearest = np.where(d_left <= d_right, left, right_c)
+    valid = np.minimum(d_left, d_right) <= tolerance
+    gap = stamps[right_c] - stamps[left]
+    interp = (right > 0) & (right < len(stamps)) & (gap > 0) & (gap <= max_gap)
+    w = np.where(interp, (grid - stamps[left]) / np.where(gap > 0, gap, 1.0), 0.0)[:, None]
+    lin = xy[left] * (1.0 - w) + xy[right_c] * w
+    out = np.where(interp[:, None], lin, xy[nearest])
+    out[~valid] = np.nan
+    return out, valid

@@ -1,0 +1,7 @@
+"""Errors a user can act on, shared by the command-line tools."""
+
+from __future__ import annotations
+
+
+class UsageError(Exception):
+    """A mistake in the command line or a config file; the message says how to fix it."""

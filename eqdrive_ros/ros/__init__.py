@@ -1,0 +1,1 @@
+"""Thin ROS 2 adapters (rclpy): the node, its message encoders, the client decoder."""

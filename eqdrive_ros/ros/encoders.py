@@ -1,0 +1,148 @@
+"""Vectorised CDR encoders for the node's outputs: nav_msgs/Path and MarkerArray.
+
+Building rclpy message objects costs ~1 ms per 31-pose Path in Python; at 64 agents ×
+6 modes that alone breaks 10 Hz. Every Path of a cycle has the same byte layout (same
+frame, same number of poses, same stamps), so one template message is encoded once per
+cycle and the pose values of all paths are written into a [P, size] byte array in one
+numpy assignment. The MarkerArray is one message per cycle; each marker's variable
+parts (ns = track id) are packed with struct, its 31 points with numpy.
+
+Tests check every byte decodes, with rclpy's own deserializer, to the intended message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from eqdrive_ros.ros.cdr import CdrWriter
+
+NS_PER_S = 1_000_000_000
+MARKER_LINE_STRIP = 4
+MARKER_ADD = 0
+MARKER_DELETEALL = 3
+MIN_SEGMENT_M = 1e-3  # shorter path segments carry the previous heading
+
+
+@dataclass(frozen=True)
+class MarkerStyle:
+    line_width_m: float = 0.25
+    rgb: tuple[float, float, float] = (1.0, 0.55, 0.0)
+    min_alpha: float = 0.15  # alpha = min + (1 - min) * probability
+    lifetime_ns: int = 0  # 0 = until replaced (every cycle starts with DELETEALL)
+
+
+def path_yaws(xy: np.ndarray) -> np.ndarray:
+    """Heading along each path: [P, n, 2] -> [P, n] radians.
+
+    Pose k faces towards pose k+1 (the last one keeps the last segment's heading);
+    segments shorter than MIN_SEGMENT_M carry the nearest valid heading.
+    """
+    d = np.diff(xy, axis=1)  # [P, n-1, 2]
+    ok = (d * d).sum(-1) > MIN_SEGMENT_M**2  # [P, n-1]
+    yaw = np.arctan2(d[..., 1], d[..., 0])
+    idx = np.where(ok, np.arange(ok.shape[1]), -1)
+    np.maximum.accumulate(idx, axis=1, out=idx)  # forward fill
+    first = np.where(ok.any(1), ok.argmax(1), 0)  # back fill the leading gap
+    idx = np.where(idx < 0, first[:, None], idx)
+    yaw = np.take_along_axis(np.where(ok, yaw, 0.0), idx, axis=1)
+    return np.concatenate([yaw, yaw[:, -1:]], axis=1)  # [P, n]
+
+
+def _pose_values(xy: np.ndarray) -> np.ndarray:
+    """[P, n, 2] -> [P, n, 7] float64: position (x, y, 0), quaternion (0, 0, sin, cos)."""
+    yaw = path_yaws(xy)
+    vals = np.zeros(xy.shape[:2] + (7,), dtype="<f8")
+    vals[..., 0:2] = xy
+    vals[..., 5] = np.sin(yaw / 2)
+    vals[..., 6] = np.cos(yaw / 2)
+    return vals
+
+
+def encode_paths(xy: np.ndarray, stamp_ns: int, step_ns: int, frame_id: str) -> list[bytes]:
+    """P nav_msgs/Path messages, serialized. xy: [P, n, 2] float64 map-frame poses.
+
+    header.stamp = stamp_ns, poses[k].header.stamp = stamp_ns + k·step_ns.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    n_paths, n_poses = xy.shape[:2]
+    w = CdrWriter()
+    w.header(stamp_ns, frame_id)
+    w.u32(n_poses)
+    offsets = np.empty(n_poses, dtype=np.int64)
+    for k in range(n_poses):
+        w.header(stamp_ns + k * step_ns, frame_id)
+        w.align(8)
+        offsets[k] = len(w.buf)
+        w.f64s(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    template = np.frombuffer(w.bytes(), dtype=np.uint8)
+    if n_paths == 0:
+        return []
+    buf = np.tile(template, (n_paths, 1))  # [P, size]
+    cols = offsets[:, None] + np.arange(56)  # [n, 56] byte columns of each pose's 7 doubles
+    buf[:, cols] = _pose_values(xy).view(np.uint8).reshape(n_paths, n_poses, 56)
+    return [row.tobytes() for row in buf]
+
+
+
+def _marker(w: CdrWriter, stamp_ns: int, frame_id: str, ns: str, marker_id: int, action: int,
+            points: np.ndarray | None, rgba: tuple[float, float, float, float], width: float,
+            lifetime_ns: int, text: str) -> None:
+    w.header(stamp_ns, frame_id)
+    w.string(ns)
+    w.i32(marker_id)
+    w.i32(MARKER_LINE_STRIP)
+    w.i32(action)
+    w.f64s(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # pose: identity
+    w.f64s(width, 0.0, 0.0)  # scale
+    w.f32s(*rgba)  # color
+    w.time(lifetime_ns)  # lifetime (Duration)
+    w.boolean(False)  # frame_locked
+    if points is None:
+        w.u32(0)
+    else:
+        w.u32(len(points))
+        pts = np.zeros((len(points), 3), dtype="<f8")
+        pts[:, :2] = points
+        w.f64_array(pts)
+    w.u32(0)  # colors
+    w.string("")  # texture_resource
+    w.header(0, "")  # texture.header
+    w.string("")  # texture.format
+    w.u32(0)  # texture.data
+    w.u32(0)  # uv_coordinates
+    w.string(text)
+    w.string("")  # mesh_resource
+    w.string("")  # mesh_file.filename
+    w.u32(0)  # mesh_file.data
+    w.boolean(False)  # mesh_use_embedded_materials
+
+
+def probability_text(p: float) -> str:
+    return f"{p:.4f}"
+
+
+def encode_prediction_markers(
+    track_ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_ns: int, frame_id: str,
+    style: MarkerStyle | None = None,
+) -> bytes:
+    """One visualization_msgs/MarkerArray: DELETEALL, then a LINE_STRIP per (agent, mode).
+
+    xy: [A, H, n, 2] map frame (poses[0] = current pose); probs: [A, H], modes ranked.
+    ns = track id, id = rank, text = probability, alpha grows with probability.
+    """
+    style = style or MarkerStyle()
+    xy = np.asarray(xy, dtype=np.float64)
+    n_agents, n_modes = probs.shape
+    w = CdrWriter()
+    w.u32(1 + n_agents * n_modes)
+    _marker(w, stamp_ns, frame_id, "", 0, MARKER_DELETEALL, None, (0.0, 0.0, 0.0, 0.0), 0.0, 0, "")
+    r, g, b = style.rgb
+    for a, tid in enumerate(track_ids):
+        for h in range(n_modes):
+            p = float(probs[a, h])
+            alpha = style.min_alpha + (1.0 - style.min_alpha) * min(max(p, 0.0), 1.0)
+            _marker(w, stamp_ns, frame_id, tid, h, MARKER_ADD, xy[a, h], (r, g, b, alpha),
+                    style.line_width_m, style.lifetime_ns, probability_text(p))
+    return w.bytes()

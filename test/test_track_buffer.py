@@ -1,0 +1,104 @@
+"""TrackBuffer: validation by reason, bounded memory, expiry, resampling to the grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from eqdrive_ros.core.track_buffer import BufferConfig, Rejection, TrackBuffer, resample
+
+T0 = 1_700_000_000.0  # realistic epoch seconds
+NS = 1_000_000_000
+
+
+def ns(seconds_after_t0: float) -> int:
+    return int(T0) * NS + round(seconds_after_t0 * NS)
+
+
+def test_straight_track_resampled_on_grid() -> None:
+    buf = TrackBuffer()
+    for k in range(25):
+        assert buf.add("car", ns(0.1 * k + 0.01), 1000.0 + 2.0 * k, 500.0) is None
+    w = buf.window(ns(2.41))
+    assert w.track_ids == ["car"]
+    assert w.xy.shape == (1, 20, 2) and w.valid.all()
+    # grid ends at t0 = T0+2.41 = observation 24; steps back 0.1 s each.
+    np.testing.assert_allclose(w.xy[0, -1], [1048.0, 500.0], atol=1e-6)
+    np.testing.assert_allclose(np.diff(w.xy[0, :, 0]), 2.0, atol=1e-6)
+
+
+def test_interpolates_between_offgrid_observations() -> None:
+    stamps = np.array([0.0, 0.2, 0.3])
+    xy = np.array([[0.0, 0.0], [2.0, 0.0], [3.0, 1.0]])
+    out, valid = resample(stamps, xy, np.array([0.1, 0.25, 0.5]), tolerance=0.1, max_gap=0.35)
+    assert valid.tolist() == [True, True, False]
+    np.testing.assert_allclose(out[0], [1.0, 0.0])
+    np.testing.assert_allclose(out[1], [2.5, 0.5])
+
+
+def test_gaps_are_masked_not_invented() -> None:
+    buf = TrackBuffer()
+    for k in list(range(0, 8)) + list(range(14, 20)):
+        buf.add("a", ns(0.1 * k), float(k), 0.0)
+    w = buf.window(ns(1.9))
+    assert w.valid[0].tolist() == [True] * 8 + [False] * 6 + [True] * 6
+    assert np.isnan(w.xy[0, 10]).all()
+
+
+def test_rejections_counted_by_reason_and_buffer_unpoisoned() -> None:
+    buf = TrackBuffer()
+    assert buf.add("a", ns(0), 1.0, 2.0) is None
+    assert buf.add("a", ns(0.1), float("nan"), 2.0) is Rejection.NON_FINITE
+    assert buf.add("a", ns(0.1), 1.0, float("inf")) is Rejection.NON_FINITE
+    assert buf.add("", ns(0.1), 1.0, 2.0) is Rejection.EMPTY_ID
+    assert buf.add("   ", ns(0.1), 1.0, 2.0) is Rejection.EMPTY_ID
+    assert buf.add("a", ns(0), 5.0, 5.0) is Rejection.DUPLICATE
+    assert buf.add("a", ns(-0.05), 5.0, 5.0) is Rejection.OUT_OF_ORDER
+    assert buf.add("b", ns(-10.0), 5.0, 5.0) is Rejection.STALE
+    assert dict(buf.rejected) == {"non_finite": 2, "empty_id": 2, "duplicate": 1, "out_of_order": 1, "stale": 1}
+    w = buf.window(ns(0))
+    assert w.track_ids == ["a"]
+    np.testing.assert_allclose(w.xy[0, -1], [1.0, 2.0])
+    assert np.isfinite(w.xy[w.valid]).all()
+
+
+def test_flood_of_track_ids_is_bounded() -> None:
+    buf = TrackBuffer(BufferConfig(max_tracks=100))
+    for i in range(10_000):
+        buf.add(f"id{i}", ns(i * 1e-4), 0.0, 0.0)
+    assert len(buf) == 100
+    assert buf.evicted == 9_900
+    assert buf.track_ids[-1] == "id9999"  # the most recent survive
+    for tid in buf.track_ids:
+        assert len(buf._tracks[tid].stamps) == 1
+
+
+def test_history_per_track_is_bounded() -> None:
+    buf = TrackBuffer(BufferConfig(max_observations=30))
+    for k in range(1000):
+        buf.add("a", ns(0.1 * k), float(k), 0.0)
+    assert len(buf._tracks["a"].stamps) == 30
+
+
+def test_expire_and_clear() -> None:
+    buf = TrackBuffer()
+    buf.add("old", ns(0), 0.0, 0.0)
+    buf.add("new", ns(1.5), 0.0, 0.0)
+    assert buf.expire(ns(2.5)) == 1
+    assert buf.track_ids == ["new"]
+    buf.clear()
+    assert len(buf) == 0
+    assert buf.add("x", ns(-100.0), 0.0, 0.0) is None  # after a clear, old stamps are fine again
+
+
+def test_future_observations_are_not_used() -> None:
+    buf = TrackBuffer()
+    for k in range(30):
+        buf.add("a", ns(0.1 * k), float(k), 0.0)
+    w = buf.window(ns(1.9))
+    np.testing.assert_allclose(w.xy[0, -1], [19.0, 0.0], atol=1e-9)
+
+
+def test_bad_config_rejected() -> None:
+    with pytest.raises(ValueError, match="timeout_s"):
+        BufferConfig(timeout_s=0.0)
