@@ -28,6 +28,10 @@ ROOT = Path(__file__).resolve().parent
 # that lands it (no stubs).
 CONSOLE_SCRIPTS = {
     "eqdrive": "eqdrive_ros.cli:main",
+    "eqdrive-train": "eqdrive_ros.train:main",
+    "eqdrive-eval": "eqdrive_ros.evaluate:main",
+    "eqdrive-plot": "eqdrive_ros.plot:main",
+    "predictor": "eqdrive_ros.ros.node:main",
 }
 
 # Written into the wheel as <prefix>/lib/eqdrive_ros/<exe> (see module docstring).

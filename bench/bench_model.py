@@ -1,0 +1,141 @@
+"""Benchmark the EqDrive model on this CPU (figures, not asserts).
+
+Prints the parameter table, inference forward p50/p90 (ms) at several batch sizes under
+``torch.inference_mode()``, and the training step time (forward + backward + AdamW) at
+batch 64. Optionally a torch.profiler table of the B=64 inference forward.
+
+    PYTHONPATH=. .venv/bin/python bench/bench_model.py [--threads 2] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from eqdrive_ros.model import EqDrive, EqDriveConfig, eqdrive_loss, parameter_summary
+
+
+def synthetic_batch(cfg: EqDriveConfig, B: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    A, T, L, K = cfg.num_agents, cfg.t_in, cfg.num_lanes, cfg.lane_points
+    start = torch.randn(B, A, 1, 2, generator=g) * 15.0
+    vel = torch.randn(B, A, 1, 2, generator=g) * 1.0
+    steps = torch.arange(T + cfg.t_out, dtype=torch.float32)[None, None, :, None]
+    full = start + vel * steps + 0.05 * torch.randn(B, A, T + cfg.t_out, 2, generator=g).cumsum(2)
+    origin = full[:, :1, T - 1:T]
+    full = full - origin
+    agents, future = full[:, :, :T], full[:, :, T:]
+    agent_mask = torch.rand(B, A, T, generator=g) > 0.1
+    agent_mask[:, 0, -1] = True
+    lane_start = torch.randn(B, L, 1, 2, generator=g) * 20.0
+    lane_dir = torch.nn.functional.normalize(torch.randn(B, L, 1, 2, generator=g), dim=-1)
+    lanes = lane_start + lane_dir * torch.linspace(-40, 40, K)[None, None, :, None]
+    lane_mask = torch.rand(B, L, generator=g) > 0.2
+    future_mask = torch.ones(B, A, cfg.t_out, dtype=torch.bool)
+    return agents, agent_mask, lanes, lane_mask, future, future_mask
+
+
+def timed(fn, repeats: int, warmup: int) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=50)
+    ap.add_argument("--batches", type=int, nargs="*", default=[1, 16, 64, 128])
+    ap.add_argument("--train-batch", type=int, default=64)
+    ap.add_argument("--profile", action="store_true", help="print a torch.profiler table (B=64 inference)")
+    ap.add_argument("--tune-malloc", action="store_true",
+                    help="eqdrive_ros.model.runtime.tune_malloc() first (keeps freed memory mapped)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an EqDriveConfig field (repeatable), e.g. --set decoder_layers=1")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.tune_malloc:
+        from eqdrive_ros.model.runtime import tune_malloc
+        print(f"tune_malloc: {tune_malloc()}")
+    torch.manual_seed(0)
+
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        default = getattr(EqDriveConfig(), key)
+        overrides[key] = (value.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(value)
+    cfg = EqDriveConfig(**overrides)
+    model = EqDrive(cfg)
+    n_params = sum(p.numel() for p in model.parameters())
+    print(parameter_summary(model))
+    print(f"\nparameters: {n_params:,} ({n_params / 1e6:.3f} M)  threads: {torch.get_num_threads()}")
+
+    model.eval()
+    print("\ninference forward (torch.inference_mode, eval):")
+    print(f"{'B':>5} {'p50 ms':>9} {'p90 ms':>9} {'scenes/s':>10}")
+    for B in args.batches:
+        batch = synthetic_batch(cfg, B)
+        with torch.inference_mode():
+            ts = timed(lambda: model(*batch[:4]), args.repeats, warmup=5)
+        p50 = statistics.median(ts)
+        print(f"{B:>5} {p50:>9.2f} {pct(ts, 0.9):>9.2f} {B / p50 * 1e3:>10.0f}")
+
+    model.train()
+    B = args.train_batch
+    batch = synthetic_batch(cfg, B, seed=1)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-2)
+
+    def fwd_only() -> None:
+        model(*batch[:4])
+
+    def step() -> None:
+        opt.zero_grad(set_to_none=True)
+        out = model(*batch[:4])
+        loss = eqdrive_loss(out, batch[4], batch[5], cfg.beta).total
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+
+    ts_f = timed(fwd_only, max(10, args.repeats // 2), warmup=3)
+    ts = timed(step, max(10, args.repeats // 2), warmup=3)
+    p50 = statistics.median(ts)
+    print(f"\ntraining (train mode, dropout {cfg.dropout}) at B={B}: forward with autograd p50 "
+          f"{statistics.median(ts_f):.1f} ms; step (fwd+bwd+clip+AdamW) p50 {p50:.1f} ms, "
+          f"p90 {pct(ts, 0.9):.1f} ms  (~{B / p50 * 1e3:.0f} samples/s)")
+
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+        model.eval()
+        model.profile_sections = True
+        batch = synthetic_batch(cfg, 64)
+        n = 10
+        with torch.inference_mode():
+            for _ in range(5):
+                model(*batch[:4])
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(n):
+                    model(*batch[:4])
+        model.profile_sections = False
+        events = prof.key_averages()
+        print("\nforward stages at B=64 (torch.profiler, inflated by profiling overhead):")
+        for e in events:
+            if e.key.startswith("eqdrive."):
+                print(f"  {e.key[8:]:12s} {e.cpu_time_total / n / 1e3:6.2f} ms")
+        print(events.table(sort_by="self_cpu_time_total", row_limit=25))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""``eqdrive-eval``: score a checkpoint and the baselines on a directory of scenes.
+
+Examples::
+
+    eqdrive-eval --data ../shared/data/argoverse1/forecasting --map ../shared/data/argoverse1/navmap
+    eqdrive-eval --data ../shared/data/argoverse2/forecasting --json out.json   # lanes from each scenario
+    eqdrive-eval --data DIR --map NAVMAP --split val --model runs/av1/best.pt --limit 500
+
+Prints a markdown table; ``--json OUT`` writes {"scenes": N, "model": {...},
+"constant_velocity": {...}, "lane_following": {...}} (metres), and ``--csv OUT`` (default:
+next to the JSON as <name>.scenes.csv) one row per scene.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from eqdrive_ros.core.scene_builder import SceneConfig
+from eqdrive_ros.data.errors import DataError
+from eqdrive_ros.errors import UsageError
+from eqdrive_ros.evaluation.evaluator import default_methods, evaluate
+from eqdrive_ros.inference import Forecaster
+from eqdrive_ros.model.checkpoint import CheckpointError
+from eqdrive_ros.resources import default_model_path
+from eqdrive_ros.training.samples import cached_samples, is_validation_scene
+from eqdrive_ros.training.trainer import TrainConfig
+
+LOG = logging.getLogger("eqdrive_ros.evaluate")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="eqdrive-eval",
+        description="Score EqDrive and the constant-velocity / lane-following baselines "
+        "(minADE, minFDE, MR, brier-minFDE at 3 s, K=6, AGENT only; plus 1 s / 2 s).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("Examples::", 1)[1] if __doc__ else None,
+    )
+    p.add_argument("--data", type=Path, required=True, help="directory of AV1 CSVs (.csv/.csv.gz) or AV2 scenario folders")
+    p.add_argument("--map", type=Path, help="Argoverse 1 navmap folder (lanes for AV1 scenes; AV2 brings its own)")
+    p.add_argument("--model", type=Path, help="checkpoint (default: the shipped models/eqdrive_av1.pt)")
+    p.add_argument("--no-model", action="store_true", help="score the baselines only")
+    p.add_argument("--json", type=Path, help="write the summary as JSON here")
+    p.add_argument("--csv", type=Path, help="write per-scene metrics here (default: <json>.scenes.csv)")
+    p.add_argument("--limit", type=int, help="score only the first N scenes")
+    p.add_argument("--split", choices=("all", "train", "val"), default="all",
+                   help="score all scenes, or only those of the training run's train/val split by scene id")
+    p.add_argument("--val-fraction", type=float, default=TrainConfig.val_fraction,
+                   help="validation share used by --split (default: the trainer's)")
+    p.add_argument("--workers", type=int, help="processes that read the scenes (default: CPU count)")
+    p.add_argument("--cache-dir", type=Path, help="reuse/build a feature cache here")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = all cores)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    try:
+        return _run(args)
+    except (UsageError, DataError, CheckpointError) as exc:
+        print(f"eqdrive-eval: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.limit is not None and args.limit < 1:
+        raise UsageError("--limit must be a positive number of scenes")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    forecaster = None
+    scene_cfg = SceneConfig()
+    if not args.no_model:
+        path = args.model or default_model_path()
+        forecaster = Forecaster.from_checkpoint(path)
+        mc = forecaster.model.cfg
+        scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
+                                num_lanes=mc.num_lanes, lane_points=mc.lane_points)
+        LOG.info("model %s", path)
+    if args.map is None:
+        LOG.warning("no --map: Argoverse 1 scenes are scored without lanes")
+    t0 = time.perf_counter()
+    samples = cached_samples([args.data], args.map, scene_cfg, args.cache_dir, limit=args.limit,
+                             workers=args.workers, progress=not args.no_progress)
+    rows = np.flatnonzero(samples.is_focal)
+    if args.split != "all":
+        is_val = np.array([is_validation_scene(s, args.val_fraction) for s in samples.scene_ids])
+        keep = is_val[samples.scene_of[rows]]
+        rows = rows[keep if args.split == "val" else ~keep]
+    if len(rows) == 0:
+        raise UsageError(f"no scenes left to score in {args.data} (split {args.split})")
+    agent = samples.subset(rows)
+    scene_index = agent.scene_of
+    report = evaluate(agent.batch, [samples.scene_ids[i] for i in scene_index],
+                      [samples.sources[i] for i in scene_index], default_methods(forecaster, scene_cfg.t_out))
+    LOG.info("scored %d scenes in %.1f s (%d skipped)", len(rows), time.perf_counter() - t0, len(samples.skipped))
+    print(report.markdown())
+    if args.json:
+        report.write_json(args.json)
+    csv_path = args.csv or (args.json.with_suffix(".scenes.csv") if args.json else None)
+    if csv_path:
+        report.write_csv(csv_path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Offline evaluation: EqDrive and baselines scored on the same scenes."""

@@ -1,0 +1,91 @@
+"""SceneBatch -> EqDrive -> ranked forecasts in the map frame (shared by eval and node)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from eqdrive_ros.core.scene_builder import SceneBatch
+from eqdrive_ros.model.checkpoint import load_checkpoint
+from eqdrive_ros.model.eqdrive import EqDrive, EqDriveOutput
+
+
+@dataclass
+class ModelInputs:
+    agents: torch.Tensor  # [B, A, T_in, 2]
+    agent_mask: torch.Tensor  # [B, A, T_in] bool
+    lanes: torch.Tensor  # [B, L, K, 2]
+    lane_mask: torch.Tensor  # [B, L] bool
+    future: torch.Tensor | None = None  # [B, A, T_out, 2]
+    future_mask: torch.Tensor | None = None  # [B, A, T_out] bool
+
+
+def model_inputs(batch: SceneBatch, rows: np.ndarray | slice | None = None, dtype: torch.dtype = torch.float32) -> ModelInputs:
+    """Tensors of ``batch`` (optionally only ``rows``); no copy where numpy allows it."""
+    rows = slice(None) if rows is None else rows
+
+    def t(a: np.ndarray | None, floating: bool = True) -> torch.Tensor | None:
+        if a is None:
+            return None
+        x = torch.from_numpy(np.ascontiguousarray(a[rows]))
+        return x.to(dtype) if floating else x
+
+    return ModelInputs(
+        t(batch.agents), t(batch.agent_mask, False), t(batch.lanes), t(batch.lane_mask, False),
+        t(batch.future), t(batch.future_mask, False),
+    )
+
+
+def run_model(model: EqDrive, inputs: ModelInputs) -> EqDriveOutput:
+    return model(inputs.agents, inputs.agent_mask, inputs.lanes, inputs.lane_mask)
+
+
+@dataclass
+class Forecast:
+    """Focal-agent forecasts, modes ranked by probability (rank 0 = most likely)."""
+
+    focal_ids: list[str]  # [B]
+    origin: np.ndarray  # [B, 2] float64, map frame
+    traj_centred: np.ndarray  # [B, H, T_out, 2] float32, relative to origin
+    probs: np.ndarray  # [B, H] float32, rows sum to 1, descending
+
+    @property
+    def traj(self) -> np.ndarray:
+        """[B, H, T_out, 2] float64 in the map frame."""
+        return self.traj_centred.astype(np.float64) + self.origin[:, None, None, :]
+
+
+def rank_modes(traj: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sort modes by probability, descending (stable). traj [B, H, T, 2], probs [B, H]."""
+    order = np.argsort(-probs, axis=1, kind="stable")
+    return np.take_along_axis(traj, order[:, :, None, None], axis=1), np.take_along_axis(probs, order, axis=1)
+
+
+class Forecaster:
+    """A loaded model that turns SceneBatches into ranked Forecasts, in batches."""
+
+    def __init__(self, model: EqDrive, max_batch: int = 256):
+        self.model = model.eval()
+        self.max_batch = max_batch
+
+    @classmethod
+    def from_checkpoint(cls, path: Path, max_batch: int = 256) -> "Forecaster":
+        model, _ = load_checkpoint(path)
+        return cls(model, max_batch)
+
+    @torch.inference_mode()
+    def predict(self, batch: SceneBatch) -> Forecast:
+        trajs, probs = [], []
+        for start in range(0, len(batch), self.max_batch):
+            out = run_model(self.model, model_inputs(batch, slice(start, start + self.max_batch)))
+            trajs.append(out.traj[:, 0].float().numpy())  # focal slot: [b, H, T_out, 2]
+            probs.append(out.probs.float().numpy())
+        h = self.model.cfg.num_modes
+        t_out = self.model.cfg.t_out
+        traj = np.concatenate(trajs) if trajs else np.zeros((0, h, t_out, 2), np.float32)
+        prob = np.concatenate(probs) if probs else np.zeros((0, h), np.float32)
+        traj, prob = rank_modes(traj, prob)
+        return Forecast(list(batch.focal_ids), batch.origin, traj, prob)

@@ -1,0 +1,150 @@
+"""Configuration of the EqDrive model.
+
+Every number the model modules use lives here (no magic numbers in module code). The
+defaults are the paper configuration (EqDrive, Wang & Chen; EqMotion backbone): 2 s of
+history, 3 s horizon at 10 Hz, 4 agents, 10 centerlines of 100 points, 6 modes,
+hidden 64, beta 0.5. Fields that the paper does not fix are marked "choice".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+
+@dataclass(frozen=True)
+class EqDriveConfig:
+    # --- problem sizes (paper) ---------------------------------------------------
+    t_in: int = 20  # observed steps (2 s at 10 Hz)
+    t_out: int = 30  # predicted steps (3 s)
+    num_agents: int = 4  # agent slots per scene (slot 0 = focal); the model accepts any A >= 1
+    num_lanes: int = 10  # centerlines per scene; the model accepts any L >= 0
+    lane_points: int = 100  # points per centerline (K); fixed (the lane-token MLP has a fixed input size)
+    num_modes: int = 6  # H
+
+    # --- widths (paper: hidden 64) -----------------------------------------------
+    hidden: int = 64  # invariant pattern width D (h)
+    channels: int = 64  # equivariant channels C (G, V)
+    num_relations: int = 4  # K_rel soft interaction categories
+    # choice: widths inside the feature-learning layers; shared backbone (M = 1) wider,
+    # per-mode heads (M = H: six times the rows) narrower -- see feature_layer.py
+    edge_hidden: int = 32  # edge message width (shared layers)
+    relation_hidden: int = 16  # hidden width of each per-relation MLP of f_ij (shared layers)
+    node_hidden: int = 256  # hidden width of the node (pattern) update MLP (shared layers)
+    head_relation_hidden: int = 8  # per-mode head layers: per-relation hidden width
+    head_edge_hidden: int = 32  # per-mode head layers: message width (only if num_head_layers > 1;
+    head_node_hidden: int = 64  #   the last layer's pattern h is never read, so it has no node MLP)
+    head_share_pair_layer: bool = True  # choice: heads share the pair-level first edge layer (feature_layer.py)
+    num_shared_layers: int = 3  # shared feature-learning layers
+    num_head_layers: int = 1  # own feature-learning layers per mode (choice "R2": 1)
+    decoder_layers: int = 0  # extra equivariant nonlinearities in each mode's decoder (see decoder.py)
+    map_layers: int = 1  # lane self-attention layers (1-2)
+    map_heads: int = 1  # attention heads in the map encoder
+    map_ffn: int = 0  # choice: feed-forward width after the lane attention (0: attention only)
+    map_embed_hidden: int = 64  # hidden width of the lane-token MLP
+    lane_token_stride: int = 2  # choice: the lane-token MLP sees every 2nd of the K points
+    prob_hidden: int = 608  # hidden width of the probability MLP (B rows only: the cheapest parameters)
+    pattern_hidden: int = 64  # hidden width of the h0 MLP
+    relation_temperature: float = 1.0  # softmax temperature of the relation categories
+    # choice: the per-mode heads' vector-neuron nonlinearity uses one learned direction per
+    # agent (VN "shared" variant) instead of one per channel (EqMotion, kept in the backbone)
+    head_nonlinearity_shared_direction: bool = True
+    nonlinearity_shared_direction: bool = False  # the same for the shared backbone
+    activation: str = "relu"  # invariant MLPs: relu | hardswish | silu | gelu (SiLU costs ~10x relu here)
+
+    # --- training objective (paper) ----------------------------------------------
+    beta: float = 0.5  # L = beta * ADE_h* + (1 - beta) * CE
+
+    # --- units -------------------------------------------------------------------
+    scale: float = 10.0  # metres per model unit (inputs / scale, outputs * scale)
+
+    # --- regularisation ----------------------------------------------------------
+    dropout: float = 0.1  # choice: dropout in the invariant MLPs only (never on G / V)
+
+    # --- switches ----------------------------------------------------------------
+    cv_residual: bool = True  # decode a residual on top of constant-velocity extrapolation
+    use_map: bool = True  # ablation: False ignores the lanes entirely (no map encoder, no lane heading)
+    use_neighbours: bool = True  # ablation: False treats slots 1.. as masked
+    prob_context: bool = False  # choice (off = DESIGN): also feed the detached focal pattern h to the probability MLP
+
+    # --- feature rules -----------------------------------------------------------
+    cv_window: int = 5  # steps over which the constant velocity is estimated
+    heading_window: int = 10  # steps of focal displacement that define the heading of frame F
+    heading_stationary_m: float = 0.5  # displacement below this: heading = nearest-lane tangent
+    heading_moving_m: float = 1.5  # displacement above this: heading = displacement (linear blend between)
+    lane_tangent_temperature_m: float = 1.0  # soft nearest-lane-point weighting exp(-d / T)
+    stationary_speed_m: float = 0.05  # metres per step; below it the turning angle is defined as 0
+    decoder_out_gain: float = 0.1  # init gain of the last decoder map (residual starts near CV)
+
+    # --- numerical constants -----------------------------------------------------
+    eps_norm: float = 1e-8  # clamp of squared norms before sqrt (model units^2)
+    eps_cos: float = 1e-6  # added to speed products in the turning-angle cosine
+    cos_clamp: float = 1.0 - 1e-6  # |cos| clamp before acos (finite gradient)
+    eps_nonlinearity: float = 1e-4  # vector-neuron nonlinearity denominator (EqMotion)
+    eps_direction: float = 1e-6  # below this a direction vector counts as zero (model units)
+
+    def __post_init__(self) -> None:
+        positive = (
+            "t_in", "t_out", "num_agents", "lane_points", "num_modes", "hidden", "channels",
+            "num_relations", "edge_hidden", "relation_hidden", "head_edge_hidden", "head_relation_hidden",
+            "head_node_hidden", "node_hidden", "map_heads", "map_embed_hidden", "lane_token_stride",
+            "prob_hidden", "pattern_hidden", "cv_window", "heading_window",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"EqDriveConfig.{name} must be a positive int, got {value!r}")
+        for name in ("num_lanes", "num_shared_layers", "num_head_layers", "decoder_layers", "map_layers", "map_ffn"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"EqDriveConfig.{name} must be a non-negative int, got {value!r}")
+        if self.t_in < 2:
+            raise ValueError(f"EqDriveConfig.t_in must be >= 2 (velocities), got {self.t_in}")
+        if self.use_map and self.map_layers < 1:
+            raise ValueError("EqDriveConfig.map_layers must be >= 1 when use_map is True (DESIGN: 1-2)")
+        if self.hidden % self.map_heads:
+            raise ValueError(f"EqDriveConfig.hidden ({self.hidden}) must be divisible by map_heads ({self.map_heads})")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"EqDriveConfig.beta must be in [0, 1], got {self.beta}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"EqDriveConfig.dropout must be in [0, 1), got {self.dropout}")
+        if not self.scale > 0:
+            raise ValueError(f"EqDriveConfig.scale must be > 0, got {self.scale}")
+        if not 0.0 <= self.heading_stationary_m < self.heading_moving_m:
+            raise ValueError("EqDriveConfig needs 0 <= heading_stationary_m < heading_moving_m")
+        for name in ("relation_temperature", "lane_tangent_temperature_m", "eps_norm", "eps_cos",
+                     "eps_nonlinearity", "eps_direction", "decoder_out_gain"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EqDriveConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        from .layers import ACTIVATIONS
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"EqDriveConfig.activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if self.stationary_speed_m < 0:
+            raise ValueError("EqDriveConfig.stationary_speed_m must be >= 0")
+        if not 0.0 < self.cos_clamp < 1.0:
+            raise ValueError(f"EqDriveConfig.cos_clamp must be in (0, 1), got {self.cos_clamp}")
+
+    # --- serialisation (checkpoints) ---------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of all fields (JSON / torch.save friendly)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "EqDriveConfig":
+        """Inverse of :meth:`to_dict`. Missing keys take their defaults; unknown keys are
+        rejected (a checkpoint from a different model version must not load silently)."""
+        if not isinstance(data, Mapping):
+            raise TypeError(f"EqDriveConfig.from_dict expects a mapping, got {type(data).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(
+                f"unknown EqDriveConfig key(s) {unknown}; known keys are {sorted(known)}. "
+                "The config was written by a different version of eqdrive_ros.model."
+            )
+        return cls(**dict(data))
+
+    def replace(self, **changes: Any) -> "EqDriveConfig":
+        """Copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,174 @@
+"""EqDrive: EqMotion backbone + map self-attention + per-mode equivariant heads +
+detached probability head (DESIGN.md §2).
+
+Pipeline (shapes: B scenes, A agent slots, T = t_in, L lanes, K lane points, H modes,
+D = hidden, C = channels, M group axis = 1 (shared) or H (heads)):
+
+1. origin o = focal last position; positions and lanes -> (x - o) / scale. Subtraction
+   happens in the input dtype (float64 city coordinates keep their precision), then
+   the model dtype is used.
+2. invalid steps filled equivariantly (interpolation / nearest valid; padded agents at
+   the origin) -- garbage never reaches any output; velocities, speeds, turning angles.
+3. frame F (heading: focal displacement, lane-tangent fallback); lanes in F -> map
+   encoder -> m [B, D] (invariant).
+4. h0 = MLP([speeds; turning angles; m; step mask; is-focal]) [B, A, D];
+   centre by the masked mean over valid (agent, step); orthonormal DCT over time;
+   G0 = W_x (X~ - mean) + mean, V0 = W_v V~ : [2, B, A, C] (xy-major, see layers.py).
+5. relation categories c [B, A, A, K_rel] (once).
+6. shared feature layers (M = 1), then per-mode feature layers (M = H, batched).
+7. per-mode decoders (batched) -> inverse DCT -> + constant-velocity extrapolation
+   (``cv_residual``) -> * scale + o.
+8. probability head on the detached focal trajectories in F.
+
+``profile_sections = True`` labels these stages for torch.profiler (bench/bench_model.py).
+Performance notes (2-core CPU, DESIGN §6): see layers.py / feature_layer.py.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .config import EqDriveConfig
+from .decoder import ModeDecoder
+from .feature_layer import FeatureLayer, LayerContext, pair_distances
+from .features import constant_velocity, dct_matrix, fill_tracks, speeds, turning_angles, velocities
+from .frame import focal_heading
+from .interaction import InteractionReasoning
+from .layers import GroupMLP, masked_mean_vectors
+from .map_encoder import MapEncoder
+from .probability import ProbabilityHead
+
+
+@dataclass
+class EqDriveOutput:
+    traj: Tensor  # [B, A, H, T_out, 2] positions, input frame and units (metres)
+    logits: Tensor  # [B, H] focal-agent mode logits
+    probs: Tensor  # [B, H] softmax(logits)
+
+
+class EqDrive(nn.Module):
+    def __init__(self, cfg: EqDriveConfig | None = None) -> None:
+        super().__init__()
+        cfg = cfg if cfg is not None else EqDriveConfig()
+        self.cfg = cfg
+        D, C, T, H = cfg.hidden, cfg.channels, cfg.t_in, cfg.num_modes
+        self.register_buffer("dct_in", dct_matrix(T), persistent=False)  # [T(k), T(t)]
+        self.map_encoder = MapEncoder(cfg) if cfg.use_map else None
+        # h0 = MLP([speeds; angles; m; step mask; is-focal]). EqMotion's separate linear
+        # speed / angle embeddings are absorbed into the first layer (linear o linear).
+        n_fuse = 3 * T + (D if cfg.use_map else 0) + 1
+        self.fuse = GroupMLP(1, (n_fuse, cfg.pattern_hidden, D), dropout=cfg.dropout, act=cfg.activation)
+        # equivariant geometry: bias-free maps over the DCT axis
+        self.coord_embed = nn.Linear(T, C, bias=False)
+        self.vel_embed = nn.Linear(T, C, bias=False)
+        self.interaction = InteractionReasoning(cfg)
+        n_sh, n_hd = cfg.num_shared_layers, cfg.num_head_layers
+        # the pattern h of the very last layer is never read (the decoder uses G only)
+        self.shared = nn.ModuleList(
+            FeatureLayer(cfg, 1, cfg.edge_hidden, cfg.relation_hidden, cfg.node_hidden,
+                         update_pattern=(n_hd > 0 or i < n_sh - 1))
+            for i in range(n_sh))
+        self.heads = nn.ModuleList(
+            FeatureLayer(cfg, H, cfg.head_edge_hidden, cfg.head_relation_hidden, cfg.head_node_hidden,
+                         update_pattern=i < n_hd - 1, share_pair_layer=cfg.head_share_pair_layer)
+            for i in range(n_hd))
+        self.decoder = ModeDecoder(cfg)
+        self.probability = ProbabilityHead(cfg)
+        self.profile_sections = False  # True: label forward stages for torch.profiler
+
+    def _section(self, name: str):
+        if self.profile_sections:
+            return torch.profiler.record_function(f"eqdrive.{name}")
+        return contextlib.nullcontext()
+
+    def forward(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor) -> EqDriveOutput:
+        """agents [B, A, T, 2] metres, agent_mask [B, A, T] bool, lanes [B, L, K, 2] metres,
+        lane_mask [B, L] bool -> EqDriveOutput."""
+        cfg = self.cfg
+        B, A, T, _ = agents.shape
+        if T != cfg.t_in:
+            raise ValueError(f"agents have {T} steps, the model was built for t_in={cfg.t_in}")
+        dtype, dev = self.dct_in.dtype, agents.device
+        s = cfg.scale
+
+        with self._section("masks"):
+            agent_mask = agent_mask.to(torch.bool)
+            lane_mask = lane_mask.to(torch.bool)
+            is_focal = torch.arange(A, device=dev) == 0  # [A]
+            if not cfg.use_neighbours:
+                agent_mask = agent_mask & is_focal[:, None]
+            agent_valid = agent_mask.any(-1) | is_focal  # [B, A]; slot 0 always valid
+            valid_f = agent_valid.to(dtype)
+            agent_weight = valid_f / valid_f.sum(-1, keepdim=True)  # [B, A]
+            pair_mask = (valid_f.unsqueeze(-1) * valid_f.unsqueeze(-2)).mul_(~torch.eye(A, dtype=torch.bool, device=dev))
+
+        with self._section("kinematics"):  # 1./2. model coordinates (xy-major), filling, kinematics
+            origin = agents[:, 0, T - 1]  # [B, 2] input dtype
+            xs = ((agents - origin[:, None, None]) / s).to(dtype).permute(3, 0, 1, 2)  # [2, B, A, T]
+            tracks = fill_tracks(xs, agent_mask)  # garbage never read
+            xf = tracks.x  # [2, B, A, T]
+            vel = velocities(xf)  # [2, B, A, T]
+            speed = speeds(vel, cfg.eps_norm)  # [B, A, T]
+            angle = turning_angles(vel, speed, cfg.stationary_speed_m / s, cfg.eps_cos, cfg.cos_clamp)  # [B, A, T]
+
+        with self._section("map"):  # 3. frame F (heading) and map vector m
+            disp = tracks.displacement(cfg.heading_window)[0][:, :, 0].t() * s  # [B, 2] focal, metres
+            if self.map_encoder is not None:
+                # lanes in metres relative to the origin; garbage of invalid lanes -> 0
+                lanes_m = torch.where(lane_mask[:, :, None, None], lanes - origin[:, None, None], 0.0).to(dtype)
+                heading = focal_heading(disp, lanes_m, lane_mask, cfg)  # [B, 2]
+                m = self.map_encoder(lanes_m, lane_mask, heading, 1.0 / s)  # [B, D], lanes in frame F
+            else:
+                heading = focal_heading(disp, None, None, cfg)
+                m = None
+
+        with self._section("pattern"):  # 4a. invariant pattern h0 [B, A, D]
+            parts = [speed * s, angle]  # m per step, rad
+            if m is not None:
+                parts.append(m.unsqueeze(1).expand(B, A, -1))
+            parts += [agent_mask.to(dtype), is_focal.to(dtype).view(1, A, 1).expand(B, A, 1)]
+            h0 = self.fuse(torch.cat(parts, dim=-1))  # [B, A, D]
+
+        with self._section("geometry"):  # 4b. centred, DCT, G0 / V0 [2, B, A, C]
+            step_w = (agent_mask & agent_valid.unsqueeze(-1)).to(dtype)  # [B, A, T]
+            centre = (xf * step_w).sum((-1, -2)) / step_w.sum((-1, -2))  # [2, B]
+            Xd = torch.matmul(xf - centre[..., None, None], self.dct_in.T)  # [2, B, A, T] DCT coefficients
+            Vd = torch.matmul(vel, self.dct_in.T)  # [2, B, A, T]
+            x_mean = masked_mean_vectors(Xd.unsqueeze(0), agent_weight)[0]  # [2, B, 1, 1]
+            G0 = self.coord_embed(Xd - x_mean) + x_mean  # [2, B, A, C]
+            V0 = self.vel_embed(Vd)  # [2, B, A, C]
+
+        with self._section("interaction"):  # 5. relation categories (once)
+            g0_pairs = pair_distances(G0, cfg.eps_norm)  # reused by the first feature layer
+            rel = self.interaction(h0, g0_pairs, V0, pair_mask)  # [B, A, A, K_rel]
+
+        with self._section("layers"):  # 6. feature learning: shared, then per-mode (batched)
+            ctx = LayerContext(V0=V0.unsqueeze(0), pair_mask=pair_mask[None, :, :, :, None], rel=rel,
+                               agent_weight=agent_weight)
+            h, G = h0.unsqueeze(0), G0.unsqueeze(0)  # [1, B, A, D], [1, 2, B, A, C]
+            pairs = (g0_pairs[0].unsqueeze(0), g0_pairs[1].unsqueeze(0))
+            for layer in self.shared:
+                h, G = layer(h, G, ctx, pairs)
+                pairs = None
+            focal_h = h[0, :, 0]  # [B, D] (probability context)
+            for layer in self.heads:
+                h, G = layer(h, G, ctx)  # [H, B, A, D], [H, 2, B, A, C]
+
+        with self._section("decode"):  # 7. per-mode decoders -> model units relative to the origin
+            pred = self.decoder(G, agent_weight)  # [H, 2, B, A, T_out]
+            if cfg.cv_residual:
+                pred = pred + constant_velocity(tracks, cfg.t_out, cfg.cv_window)  # + CV [2, B, A, T_out]
+            else:
+                pred = pred + centre[..., None, None]
+
+        with self._section("probability"):  # 8. probabilities (detached focal trajectories in F)
+            logits = self.probability(pred[:, :, :, 0], heading, focal_h)  # [B, H]
+            # metres, input frame: [H, 2, B, A, T_out] -> [B, A, H, T_out, 2]
+            traj = torch.addcmul(origin.t()[None, :, :, None, None], pred, torch.full((), s, dtype=dtype))
+            traj = traj.permute(2, 3, 0, 4, 1).contiguous()
+        return EqDriveOutput(traj=traj, logits=logits, probs=F.softmax(logits, dim=-1))

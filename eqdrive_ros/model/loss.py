@@ -1,0 +1,54 @@
+"""EqDrive training objective (winner-takes-all + mode classification).
+
+For every agent slot whose future is fully observed ("supervise all", EqMotion):
+ADE_h = mean_t |traj_h,t - future_t| per mode; h* = argmin_h ADE_h;
+reg = beta * mean over supervised slots of ADE_h*;
+cls = (1 - beta) * mean over scenes with a supervised focal agent of CE(logits, h*_focal).
+Slots with an incomplete future are not supervised; garbage in their invalid steps never
+enters the loss (``torch.where``, NaN-safe).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .eqdrive import EqDriveOutput
+from .layers import safe_norm
+
+
+@dataclass
+class LossParts:
+    total: Tensor  # scalar: reg + cls
+    reg: Tensor  # scalar: beta * ADE of the best mode (metres, weighted)
+    cls: Tensor  # scalar: (1 - beta) * cross-entropy of the focal mode logits
+    best_mode: Tensor | None = None  # [B, A] long, argmin-ADE mode per slot (diagnostics)
+    supervised: Tensor | None = None  # [B, A] bool, slots that were supervised
+
+
+def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: float,
+                 eps_sq: float = 1e-12) -> LossParts:
+    """out.traj [B, A, H, T_out, 2], out.logits [B, H]; future [B, A, T_out, 2] metres in the
+    input frame; future_mask [B, A, T_out] bool; ``eps_sq`` (m^2) clamps the squared
+    displacement before the sqrt (finite gradient at a perfect prediction)."""
+    traj = out.traj
+    if future.shape[:2] != traj.shape[:2] or future.shape[2] != traj.shape[3]:
+        raise ValueError(f"future {tuple(future.shape)} does not match traj {tuple(traj.shape)}")
+    future_mask = future_mask.to(torch.bool)
+    supervised = future_mask.all(-1)  # [B, A]
+    # only supervised slots keep their future; anything else (garbage, NaN) -> 0, so that
+    # neither the loss nor its gradient can see it
+    fut = torch.where(supervised[..., None, None], future.to(traj.dtype), 0.0)
+    err = safe_norm(traj - fut[:, :, None], eps_sq, dim=-1)  # [B, A, H, T_out]
+    ade = err.mean(-1)  # [B, A, H]
+    best = ade.detach().argmin(-1)  # [B, A]
+    ade_best = ade.gather(-1, best[..., None]).squeeze(-1)  # [B, A]
+    w = supervised.to(traj.dtype)
+    reg = beta * (ade_best * w).sum() / w.sum().clamp_min(1.0)  # ade_best finite everywhere
+    focal_w = w[:, 0]  # [B]
+    ce = F.cross_entropy(out.logits, best[:, 0], reduction="none")  # [B]
+    cls = (1.0 - beta) * (ce * focal_w).sum() / focal_w.sum().clamp_min(1.0)
+    return LossParts(total=reg + cls, reg=reg, cls=cls, best_mode=best, supervised=supervised)

@@ -1,0 +1,190 @@
+"""``eqdrive-train``: train EqDrive on Argoverse scenes (thin CLI over training/).
+
+Examples::
+
+    eqdrive-train --summary                                 # parameter table, paper config
+    eqdrive-train --data ../shared/data/argoverse1/forecasting \\
+                  --map ../shared/data/argoverse1/navmap --out runs/av1
+    eqdrive-train --config config/train_av1.yaml            # the shipped model's recipe
+    torchrun --nproc-per-node 2 -m eqdrive_ros.train --config config/train_av1.yaml
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from eqdrive_ros.core.scene_builder import SceneConfig
+from eqdrive_ros.data.errors import DataError
+from eqdrive_ros.errors import UsageError
+from eqdrive_ros.model.checkpoint import CheckpointError
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.model.eqdrive import EqDrive
+from eqdrive_ros.model.summary import parameter_summary
+from eqdrive_ros.training.distributed import init_distributed, shutdown_distributed
+from eqdrive_ros.training.samples import cached_samples, is_validation_scene
+from eqdrive_ros.training.trainer import TrainConfig, Trainer
+
+LOG = logging.getLogger("eqdrive_ros.train")
+
+RUN_KEYS = ("data", "map", "out", "cache_dir", "workers", "limit")
+
+
+def load_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise UsageError(f"config file not found: {path}") from None
+    except yaml.YAMLError as exc:
+        raise UsageError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{path}: expected a mapping of settings at the top level")
+    known = set(RUN_KEYS) | {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise UsageError(f"{path}: unknown setting(s) {unknown}; known: {sorted(known)}")
+    return data
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="eqdrive-train",
+        description="Train the EqDrive forecaster. Settings come from --config YAML, then flags.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("Examples::", 1)[1] if __doc__ else None,
+    )
+    p.add_argument("--config", type=Path, help="YAML file with run and TrainConfig settings")
+    p.add_argument("--data", type=Path, action="append", help="scene directory (repeatable)")
+    p.add_argument("--map", type=Path, help="Argoverse 1 navmap folder (MIA.json, PIT.json) for AV1 scenes")
+    p.add_argument("--out", type=Path, help="run directory: checkpoints, logs (default runs/eqdrive)")
+    p.add_argument("--cache-dir", type=Path, help="feature cache directory (default <out>/../cache)")
+    p.add_argument("--workers", type=int, help="processes that build the samples (default: CPU count)")
+    p.add_argument("--limit", type=int, help="use only the first N scenes")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--weight-decay", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--val-fraction", type=float, help="share of scenes (by id) held out for validation")
+    p.add_argument("--patience", type=int, help="early stopping patience in epochs (0 = off)")
+    p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="model config override, e.g. --set hidden=32 --set use_map=false (repeatable)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--summary", action="store_true", help="print the model's parameter table and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _parse_override(item: str) -> tuple[str, Any]:
+    if "=" not in item:
+        raise UsageError(f"--set expects KEY=VALUE, got {item!r}")
+    key, raw = item.split("=", 1)
+    return key.strip(), yaml.safe_load(raw)
+
+
+def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainConfig]:
+    settings: dict[str, Any] = load_yaml(args.config) if args.config else {}
+    run = {k: settings.pop(k) for k in RUN_KEYS if k in settings}
+    flag_map = {"epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "weight_decay": "weight_decay",
+                "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads"}
+    for attr, key in flag_map.items():
+        if getattr(args, attr) is not None:
+            settings[key] = getattr(args, attr)
+    model = dict(settings.pop("model", {}) or {})
+    model.update(dict(_parse_override(s) for s in args.set))
+    try:
+        EqDriveConfig.from_dict(model)
+        cfg = TrainConfig(**settings, model=model)
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"invalid setting: {exc}") from None
+    for key in ("map", "out", "cache_dir", "workers", "limit"):
+        value = getattr(args, key)
+        if value is not None:
+            run[key] = value
+    if args.data:
+        run["data"] = args.data
+    if isinstance(run.get("data"), (str, Path)):
+        run["data"] = [run["data"]]
+    run["data"] = [Path(d) for d in run.get("data") or []]
+    run["out"] = Path(run.get("out") or "runs/eqdrive")
+    run["cache_dir"] = Path(run["cache_dir"]) if run.get("cache_dir") else run["out"].parent / "cache"
+    run["map"] = Path(run["map"]) if run.get("map") else None
+    return run, cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(message)s")
+    try:
+        run, cfg = resolve_settings(args)
+        if args.summary:
+            model_cfg = cfg.model_config()
+            print(parameter_summary(EqDrive(model_cfg)))
+            return 0
+        if not run["data"]:
+            raise UsageError("no training data: pass --data DIR (or `data:` in --config)")
+        return _train(run, cfg, resume=args.resume, progress=not args.no_progress)
+    except (UsageError, DataError, CheckpointError) as exc:
+        print(f"eqdrive-train: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool) -> int:
+    ctx = init_distributed()
+    try:
+        model_cfg = cfg.model_config()
+        scene_cfg = SceneConfig(t_in=model_cfg.t_in, t_out=model_cfg.t_out, num_agents=model_cfg.num_agents,
+                                num_lanes=model_cfg.num_lanes, lane_points=model_cfg.lane_points)
+        t0 = time.perf_counter()
+        # Rank 0 builds the cache first; the others then load it.
+        if ctx.enabled and not ctx.is_main:
+            from eqdrive_ros.training.distributed import barrier
+            barrier(ctx)
+        samples = cached_samples(run["data"], run["map"], scene_cfg, run["cache_dir"], limit=run.get("limit"),
+                                 workers=run.get("workers"), progress=progress and ctx.is_main)
+        if ctx.enabled and ctx.is_main:
+            from eqdrive_ros.training.distributed import barrier
+            barrier(ctx)
+        is_val_scene = np.array([is_validation_scene(s, cfg.val_fraction) for s in samples.scene_ids])
+        val_rows = np.flatnonzero(is_val_scene[samples.scene_of] & samples.is_focal)  # AGENT only
+        train_rows = np.flatnonzero(~is_val_scene[samples.scene_of])  # every full-length track
+        if len(val_rows) == 0 or len(train_rows) == 0:
+            raise UsageError(f"split left {len(train_rows)} train / {len(val_rows)} val samples; "
+                             "use more scenes or another --val-fraction")
+        LOG.info("%d scenes -> %d train samples, %d val scenes (AGENT only); data ready in %.1f s",
+                 len(samples.scene_ids), len(train_rows), len(val_rows), time.perf_counter() - t0)
+        trainer = Trainer(cfg, samples.subset(train_rows), samples.subset(val_rows), run["out"], ctx)
+        if resume:
+            if trainer.resume():
+                LOG.info("resumed %s at epoch %d", run["out"], trainer.epoch)
+            else:
+                LOG.info("nothing to resume in %s: starting fresh", run["out"])
+        elif (run["out"] / "latest.pt").exists():
+            raise UsageError(f"{run['out']} already holds a run; pass --resume or choose another --out")
+        best = trainer.fit(progress=progress)
+        if ctx.is_main:
+            (run["out"] / "summary.json").write_text(json.dumps(
+                {"best": best, "train_samples": int(len(train_rows)), "val_scenes": int(len(val_rows)),
+                 "scenes": len(samples.scene_ids), "skipped": len(samples.skipped),
+                 "wall_seconds": time.perf_counter() - t0}, indent=2))
+            print(json.dumps({"best_epoch": best.get("epoch"), "val_minFDE": best.get("val_minFDE"),
+                              "val_minADE": best.get("val_minADE"), "val_MR": best.get("val_MR")}))
+        return 0
+    finally:
+        shutdown_distributed(ctx)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Training: the sample cache, the trainer, distributed set-up."""

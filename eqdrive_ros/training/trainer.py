@@ -1,0 +1,232 @@
+"""The training loop: AdamW + warm-up/cosine schedule, AGENT-only validation each epoch,
+latest/best checkpoints with resume, early stopping, JSON-lines + CSV logs, DDP-ready.
+
+Recipe choice (DESIGN §2 allows it for small data): AdamW lr 1e-3 with weight decay,
+linear warm-up then cosine decay, gradient clipping; the paper's Adam 1e-5 for 50 epochs
+on 200k scenes is far too slow for ~27k samples.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from eqdrive_ros.inference import model_inputs, rank_modes, run_model
+from eqdrive_ros.metrics import forecast_errors, summarize
+from eqdrive_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.model.eqdrive import EqDrive
+from eqdrive_ros.model.loss import eqdrive_loss
+from eqdrive_ros.training.distributed import DistContext, barrier, mean_across
+from eqdrive_ros.training.samples import Samples
+
+LOG = logging.getLogger(__name__)
+
+LATEST = "latest.pt"
+BEST = "best.pt"
+STATE = "train_state.pt"
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on (saved with every checkpoint)."""
+
+    epochs: int = 60
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-2
+    warmup_epochs: float = 1.0
+    min_lr_ratio: float = 0.02  # cosine decays to lr * min_lr_ratio
+    grad_clip: float = 5.0
+    seed: int = 0
+    val_fraction: float = 0.15
+    patience: int = 15  # epochs without a better val minFDE before stopping (0 = never)
+    eval_batch_size: int = 512
+    threads: int = 0  # torch threads per process; 0 = cores / world size
+    model: dict[str, Any] = field(default_factory=dict)  # EqDriveConfig overrides
+
+    def model_config(self) -> EqDriveConfig:
+        return EqDriveConfig.from_dict(self.model)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def lr_factor(step: int, total: int, warmup: int, min_ratio: float) -> float:
+    if step < warmup:
+        return (step + 1) / max(warmup, 1)
+    progress = min((step - warmup) / max(total - warmup, 1), 1.0)
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+@torch.inference_mode()
+def evaluate_model(model: EqDrive, samples: Samples, batch_size: int) -> dict[str, float]:
+    """Focal-slot metrics of ``model`` on ``samples`` (argoverse conventions)."""
+    model.eval()
+    trajs, probs = [], []
+    for start in range(0, len(samples), batch_size):
+        out = run_model(model, model_inputs(samples.batch, slice(start, start + batch_size)))
+        trajs.append(out.traj[:, 0].numpy())
+        probs.append(out.probs.numpy())
+    traj, prob = rank_modes(np.concatenate(trajs), np.concatenate(probs))
+    assert samples.batch.future is not None
+    return summarize(forecast_errors(traj, prob, samples.batch.future[:, 0]))
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, train: Samples, val: Samples, out_dir: Path, ctx: DistContext | None = None):
+        self.cfg = cfg
+        self.train = train
+        self.val = val
+        self.out_dir = Path(out_dir)
+        self.ctx = ctx or DistContext()
+        threads = cfg.threads or max(1, (torch.get_num_threads() or 1) // self.ctx.world_size)
+        torch.set_num_threads(threads)
+        seed_everything(cfg.seed)
+        self.model = EqDrive(cfg.model_config())
+        self.net: torch.nn.Module = DistributedDataParallel(self.model, find_unused_parameters=True) if self.ctx.enabled else self.model
+        decay, no_decay = [], []
+        for name, p in self.model.named_parameters():
+            (no_decay if p.ndim <= 1 or name.endswith("bias") else decay).append(p)
+        self.opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=cfg.lr,
+        )
+        self.steps_per_epoch = max(1, len(train) // self.ctx.world_size // cfg.batch_size)
+        total = self.steps_per_epoch * cfg.epochs
+        warmup = int(self.steps_per_epoch * cfg.warmup_epochs)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda s: lr_factor(s, total, warmup, cfg.min_lr_ratio)
+        )
+        self.epoch = 0
+        self.best = math.inf
+        self.stale = 0
+        self.history: list[dict[str, Any]] = []
+
+    # --- checkpoints -------------------------------------------------------------
+    def _extra(self, val: dict[str, float]) -> dict[str, Any]:
+        return {"epoch": self.epoch, "val": val, "train_config": asdict(self.cfg)}
+
+    def save(self, val: dict[str, float], is_best: bool) -> None:
+        if not self.ctx.is_main:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(self.out_dir / LATEST, self.model, self._extra(val))
+        if is_best:
+            save_checkpoint(self.out_dir / BEST, self.model, self._extra(val))
+        state = {
+            "epoch": self.epoch, "best": self.best, "stale": self.stale, "history": self.history,
+            "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+            "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(),
+        }
+        tmp = self.out_dir / (STATE + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.out_dir / STATE)
+
+    def resume(self) -> bool:
+        """Continue from ``out_dir`` if it holds a previous run; True if it did."""
+        latest, state_path = self.out_dir / LATEST, self.out_dir / STATE
+        if not (latest.exists() and state_path.exists()):
+            return False
+        model, _ = load_checkpoint(latest)
+        if model.cfg != self.model.cfg:
+            raise ValueError(f"{latest} was trained with another model config; use a new --out")
+        self.model.load_state_dict(model.state_dict())
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        self.opt.load_state_dict(state["optimizer"])
+        self.sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+        self.epoch, self.best, self.stale = state["epoch"], state["best"], state["stale"]
+        self.history = state["history"]
+        return True
+
+    def _write_logs(self) -> None:
+        if not self.ctx.is_main or not self.history:
+            return
+        (self.out_dir / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in self.history))
+        with open(self.out_dir / "log.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(self.history[-1]))
+            w.writeheader()
+            w.writerows(self.history)
+
+    # --- loop --------------------------------------------------------------------
+    def _epoch_order(self) -> np.ndarray:
+        rng = np.random.default_rng(self.cfg.seed * 100_003 + self.epoch)
+        order = rng.permutation(len(self.train))
+        per_rank = self.steps_per_epoch * self.cfg.batch_size
+        return order[self.ctx.rank :: self.ctx.world_size][:per_rank]
+
+    def train_epoch(self, progress: bool) -> dict[str, float]:
+        self.net.train()
+        order = self._epoch_order()
+        totals = {"loss": 0.0, "reg": 0.0, "cls": 0.0}
+        bs = self.cfg.batch_size
+        bar = tqdm(range(self.steps_per_epoch), desc=f"epoch {self.epoch + 1}/{self.cfg.epochs}",
+                   leave=False, disable=not (progress and self.ctx.is_main))
+        for i in bar:
+            rows = np.sort(order[i * bs : (i + 1) * bs])
+            x = model_inputs(self.train.batch, rows)
+            if not self.model.cfg.use_neighbours:  # ablation: neighbours are not predicted
+                x.future_mask = x.future_mask.clone()
+                x.future_mask[:, 1:] = False
+            out = self.net(x.agents, x.agent_mask, x.lanes, x.lane_mask)
+            parts = eqdrive_loss(out, x.future, x.future_mask, self.model.cfg.beta)
+            self.opt.zero_grad(set_to_none=True)
+            parts.total.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+            self.opt.step()
+            self.sched.step()
+            totals["loss"] += float(parts.total.detach())
+            totals["reg"] += float(parts.reg.detach())
+            totals["cls"] += float(parts.cls.detach())
+            if i % 20 == 0:
+                bar.set_postfix(loss=f"{totals['loss'] / (i + 1):.3f}", best_minFDE=f"{self.best:.3f}")
+        return {k: mean_across(self.ctx, v / self.steps_per_epoch) for k, v in totals.items()}
+
+    def fit(self, progress: bool = True) -> dict[str, Any]:
+        """Train until ``epochs`` or early stop; returns the best validation metrics."""
+        outer = tqdm(total=self.cfg.epochs, initial=self.epoch, desc="training", unit="epoch",
+                     disable=not (progress and self.ctx.is_main))
+        while self.epoch < self.cfg.epochs:
+            t0 = time.perf_counter()
+            tr = self.train_epoch(progress)
+            val = evaluate_model(self.model, self.val, self.cfg.eval_batch_size)
+            self.epoch += 1
+            is_best = val["minFDE"] < self.best
+            if is_best:
+                self.best, self.stale = val["minFDE"], 0
+            else:
+                self.stale += 1
+            row = {"epoch": self.epoch, "lr": self.sched.get_last_lr()[0], "seconds": time.perf_counter() - t0,
+                   **{f"train_{k}": v for k, v in tr.items()}, **{f"val_{k}": v for k, v in val.items()}}
+            self.history.append(row)
+            self.save(val, is_best)
+            self._write_logs()
+            barrier(self.ctx)
+            outer.update(1)
+            outer.set_postfix(loss=f"{tr['loss']:.3f}", val_minFDE=f"{val['minFDE']:.3f}", best=f"{self.best:.3f}")
+            if self.ctx.is_main:
+                LOG.info("epoch %d: loss %.4f val minADE %.3f minFDE %.3f MR %.3f (%.0f s)", self.epoch,
+                         tr["loss"], val["minADE"], val["minFDE"], val["MR"], row["seconds"])
+            if self.cfg.patience and self.stale >= self.cfg.patience:
+                LOG.info("early stop: no better val minFDE for %d epochs", self.stale)
+                break
+        outer.close()
+        best_row = min(self.history, key=lambda r: r["val_minFDE"]) if self.history else {}
+        return best_row

@@ -1,0 +1,136 @@
+"""Training end to end: CLI, cache, checkpoints, resume, determinism, DDP, overfitting."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from eqdrive_ros import train as train_cli
+from eqdrive_ros.core.scene_builder import SceneConfig
+from eqdrive_ros.data.synthetic import write_dataset
+from eqdrive_ros.inference import model_inputs
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.model.eqdrive import EqDrive
+from eqdrive_ros.model.loss import eqdrive_loss
+from eqdrive_ros.training.samples import build_samples, cached_samples, is_validation_scene
+from eqdrive_ros.data.directory import list_scene_sources
+
+# A small model so the CLI tests take seconds on 2 cores.
+TINY = ["--set", "hidden=16", "--set", "channels=16", "--set", "num_shared_layers=1",
+        "--set", "map_layers=1", "--set", "node_hidden=32", "--set", "prob_hidden=32",
+        "--set", "map_ffn=32", "--set", "relation_hidden=8"]
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic")
+    write_dataset(root, num_scenes=40, seed=3)
+    return root
+
+
+def _train(args: list[str]) -> int:
+    return train_cli.main(args + TINY + ["--no-progress", "--workers", "1", "--threads", "1"])
+
+
+def test_summary_paper_config_within_budget(capsys: pytest.CaptureFixture[str]) -> None:
+    assert train_cli.main(["--summary"]) == 0
+    total = [line for line in capsys.readouterr().out.splitlines() if line.startswith("total")]
+    count = int(total[0].split()[1].replace(",", ""))
+    assert 1_000_000 <= count <= 1_400_000
+
+
+def test_train_resume_and_logs(synthetic: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    common = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--out", str(out),
+              "--cache-dir", str(tmp_path / "cache"), "--batch-size", "16", "--val-fraction", "0.3"]
+    assert _train(common + ["--epochs", "2"]) == 0
+    assert (out / "latest.pt").exists() and (out / "best.pt").exists()
+    rows = [json.loads(r) for r in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2]
+    assert all(np.isfinite(r["val_minFDE"]) for r in rows)
+    assert (out / "log.csv").read_text().count("\n") == 3
+    # Same --out without --resume is refused (never overwrite a run silently).
+    assert _train(common + ["--epochs", "3"]) == 2
+    assert _train(common + ["--epochs", "3", "--resume"]) == 0
+    rows = [json.loads(r) for r in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+    assert len(list((tmp_path / "cache").glob("samples-*.npz"))) == 1  # built once, reused
+
+
+def test_training_is_deterministic(synthetic: Path, tmp_path: Path) -> None:
+    losses = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--out", str(out),
+                       "--epochs", "1", "--batch-size", "16", "--seed", "7"]) == 0
+        losses.append(json.loads((out / "log.jsonl").read_text().splitlines()[0]))
+    assert losses[0]["train_loss"] == losses[1]["train_loss"]
+    assert losses[0]["val_minFDE"] == losses[1]["val_minFDE"]
+
+
+def test_bad_settings_are_clear_errors(synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert train_cli.main(["--set", "hidden=-3", "--summary"]) == 2
+    assert "hidden" in capsys.readouterr().err
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("epochz: 3\n")
+    assert train_cli.main(["--config", str(cfg)]) == 2
+    assert "unknown setting" in capsys.readouterr().err
+    assert train_cli.main(["--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_split_is_deterministic_by_scene_id() -> None:
+    ids = [str(i) for i in range(2000)]
+    val = [is_validation_scene(i, 0.15) for i in ids]
+    assert val == [is_validation_scene(i, 0.15) for i in ids]
+    assert 0.12 < np.mean(val) < 0.18
+
+
+def test_torchrun_two_processes(synthetic: Path, tmp_path: Path) -> None:
+    """DistributedDataParallel with gloo on CPU: a 2-process run trains and checkpoints."""
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "eqdrive_ros.train", "--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"),
+           "--out", str(out), "--epochs", "2", "--batch-size", "8", "--workers", "1", "--threads", "1",
+           "--no-progress"] + TINY
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # never leave hung workers behind
+        _, stderr = proc.communicate()
+        pytest.fail(f"torchrun did not finish in 180 s: {stderr[-3000:]}")
+    assert proc.returncode == 0, stderr[-3000:]
+    rows = [json.loads(r) for r in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2]
+    assert (out / "best.pt").exists()
+
+
+def test_overfits_8_real_scenes(shared_data: Path, tmp_path: Path) -> None:
+    """The paper-config model drives its loss down on 8 real AV1 scenes."""
+    sources = list_scene_sources(shared_data / "argoverse1" / "forecasting", limit=8)
+    samples = build_samples(sources, shared_data / "argoverse1" / "navmap", SceneConfig(), workers=1, progress=False)
+    torch.manual_seed(0)
+    cfg = EqDriveConfig(dropout=0.0)
+    model = EqDrive(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    x = model_inputs(samples.batch)
+    losses = []
+    for _ in range(120):
+        out = model(x.agents, x.agent_mask, x.lanes, x.lane_mask)
+        loss = eqdrive_loss(out, x.future, x.future_mask, cfg.beta).total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.35 * losses[0], (losses[0], losses[-1])
