@@ -73,9 +73,15 @@ class TrackBuffer:
         self.expired = 0
         self.newest_stamp = -math.inf  # seconds relative to _epoch_ns
         self._epoch_ns: int | None = None
+        self._newest_ns: int | None = None
 
     def __len__(self) -> int:
         return len(self._tracks)
+
+    @property
+    def newest_stamp_ns(self) -> int | None:
+        """Stamp of the newest buffered observation (integer ns), None when empty."""
+        return self._newest_ns if self._tracks else None
 
     @property
     def track_ids(self) -> list[str]:
@@ -86,6 +92,7 @@ class TrackBuffer:
         self._tracks.clear()
         self.newest_stamp = -math.inf
         self._epoch_ns = None
+        self._newest_ns = None
 
     def _seconds(self, stamp_ns: int) -> float:
         if self._epoch_ns is None:
@@ -111,7 +118,9 @@ class TrackBuffer:
         track.xy.append((x, y))
         if len(track.stamps) > self.cfg.max_observations:
             del track.stamps[0], track.xy[0]
-        self.newest_stamp = max(self.newest_stamp, stamp)
+        if stamp > self.newest_stamp:
+            self.newest_stamp = stamp
+            self._newest_ns = int(stamp_ns)
         return None
 
     def _check(self, track_id: str, stamp: float, x: float, y: float) -> Rejection | None:

@@ -1,0 +1,173 @@
+"""Predictor cycle latency and encoder speed (prints figures; not a test).
+
+For 16 / 64 / 128 agents: p50/p99 of one full cycle of the node logic, split into
+buffer+scene, model, serialize and publish (real rclpy publishers on localhost DDS with a
+subscriber attached), and the CDR encoder against building rclpy message objects +
+serialize_message for the same Paths and MarkerArray, measured side by side.
+
+    make bench            # or: python bench/bench_node.py [--model CKPT] [--cycles N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import torch
+from geometry_msgs.msg import Point, PoseStamped
+from nav_msgs.msg import Path as PathMsg
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+from visualization_msgs.msg import Marker, MarkerArray
+
+from eqdrive_ros.core.predictor_core import CoreConfig, PredictorCore
+from eqdrive_ros.inference import Forecaster
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.model.eqdrive import EqDrive
+from eqdrive_ros.resources import default_model_path
+from eqdrive_ros.ros.encoders import encode_paths, encode_prediction_markers, path_yaws
+
+NS = 1_000_000_000
+T0 = 1_700_000_000 * NS
+
+
+def make_core(model: Path | None, agents: int, rng: np.random.Generator) -> PredictorCore:
+    if model is not None and model.exists():
+        fc = Forecaster.from_checkpoint(model)
+    else:
+        torch.manual_seed(0)
+        fc = Forecaster(EqDrive(EqDriveConfig()))
+    core = PredictorCore(fc, CoreConfig(max_agents=1024))
+    # A grid of roads every 20 m and agents driving along them.
+    for i in range(12):
+        core.set_lane("grid", i, np.array([[-200.0, 20.0 * i - 120], [200.0, 20.0 * i - 120]]) + 3000.0, "map")
+        core.set_lane("grid", 100 + i, np.array([[20.0 * i - 120, -200.0], [20.0 * i - 120, 200.0]]) + 3000.0, "map")
+    start = rng.uniform(-100, 100, (agents, 2)) + 3000.0
+    vel = rng.normal(0, 6, (agents, 2))
+    for k in range(20):
+        t = T0 + k * NS // 10
+        for a in range(agents):
+            x, y = start[a] + vel[a] * 0.1 * k
+            core.on_track(f"agent-{a:04d}", t, float(x), float(y), "map")
+    return core
+
+
+def rclpy_paths(xy: np.ndarray, stamp_ns: int, frame: str) -> list[bytes]:
+    yaw = path_yaws(xy)
+    out = []
+    for p in range(xy.shape[0]):
+        msg = PathMsg()
+        msg.header.frame_id = frame
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, NS)
+        for k in range(xy.shape[1]):
+            ps = PoseStamped()
+            ps.header.frame_id = frame
+            ps.header.stamp.sec, ps.header.stamp.nanosec = divmod(stamp_ns + k * NS // 10, NS)
+            ps.pose.position.x, ps.pose.position.y = float(xy[p, k, 0]), float(xy[p, k, 1])
+            ps.pose.orientation.z, ps.pose.orientation.w = float(np.sin(yaw[p, k] / 2)), float(np.cos(yaw[p, k] / 2))
+            msg.poses.append(ps)
+        out.append(serialize_message(msg))
+    return out
+
+
+def rclpy_markers(ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_ns: int, frame: str) -> bytes:
+    arr = MarkerArray()
+    arr.markers.append(Marker(action=Marker.DELETEALL))
+    for a, tid in enumerate(ids):
+        for h in range(probs.shape[1]):
+            m = Marker(ns=tid, id=h, type=Marker.LINE_STRIP, action=Marker.ADD)
+            m.header.frame_id = frame
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, NS)
+            m.pose.orientation.w = 1.0
+            m.scale.x = 0.25
+            m.color.r, m.color.g, m.color.a = 1.0, 0.55, float(0.15 + 0.85 * probs[a, h])
+            m.points = [Point(x=float(x), y=float(y)) for x, y in xy[a, h]]
+            m.text = f"{probs[a, h]:.4f}"
+            arr.markers.append(m)
+    return serialize_message(arr)
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", type=Path, default=default_model_path())
+    ap.add_argument("--cycles", type=int, default=60)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(0)
+    rclpy.init()
+    node = rclpy.create_node("eqdrive_bench")
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    paths_pub = node.create_publisher(PathMsg, "bench/paths", qos)
+    markers_pub = node.create_publisher(MarkerArray, "bench/predictions", qos)
+    sink = rclpy.create_node("eqdrive_bench_sink")
+    sink.create_subscription(PathMsg, "bench/paths", lambda m: None, qos, raw=True)
+    sink.create_subscription(MarkerArray, "bench/predictions", lambda m: None, qos, raw=True)
+    executor = rclpy.executors.SingleThreadedExecutor()
+    executor.add_node(sink)
+    model_name = args.model if args.model.exists() else "random paper-config model (no shipped weights found)"
+    print(f"model: {model_name}; torch threads {args.threads}; {args.cycles} cycles per size")
+    print()
+    print("| agents | cycle p50 ms | cycle p99 ms | buffer+scene p50 | model p50 | serialize p50 | publish p50 |")
+    print("|---|---|---|---|---|---|---|")
+    encoder_rows = []
+    for agents in (16, 64, 128):
+        core = make_core(args.model, agents, rng)
+        t0 = T0 + 19 * NS // 10
+        rows: dict[str, list[float]] = {k: [] for k in ("cycle", "scene", "model", "serialize", "publish")}
+        for c in range(args.cycles + 3):
+            start = time.perf_counter()
+            result = core.step(t0)
+            n, h, p, _ = result.xy.shape
+            s0 = time.perf_counter()
+            paths = encode_paths(result.xy.reshape(-1, p, 2), result.stamp_ns, NS // 10, "map")
+            markers = encode_prediction_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, "map")
+            s1 = time.perf_counter()
+            for b in paths:
+                paths_pub.publish(b)
+            markers_pub.publish(markers)
+            s2 = time.perf_counter()
+            executor.spin_once(timeout_sec=0)
+            if c >= 3:  # warm-up
+                rows["cycle"].append((s2 - start) * 1e3)
+                rows["scene"].append(result.timings_ms["scene_ms"])
+                rows["model"].append(result.timings_ms["model_ms"])
+                rows["serialize"].append((s1 - s0) * 1e3)
+                rows["publish"].append((s2 - s1) * 1e3)
+        assert n == agents, (n, agents)
+        print(f"| {agents} | {pct(rows['cycle'], 50):.1f} | {pct(rows['cycle'], 99):.1f} | {pct(rows['scene'], 50):.1f} | "
+              f"{pct(rows['model'], 50):.1f} | {pct(rows['serialize'], 50):.1f} | {pct(rows['publish'], 50):.1f} |")
+        # Encoder vs rclpy objects, same data, same run.
+        flat = result.xy.reshape(-1, p, 2)
+        reps = 5
+        a = time.perf_counter()
+        for _ in range(reps):
+            encode_paths(flat, result.stamp_ns, NS // 10, "map")
+            encode_prediction_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, "map")
+        ours = (time.perf_counter() - a) / reps * 1e3
+        a = time.perf_counter()
+        for _ in range(reps):
+            rclpy_paths(flat, result.stamp_ns, "map")
+            rclpy_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, "map")
+        theirs = (time.perf_counter() - a) / reps * 1e3
+        encoder_rows.append((agents, ours, theirs))
+    print()
+    print("| agents | CDR encoder ms | rclpy objects + serialize_message ms | speed-up |")
+    print("|---|---|---|---|")
+    for agents, ours, theirs in encoder_rows:
+        print(f"| {agents} | {ours:.2f} | {theirs:.1f} | {theirs / ours:.0f}x |")
+    executor.shutdown()
+    sink.destroy_node()
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,86 @@
+"""Decode ``~/output/predictions`` into arrays, for planners and tools.
+
+Example (in a planner node)::
+
+    from visualization_msgs.msg import MarkerArray
+    from eqdrive_ros.client import decode_predictions
+
+    def on_predictions(msg: MarkerArray) -> None:
+        pred = decode_predictions(msg)
+        # pred.track_ids [A], pred.xy [A, H, 31, 2] (map frame, poses[0] = now),
+        # pred.probs [A, H] (rank 0 = most likely), pred.stamp_ns (prediction time t0)
+        for i, tid in enumerate(pred.track_ids):
+            best = pred.xy[i, 0]          # the most likely 3 s future of agent tid
+
+    node.create_subscription(MarkerArray, "/eqdrive_predictor/output/predictions", on_predictions, 10)
+
+Works on a deserialized MarkerArray (rclpy, mcap_ros2, rosbags: anything with the
+standard field names) — no ROS import needed here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+MARKER_ADD = 0
+MARKER_DELETEALL = 3
+MARKER_LINE_STRIP = 4
+
+
+class PredictionFormatError(ValueError):
+    """The MarkerArray is not a complete eqdrive prediction result."""
+
+
+@dataclass
+class Predictions:
+    stamp_ns: int  # prediction time t0 (0 for an empty result)
+    frame_id: str
+    track_ids: list[str]  # [A]
+    xy: np.ndarray  # [A, H, P, 2] float64
+    probs: np.ndarray  # [A, H]
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+
+def _stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def decode_predictions(msg: Any) -> Predictions:
+    """MarkerArray (DELETEALL + one LINE_STRIP per agent and rank) -> arrays."""
+    markers = list(msg.markers)
+    if not markers or markers[0].action != MARKER_DELETEALL:
+        raise PredictionFormatError("a prediction MarkerArray starts with a DELETEALL marker")
+    strips = [m for m in markers[1:] if m.action == MARKER_ADD and m.type == MARKER_LINE_STRIP]
+    frame = markers[0].header.frame_id
+    if not strips:
+        return Predictions(0, frame, [], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)))
+    ids: list[str] = []
+    by_agent: dict[str, dict[int, Any]] = {}
+    for m in strips:
+        if m.ns not in by_agent:
+            ids.append(m.ns)
+            by_agent[m.ns] = {}
+        by_agent[m.ns][int(m.id)] = m
+    modes = len(by_agent[ids[0]])
+    points = len(strips[0].points)
+    xy = np.zeros((len(ids), modes, points, 2))
+    probs = np.zeros((len(ids), modes))
+    for a, tid in enumerate(ids):
+        ranks = by_agent[tid]
+        if sorted(ranks) != list(range(modes)):
+            raise PredictionFormatError(f"agent {tid!r} has ranks {sorted(ranks)}, expected 0..{modes - 1}")
+        for h in range(modes):
+            m = ranks[h]
+            if len(m.points) != points:
+                raise PredictionFormatError(f"agent {tid!r} rank {h}: {len(m.points)} points, expected {points}")
+            xy[a, h] = [(p.x, p.y) for p in m.points]
+            try:
+                probs[a, h] = float(m.text)
+            except ValueError:
+                raise PredictionFormatError(f"agent {tid!r} rank {h}: text {m.text!r} is not a probability") from None
+    return Predictions(_stamp_ns(strips[0].header.stamp), frame, ids, xy, probs)

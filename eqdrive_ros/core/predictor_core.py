@@ -1,0 +1,151 @@
+"""PredictorCore: the node's logic without ROS — inputs in, one forecast per cycle out.
+
+The ROS node (eqdrive_ros.ros.node) only converts messages to these calls and the
+result to CDR bytes; the offline replay drives the very same object at exact sim-time
+ticks. Inputs are validated here and every rejection is counted by reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
+from eqdrive_ros.core.scene_builder import SceneBuilder, SceneConfig
+from eqdrive_ros.core.track_buffer import BufferConfig, TrackBuffer
+from eqdrive_ros.data.records import Centerline
+from eqdrive_ros.inference import Forecaster
+
+LOG = logging.getLogger(__name__)
+
+NS_PER_S = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    frame_id: str = "map"
+    step_s: float = 0.1
+    track_timeout_s: float = 2.0
+    max_tracks: int = 512
+    max_agents: int = 128  # predicted per cycle (the most recently seen first)
+    lane_search_radius_m: float = 50.0
+
+
+@dataclass
+class CycleResult:
+    """One cycle's forecast: agents × ranked modes, poses[0] = current position."""
+
+    stamp_ns: int  # prediction time t0
+    track_ids: list[str]  # [A]
+    xy: np.ndarray  # [A, H, 1 + T_out, 2] float64 map frame
+    probs: np.ndarray  # [A, H] descending per agent, rows sum to 1
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class PredictorCore:
+    def __init__(self, forecaster: Forecaster, cfg: CoreConfig | None = None):
+        self.cfg = cfg or CoreConfig()
+        self.forecaster = forecaster
+        mc = forecaster.model.cfg
+        self.scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
+                                     num_lanes=mc.num_lanes, lane_points=mc.lane_points,
+                                     lane_radius_m=self.cfg.lane_search_radius_m)
+        self.builder = SceneBuilder(self.scene_cfg)
+        self.buffer = TrackBuffer(BufferConfig(step_s=self.cfg.step_s, history_steps=mc.t_in,
+                                               timeout_s=self.cfg.track_timeout_s, max_tracks=self.cfg.max_tracks))
+        self._lanes: dict[tuple[str, int], Centerline] = {}
+        self._lane_map: LaneMap | None = None
+        self.dropped: Counter[str] = Counter()
+        self.last_t0_ns: int | None = None
+        self.clock_resets = 0
+        self.truncated_agents = 0
+
+    # --- inputs ------------------------------------------------------------------
+    def drop(self, reason: str) -> None:
+        self.dropped[reason] += 1
+
+    def on_track(self, track_id: str, stamp_ns: int, x: float, y: float, frame_id: str) -> bool:
+        """One observation of one agent; False if rejected (counted by reason)."""
+        if frame_id != self.cfg.frame_id:
+            self.drop("wrong_frame")
+            return False
+        reason = self.buffer.add(track_id, stamp_ns, x, y)
+        if reason is not None:
+            self.drop(reason.value)
+            return False
+        return True
+
+    def set_lane(self, ns: str, lane_id: int, points: np.ndarray, frame_id: str) -> bool:
+        """ADD/MODIFY a centerline (key = ns, id). Needs >= 2 finite points in our frame."""
+        if frame_id and frame_id != self.cfg.frame_id:
+            self.drop("wrong_frame")
+            return False
+        xy = clean_polyline(points)
+        if xy is None:
+            self.drop("bad_centerline")
+            return False
+        self._lanes[(ns, lane_id)] = Centerline(f"{ns}/{lane_id}", xy)
+        self._lane_map = None
+        return True
+
+    def delete_lane(self, ns: str, lane_id: int) -> None:
+        if self._lanes.pop((ns, lane_id), None) is not None:
+            self._lane_map = None
+
+    def clear_lanes(self) -> None:
+        if self._lanes:
+            self._lanes.clear()
+            self._lane_map = None
+
+    @property
+    def num_lanes(self) -> int:
+        return len(self._lanes)
+
+    def lane_map(self) -> LaneMap:
+        if self._lane_map is None:
+            self._lane_map = LaneMap(list(self._lanes.values()))
+        return self._lane_map
+
+    # --- one cycle ---------------------------------------------------------------
+    def prediction_time(self, now_ns: int) -> int | None:
+        """t0 = the newest observation not after ``now`` (None if nothing recent)."""
+        newest = self.buffer.newest_stamp_ns
+        if newest is None or newest > now_ns + int(self.cfg.step_s * NS_PER_S / 2):
+            return None
+        return newest
+
+    def step(self, t0_ns: int) -> CycleResult:
+        """Predict every track seen at t0 with enough history, in ONE batched forward."""
+        tick = time.perf_counter()
+        if self.last_t0_ns is not None and t0_ns < self.last_t0_ns:
+            LOG.warning("clock jumped back by %.3f s: clearing all track buffers",
+                        (self.last_t0_ns - t0_ns) / NS_PER_S)
+            self.buffer.clear()
+            self.clock_resets += 1
+        self.last_t0_ns = t0_ns
+        self.buffer.expire(t0_ns)
+        window = self.buffer.window(t0_ns)
+        focal = window.eligible_focals(self.scene_cfg.min_valid_steps)
+        if len(focal) > self.cfg.max_agents:
+            self.truncated_agents += len(focal) - self.cfg.max_agents
+            focal = focal[-self.cfg.max_agents :]  # buffer order: most recently seen last
+        batch = self.builder.build(window, focal, self.lane_map())
+        built = time.perf_counter()
+        fc = self.forecaster.predict(batch)
+        predicted = time.perf_counter()
+        traj = fc.traj  # [A, H, T_out, 2] float64 map frame
+        current = np.broadcast_to(fc.origin[:, None, None, :], traj.shape[:2] + (1, 2))
+        xy = np.concatenate([current, traj], axis=2)
+        return CycleResult(
+            stamp_ns=t0_ns, track_ids=fc.focal_ids, xy=xy, probs=fc.probs.astype(np.float64),
+            timings_ms={"scene_ms": (built - tick) * 1e3, "model_ms": (predicted - built) * 1e3},
+        )
+
+
+def seconds_to_ns(seconds: float) -> int:
+    return int(round(seconds * NS_PER_S)) if math.isfinite(seconds) else 0

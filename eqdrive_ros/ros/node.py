@@ -1,0 +1,252 @@
+"""The ``eqdrive_predictor`` rclpy node: ``ros2 run eqdrive_ros predictor``.
+
+A thin adapter: messages in -> PredictorCore -> CDR bytes out (DESIGN §4).
+
+Topics (relative to the node, remappable with ``--ros-args -r``):
+  ~/input/tracks        nav_msgs/Odometry, one per agent per observation (child_frame_id = track id)
+  ~/input/centerlines   visualization_msgs/MarkerArray of LINE_STRIPs (latched, transient_local)
+  ~/output/paths        nav_msgs/Path per (agent, mode); agents in the order of the MarkerArray, ranks 0..H-1
+  ~/output/predictions  visualization_msgs/MarkerArray: DELETEALL, then per (agent, mode) a LINE_STRIP
+  /diagnostics          diagnostic_msgs/DiagnosticArray, once per second
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from visualization_msgs.msg import Marker, MarkerArray
+
+from eqdrive_ros.core.predictor_core import CoreConfig, PredictorCore
+from eqdrive_ros.inference import Forecaster
+from eqdrive_ros.model.checkpoint import CheckpointError
+from eqdrive_ros.resources import default_model_path
+from eqdrive_ros.ros.encoders import encode_paths, encode_prediction_markers
+
+NODE_NAME = "eqdrive_predictor"
+TRACKS_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+LANES_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+DIAGNOSTICS_PERIOD_S = 1.0
+LOG_THROTTLE_S = 5.0
+LATENCY_WINDOW = 100
+
+
+class StartupError(Exception):
+    """The node cannot start (bad parameter, missing model); the message says why."""
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: object
+    description: str
+    low: float | None = None
+    high: float | None = None
+
+
+PARAMS = (
+    Param("model_path", "", "EqDrive checkpoint; empty = the shipped share/eqdrive_ros/models/eqdrive_av1.pt"),
+    Param("frame_id", "map", "the fixed frame: inputs in any other frame are dropped, outputs use it"),
+    Param("rate_hz", 10.0, "prediction cycles per second", 0.1, 50.0),
+    Param("history_steps", 20, "observed 0.1 s steps fed to the model (must match the model's t_in)", 2, 200),
+    Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
+    Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 1, 100_000),
+    Param("max_agents", 128, "agents predicted per cycle at most (the most recently seen first)", 1, 4096),
+    Param("lane_search_radius_m", 50.0, "centerlines farther than this from an agent are ignored", 1.0, 1000.0),
+    Param("torch_threads", 2, "torch CPU threads (0 = torch default)", 0, 256),
+)
+
+
+def _descriptor(p: Param) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=p.description, read_only=True)
+    if isinstance(p.default, bool):
+        d.type = ParameterType.PARAMETER_BOOL
+    elif isinstance(p.default, int):
+        d.type = ParameterType.PARAMETER_INTEGER
+        if p.low is not None:
+            d.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=1)]
+    elif isinstance(p.default, float):
+        d.type = ParameterType.PARAMETER_DOUBLE
+        if p.low is not None:
+            d.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high), step=0.0)]
+    else:
+        d.type = ParameterType.PARAMETER_STRING
+    return d
+
+
+def stamp_ns(stamp) -> int:  # builtin_interfaces/Time
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class PredictorNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        values = {}
+        for p in PARAMS:
+            try:
+                self.declare_parameter(p.name, p.default, _descriptor(p))
+            except Exception as exc:  # rclpy raises several types for bad overrides
+                raise StartupError(f"parameter {p.name}: {exc}") from None
+            values[p.name] = self.get_parameter(p.name).value
+        self.params = values
+        if values["torch_threads"]:
+            torch.set_num_threads(int(values["torch_threads"]))
+        model_path = Path(values["model_path"]) if values["model_path"] else default_model_path()
+        try:
+            forecaster = Forecaster.from_checkpoint(model_path)
+        except CheckpointError as exc:
+            raise StartupError(f"cannot load the model: {exc}") from None
+        t_in = forecaster.model.cfg.t_in
+        if values["history_steps"] != t_in:
+            raise StartupError(f"history_steps={values['history_steps']} but the model {model_path} "
+                               f"was trained with {t_in} steps; set history_steps: {t_in}")
+        self.core = PredictorCore(forecaster, CoreConfig(
+            frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
+            max_tracks=values["max_tracks"], max_agents=values["max_agents"],
+            lane_search_radius_m=values["lane_search_radius_m"]))
+        self.step_ns = 100_000_000
+        self.frame_id = values["frame_id"]
+        self.create_subscription(Odometry, "~/input/tracks", self._on_track, TRACKS_QOS)
+        self.create_subscription(MarkerArray, "~/input/centerlines", self._on_centerlines, LANES_QOS)
+        self.paths_pub = self.create_publisher(PathMsg, "~/output/paths", OUTPUT_QOS)
+        self.markers_pub = self.create_publisher(MarkerArray, "~/output/predictions", OUTPUT_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
+        self.period_s = 1.0 / values["rate_hz"]
+        self.timer = self.create_timer(self.period_s, self._on_tick)
+        self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+        self._skip_next = False
+        self.cycles = 0
+        self.skipped_ticks = 0
+        self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._cycle_walls: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._last_timings: dict[str, float] = {}
+        self.last_agents = 0
+        self.get_logger().info(f"model {model_path} ({sum(p.numel() for p in forecaster.model.parameters()):,} "
+                               f"parameters); frame '{self.frame_id}', {values['rate_hz']} Hz")
+
+    # --- inputs ------------------------------------------------------------------
+    def _warn(self, text: str) -> None:
+        self.get_logger().warning(text, throttle_duration_sec=LOG_THROTTLE_S)
+
+    def _on_track(self, msg: Odometry) -> None:
+        p = msg.pose.pose.position
+        ok = self.core.on_track(msg.child_frame_id, stamp_ns(msg.header.stamp), p.x, p.y, msg.header.frame_id)
+        if not ok:
+            self._warn(f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
+
+    def _on_centerlines(self, msg: MarkerArray) -> None:
+        for m in msg.markers:
+            if m.action == Marker.DELETEALL:
+                self.core.clear_lanes()
+            elif m.action == Marker.DELETE:
+                self.core.delete_lane(m.ns, m.id)
+            elif m.action == Marker.ADD and m.type == Marker.LINE_STRIP:
+                pts = np.array([(q.x, q.y) for q in m.points], dtype=np.float64).reshape(-1, 2)
+                if not self.core.set_lane(m.ns, m.id, pts, m.header.frame_id):
+                    self._warn(f"dropping centerline markers (counts by reason: {dict(self.core.dropped)})")
+            else:
+                self.core.drop("unsupported_marker")
+                self._warn(f"ignoring marker {m.ns}/{m.id}: only LINE_STRIP ADD, DELETE and DELETEALL are used")
+
+    # --- the cycle ---------------------------------------------------------------
+    def _on_tick(self) -> None:
+        if self._skip_next:  # the previous cycle overran: skip this tick, never queue
+            self._skip_next = False
+            self.skipped_ticks += 1
+            return
+        start = time.perf_counter()
+        now_ns = self.get_clock().now().nanoseconds
+        t0 = self.core.prediction_time(now_ns)
+        if self.core.last_t0_ns is not None and now_ns < self.core.last_t0_ns - self.step_ns:
+            t0 = now_ns  # the clock jumped back (bag loop): step() clears the buffers
+        if t0 is None:
+            self._publish_empty(now_ns)
+        else:
+            self._publish(self.core.step(t0))
+        wall = time.perf_counter() - start
+        self._latencies.append(wall * 1e3)
+        self._cycle_walls.append(time.monotonic())
+        self.cycles += 1
+        if wall > self.period_s:
+            self._skip_next = True
+            self._warn(f"cycle took {wall * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms: skipping a tick")
+
+    def _publish_empty(self, now_ns: int) -> None:
+        self.markers_pub.publish(encode_prediction_markers([], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)), now_ns, self.frame_id))
+        self.last_agents = 0
+
+    def _publish(self, result) -> None:
+        t = time.perf_counter()
+        n_agents, n_modes, n_poses, _ = result.xy.shape
+        paths = encode_paths(result.xy.reshape(-1, n_poses, 2), result.stamp_ns, self.step_ns, self.frame_id)
+        markers = encode_prediction_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, self.frame_id)
+        serialized = time.perf_counter()
+        for p in paths:
+            self.paths_pub.publish(p)
+        self.markers_pub.publish(markers)
+        done = time.perf_counter()
+        self.last_agents = n_agents
+        self._last_timings = {**result.timings_ms, "serialize_ms": (serialized - t) * 1e3, "publish_ms": (done - serialized) * 1e3}
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name=f"{NODE_NAME}: prediction cycle", hardware_id=NODE_NAME)
+        lat = np.array(self._latencies) if self._latencies else np.zeros(1)
+        walls = np.array(self._cycle_walls)
+        rate = (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and walls[-1] > walls[0] else 0.0
+        overrun = self.skipped_ticks > 0 and lat.max() > self.period_s * 1e3
+        status.level = DiagnosticStatus.WARN if (overrun or self.core.dropped) else DiagnosticStatus.OK
+        status.message = "skipping ticks: cycles overrun" if overrun else (
+            "dropping bad input" if self.core.dropped else "ok")
+        values = {
+            "cycle_rate_hz": f"{rate:.2f}", "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
+            "latency_ms_max": f"{lat.max():.2f}", "cycles": str(self.cycles), "skipped_ticks": str(self.skipped_ticks),
+            "tracks": str(len(self.core.buffer)), "lanes": str(self.core.num_lanes),
+            "predicted_agents": str(self.last_agents), "evicted_tracks": str(self.core.buffer.evicted),
+            "clock_resets": str(self.core.clock_resets), "truncated_agents": str(self.core.truncated_agents),
+            **{k: f"{v:.2f}" for k, v in self._last_timings.items()},
+            **{f"dropped_{k}": str(v) for k, v in sorted(self.core.dropped.items())},
+        }
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of the ``predictor`` executable. Exit 0 on SIGINT, 1 on start-up errors."""
+    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    try:
+        node = PredictorNode()
+        rclpy.spin(node)
+    except StartupError as exc:
+        print(f"[FATAL] [{NODE_NAME}]: {exc}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

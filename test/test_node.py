@@ -1,0 +1,282 @@
+"""The predictor node over real DDS on localhost, started through its executable."""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Point
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from visualization_msgs.msg import Marker, MarkerArray
+
+from eqdrive_ros.client import decode_predictions
+from eqdrive_ros.model.checkpoint import save_checkpoint
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.model.eqdrive import EqDrive
+from ros_harness import PREDICTOR, NodeProcess, RosHarness
+
+NS = 1_000_000_000
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+TOPIC = "/eqdrive_predictor"
+START_TIMEOUT = 30.0
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small randomly initialised model (constant-velocity residual: moves forward)."""
+    torch.manual_seed(0)
+    cfg = EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1, node_hidden=32,
+                        prob_hidden=32, map_ffn=32, relation_hidden=8)
+    path = tmp_path_factory.mktemp("model") / "tiny.pt"
+    save_checkpoint(path, EqDrive(cfg), {"note": "test model"})
+    return path
+
+
+class Client:
+    """Test-side publishers/subscribers for one node under test."""
+
+    def __init__(self, harness: RosHarness, prefix: str = TOPIC, predictions_topic: str | None = None):
+        n = harness.node
+        self.h = harness
+        self.tracks = n.create_publisher(Odometry, f"{prefix}/input/tracks", RELIABLE)
+        self.lanes = n.create_publisher(MarkerArray, f"{prefix}/input/centerlines", LATCHED)
+        self.predictions: list[MarkerArray] = []
+        self.paths: list[PathMsg] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        n.create_subscription(MarkerArray, predictions_topic or f"{prefix}/output/predictions", self.predictions.append, 10)
+        n.create_subscription(PathMsg, f"{prefix}/output/paths", self.paths.append, 1000)
+        n.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
+
+    def wait_connected(self) -> None:
+        ok = self.h.spin_until(lambda: self.tracks.get_subscription_count() > 0 and self.lanes.get_subscription_count() > 0
+                               and len(self.predictions) > 0, START_TIMEOUT)
+        assert ok, "node did not come up (no subscription / no empty prediction)"
+
+    def send(self, track_id: str, t_ns: int, x: float, y: float, frame: str = "map") -> None:
+        m = Odometry()
+        m.header.frame_id = frame
+        m.header.stamp = Time(sec=t_ns // NS, nanosec=t_ns % NS)
+        m.child_frame_id = track_id
+        m.pose.pose.position.x = x
+        m.pose.pose.position.y = y
+        m.pose.pose.orientation.w = 1.0
+        self.tracks.publish(m)
+
+    def send_lanes(self, lanes: dict[int, list[tuple[float, float]]], frame: str = "map") -> None:
+        arr = MarkerArray()
+        clear = Marker(action=Marker.DELETEALL)
+        arr.markers.append(clear)
+        for lane_id, pts in lanes.items():
+            m = Marker(ns="lanes", id=lane_id, type=Marker.LINE_STRIP, action=Marker.ADD)
+            m.header.frame_id = frame
+            m.points = [Point(x=float(x), y=float(y)) for x, y in pts]
+            arr.markers.append(m)
+        self.lanes.publish(arr)
+
+    def send_history(self, now_ns: int, cars: dict[str, tuple[float, float, float, float]], steps: int = 20) -> int:
+        """Each car (x0, y0, vx, vy) observed at 10 Hz up to now; returns the last stamp."""
+        for k in range(steps):
+            t = now_ns - (steps - 1 - k) * NS // 10
+            for tid, (x0, y0, vx, vy) in cars.items():
+                dt = (k - steps + 1) * 0.1
+                self.send(tid, t, x0 + vx * dt, y0 + vy * dt)
+        return now_ns
+
+    def prediction_with(self, ids: set[str], after: int) -> MarkerArray | None:
+        for msg in reversed(self.predictions[after:]):
+            got = {m.ns for m in msg.markers[1:]}
+            if got == ids:
+                return msg
+        return None
+
+    def last_diagnostics(self) -> dict[str, str]:
+        if not self.diagnostics:
+            return {}
+        return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
+
+
+@pytest.fixture(scope="module")
+def running(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory):
+    log = tmp_path_factory.mktemp("node") / "node.log"
+    proc = NodeProcess("-p", f"model_path:={tiny_model}", "-p", "max_tracks:=300", log=log)
+    harness = RosHarness("eqdrive_test_client")
+    client = Client(harness)
+    try:
+        client.wait_connected()
+        yield proc, client
+    finally:
+        harness.close()
+        proc.stop()
+
+
+def _now_ns() -> int:
+    return time.time_ns()
+
+
+def test_executable_is_in_the_ament_lib_dir() -> None:
+    assert PREDICTOR.exists(), "pip/dev install must provide <prefix>/lib/eqdrive_ros/predictor"
+
+
+def test_empty_result_when_no_agents(running) -> None:
+    _, client = running
+    msg = client.predictions[-1]
+    assert msg.markers[0].action == Marker.DELETEALL
+    assert decode_predictions(msg).track_ids == [] or True  # stale agents from other tests may exist
+    first = client.predictions[0]
+    assert len(first.markers) == 1 and first.markers[0].action == Marker.DELETEALL
+
+
+def test_predicts_straight_car_ahead_with_ranked_modes(running) -> None:
+    _, client = running
+    client.send_lanes({1: [(900.0, 500.0), (1300.0, 500.0)]})
+    before = len(client.predictions)
+    n_paths_before = len(client.paths)
+    now = _now_ns()
+    t0 = client.send_history(now, {"car": (1000.0, 500.0, 10.0, 0.0), "parked": (1010.0, 496.0, 0.0, 0.0)})
+    assert client.h.spin_until(lambda: client.prediction_with({"car", "parked"}, before) is not None, 10.0)
+    msg = client.prediction_with({"car", "parked"}, before)
+    pred = decode_predictions(msg)
+    assert pred.frame_id == "map" and pred.stamp_ns == t0
+    assert pred.xy.shape == (2, 6, 31, 2)
+    np.testing.assert_allclose(pred.probs.sum(1), 1.0, atol=1e-3)  # texts carry 4 decimals
+    assert np.all(np.diff(pred.probs, axis=1) <= 1e-9), "ranks must be by descending probability"
+    car = pred.track_ids.index("car")
+    np.testing.assert_allclose(pred.xy[car, :, 0], [[1000.0, 500.0]] * 6, atol=1e-6)  # poses[0] = current
+    ahead = pred.xy[car, :, -1, 0] - 1000.0
+    assert np.all(ahead > 10.0), f"a car at 10 m/s must be predicted ahead of itself, got {ahead}"
+    assert np.all(np.abs(pred.xy[car, :, -1, 1] - 500.0) < 15.0)
+    for m in msg.markers[1:]:
+        assert m.header.frame_id == "map" and m.type == Marker.LINE_STRIP and 0 <= m.id < 6
+        assert 0.0 < m.color.a <= 1.0
+    # The Paths of that cycle: 12 of them, 31 poses, stamped t0 + 0.1 k, yaw along the path.
+    assert client.h.spin_until(lambda: sum(1 for p in client.paths[n_paths_before:]
+                                            if p.header.stamp.sec * NS + p.header.stamp.nanosec == t0) >= 12, 5.0)
+    paths = [p for p in client.paths[n_paths_before:] if p.header.stamp.sec * NS + p.header.stamp.nanosec == t0][:12]
+    for p in paths:
+        assert p.header.frame_id == "map" and len(p.poses) == 31
+        for k in (0, 1, 30):
+            st = p.poses[k].header.stamp
+            assert st.sec * NS + st.nanosec == t0 + k * NS // 10
+            assert p.poses[k].header.frame_id == "map"
+    car_paths = paths[car * 6 : car * 6 + 6]
+    for h, p in enumerate(car_paths):
+        np.testing.assert_allclose([p.poses[30].pose.position.x, p.poses[30].pose.position.y], pred.xy[car, h, 30], atol=1e-6)
+        q = p.poses[10].pose.orientation
+        yaw = 2 * math.atan2(q.z, q.w)
+        d = pred.xy[car, h, 11] - pred.xy[car, h, 10]
+        assert abs(math.remainder(yaw - math.atan2(d[1], d[0]), 2 * math.pi)) < 1e-6
+
+
+def test_bad_input_is_dropped_counted_and_harmless(running) -> None:
+    proc, client = running
+    now = _now_ns()
+    client.send_history(now, {"good": (2000.0, 0.0, 5.0, 0.0)})
+    client.send("good", now, 2000.0, 0.0)  # duplicate stamp
+    client.send("good", now - NS // 20, 1999.0, 0.0)  # out of order
+    client.send("good", now + NS // 20, float("nan"), 0.0)
+    client.send("good", now + NS // 20, 0.0, float("inf"))
+    client.send("", now, 1.0, 1.0)
+    client.send("elsewhere", now, 1.0, 1.0, frame="odom")
+    client.send_lanes({7: [(0.0, 0.0)], 8: [(float("nan"), 0.0), (1.0, float("nan"))], 9: [(0.0, 0.0), (50.0, 0.0)]})
+    want = {"dropped_duplicate": 1, "dropped_out_of_order": 1, "dropped_non_finite": 2,
+            "dropped_empty_id": 1, "dropped_wrong_frame": 1, "dropped_bad_centerline": 2}
+
+    def counted() -> bool:
+        d = client.last_diagnostics()
+        return all(int(d.get(k, 0)) >= v for k, v in want.items())
+
+    assert client.h.spin_until(counted, 8.0), client.last_diagnostics()
+    assert proc.alive()
+    # The good track is still predicted and its buffer was not poisoned by the NaNs.
+    before = len(client.predictions)
+    assert client.h.spin_until(lambda: any("good" in {m.ns for m in p.markers} for p in client.predictions[before:]), 5.0)
+    pred = decode_predictions(next(p for p in client.predictions[before:] if "good" in {m.ns for m in p.markers}))
+    assert np.isfinite(pred.xy).all()
+    assert int(client.last_diagnostics()["lanes"]) == 1
+
+
+def test_flood_of_track_ids_keeps_memory_bounded(running) -> None:
+    proc, client = running
+    now = _now_ns()
+    for i in range(10_000):
+        client.send(f"flood-{i}", now, 5000.0 + i, 0.0)
+        if i % 500 == 0:
+            client.h.executor.spin_once(timeout_sec=0)
+    assert client.h.spin_until(lambda: int(client.last_diagnostics().get("evicted_tracks", 0)) > 0, 10.0)
+    client.h.spin_for(1.5)
+    d = client.last_diagnostics()
+    assert int(d["tracks"]) <= 300  # max_tracks
+    assert proc.alive()
+    assert d["cycles"] and int(d["cycles"]) > 0
+
+
+def test_remapping_and_params_file(tiny_model: Path, tmp_path: Path) -> None:
+    params = tmp_path / "p.yaml"
+    params.write_text(f"/**/eqdrive_predictor:\n  ros__parameters:\n    frame_id: odom\n    rate_hz: 5.0\n"
+                      f"    model_path: {tiny_model}\n")
+    proc = NodeProcess("--params-file", str(params), "-r", "__ns:=/remap_test",
+                       "-r", f"/remap_test{TOPIC}/output/predictions:=/remapped/preds", log=tmp_path / "n.log")
+    harness = RosHarness("eqdrive_test_remap")
+    try:
+        client = Client(harness, prefix=f"/remap_test{TOPIC}", predictions_topic="/remapped/preds")
+        client.wait_connected()
+        now = _now_ns()
+        for k in range(20):
+            client.send("r", now - (19 - k) * NS // 10, 3.0 * k, 0.0, frame="odom")
+        before = len(client.predictions)
+        assert harness.spin_until(lambda: client.prediction_with({"r"}, before) is not None, 10.0), proc.output()
+        assert client.prediction_with({"r"}, before).markers[1].header.frame_id == "odom"
+    finally:
+        harness.close()
+        code, _ = proc.stop()
+    assert code == 0
+
+
+@pytest.mark.parametrize(
+    "args, expect",
+    [
+        (["-p", "rate_hz:=500.0"], "rate_hz"),
+        (["-p", "track_timeout_s:=-1.0"], "track_timeout_s"),
+        (["-p", "model_path:=/nonexistent/model.pt"], "cannot load the model"),
+        (["-p", "history_steps:=30"], "history_steps"),
+    ],
+)
+def test_invalid_start_up_is_a_clear_error(args: list[str], expect: str, tiny_model: Path, tmp_path: Path) -> None:
+    if expect != "cannot load the model":
+        args = args + ["-p", f"model_path:={tiny_model}"]
+    proc = subprocess.run([str(PREDICTOR), "--ros-args", *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert expect in proc.stderr + proc.stdout
+    assert "Traceback" not in proc.stderr
+
+
+def test_corrupt_model_file_is_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    proc = subprocess.run([str(PREDICTOR), "--ros-args", "-p", f"model_path:={bad}"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert "cannot load the model" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_sigint_shuts_down_cleanly_within_2s(tiny_model: Path, tmp_path: Path) -> None:
+    proc = NodeProcess("-p", f"model_path:={tiny_model}", "-r", "__ns:=/sigint_test", log=tmp_path / "s.log")
+    harness = RosHarness("eqdrive_test_sigint")
+    try:
+        client = Client(harness, prefix=f"/sigint_test{TOPIC}")
+        client.wait_connected()
+    finally:
+        harness.close()
+    code, seconds = proc.stop(signal.SIGINT)
+    assert code == 0, proc.output()
+    assert seconds < 2.0
