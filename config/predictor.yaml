@@ -1,5 +1,16 @@
-# Parameters of the eqdrive_predictor node (ros2 run eqdrive_ros predictor --ros-args
-# --params-file config/predictor.yaml). Filled in by the node issue (#4).
-eqdrive_predictor:
+# Parameters of the eqdrive_predictor node:
+#   ros2 run eqdrive_ros predictor --ros-args --params-file config/predictor.yaml
+# "/**/eqdrive_predictor" matches the node in any namespace. All parameters are read-only
+# (restart the node to change them); out-of-range values stop the node with a message.
+/**/eqdrive_predictor:
   ros__parameters:
-    frame_id: map
+    model_path: ""               # "" = the shipped share/eqdrive_ros/models/eqdrive_av1.pt
+    frame_id: map                # the fixed frame; inputs in any other frame are dropped
+    rate_hz: 10.0                # prediction cycles per second [0.1, 50]
+    history_steps: 20            # 0.1 s steps of history; must match the model (20)
+    track_timeout_s: 2.0         # forget tracks unseen this long [0.1, 60]
+    max_tracks: 512              # bounded memory: more ids evict the least recently seen
+    max_agents: 128              # agents predicted per cycle (most recently seen first)
+    lane_search_radius_m: 50.0   # centerlines farther than this from an agent are ignored
+    torch_threads: 2             # 0 = torch's default
+    use_sim_time: false          # true when replaying bags that publish /clock

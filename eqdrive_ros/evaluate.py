@@ -28,7 +28,8 @@ from eqdrive_ros.errors import UsageError
 from eqdrive_ros.evaluation.evaluator import default_methods, evaluate
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
-from eqdrive_ros.resources import default_model_path
+from eqdrive_ros.baselines.mlp import load_mlp
+from eqdrive_ros.resources import default_mlp_path, default_model_path
 from eqdrive_ros.training.samples import cached_samples, is_validation_scene
 from eqdrive_ros.training.trainer import TrainConfig
 
@@ -47,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", type=Path, help="Argoverse 1 navmap folder (lanes for AV1 scenes; AV2 brings its own)")
     p.add_argument("--model", type=Path, help="checkpoint (default: the shipped models/eqdrive_av1.pt)")
     p.add_argument("--no-model", action="store_true", help="score the baselines only")
+    p.add_argument("--mlp", type=Path, help="MLP baseline checkpoint to score as a third baseline "
+                   "(default: the shipped models/mlp_baseline_av1.pt when present)")
     p.add_argument("--json", type=Path, help="write the summary as JSON here")
     p.add_argument("--csv", type=Path, help="write per-scene metrics here (default: <json>.scenes.csv)")
     p.add_argument("--limit", type=int, help="score only the first N scenes")
@@ -85,6 +88,13 @@ def _run(args: argparse.Namespace) -> int:
         scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
                                 num_lanes=mc.num_lanes, lane_points=mc.lane_points)
         LOG.info("model %s", path)
+    mlp = None
+    mlp_path = args.mlp or default_mlp_path()
+    if args.mlp is not None or mlp_path.exists():
+        try:
+            mlp = load_mlp(mlp_path)
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise UsageError(f"cannot load the MLP baseline {mlp_path}: {exc}") from None
     if args.map is None:
         LOG.warning("no --map: Argoverse 1 scenes are scored without lanes")
     t0 = time.perf_counter()
@@ -100,7 +110,7 @@ def _run(args: argparse.Namespace) -> int:
     agent = samples.subset(rows)
     scene_index = agent.scene_of
     report = evaluate(agent.batch, [samples.scene_ids[i] for i in scene_index],
-                      [samples.sources[i] for i in scene_index], default_methods(forecaster, scene_cfg.t_out))
+                      [samples.sources[i] for i in scene_index], default_methods(forecaster, scene_cfg.t_out, mlp))
     LOG.info("scored %d scenes in %.1f s (%d skipped)", len(rows), time.perf_counter() - t0, len(samples.skipped))
     print(report.markdown())
     if args.json:

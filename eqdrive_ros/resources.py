@@ -11,6 +11,7 @@ from pathlib import Path
 
 PACKAGE = "eqdrive_ros"
 DEFAULT_MODEL_NAME = "eqdrive_av1.pt"
+DEFAULT_MLP_NAME = "mlp_baseline_av1.pt"
 DEFAULT_PARAMS_NAME = "predictor.yaml"
 
 
@@ -37,6 +38,11 @@ def share_dir() -> Path:
 def default_model_path() -> Path:
     """The shipped weights (``models/eqdrive_av1.pt``)."""
     return share_dir() / "models" / DEFAULT_MODEL_NAME
+
+
+def default_mlp_path() -> Path:
+    """The shipped MLP baseline (``models/mlp_baseline_av1.pt``), scored by eqdrive-eval."""
+    return share_dir() / "models" / DEFAULT_MLP_NAME
 
 
 def default_params_path() -> Path:

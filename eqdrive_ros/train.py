@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model config override, e.g. --set hidden=32 --set use_map=false (repeatable)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--summary", action="store_true", help="print the model's parameter table and exit")
+    p.add_argument("--mlp-baseline", action="store_true",
+                   help="train the MLP baseline (focal past only) on the same split instead of EqDrive; "
+                        "writes <out>/mlp_baseline.pt")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -135,13 +138,13 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if not run["data"]:
             raise UsageError("no training data: pass --data DIR (or `data:` in --config)")
-        return _train(run, cfg, resume=args.resume, progress=not args.no_progress)
+        return _train(run, cfg, resume=args.resume, progress=not args.no_progress, mlp_only=args.mlp_baseline)
     except (UsageError, DataError, CheckpointError) as exc:
         print(f"eqdrive-train: error: {exc}", file=sys.stderr)
         return 2
 
 
-def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool) -> int:
+def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: bool = False) -> int:
     ctx = init_distributed()
     try:
         model_cfg = cfg.model_config()
@@ -165,6 +168,8 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool) 
                              "use more scenes or another --val-fraction")
         LOG.info("%d scenes -> %d train samples, %d val scenes (AGENT only); data ready in %.1f s",
                  len(samples.scene_ids), len(train_rows), len(val_rows), time.perf_counter() - t0)
+        if mlp_only:
+            return _train_mlp(run, cfg, samples, train_rows, val_rows, t0)
         trainer = Trainer(cfg, samples.subset(train_rows), samples.subset(val_rows), run["out"], ctx)
         if resume:
             if trainer.resume():
@@ -184,6 +189,27 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool) 
         return 0
     finally:
         shutdown_distributed(ctx)
+
+
+def _train_mlp(run: dict[str, Any], cfg: TrainConfig, samples, train_rows, val_rows, t0: float) -> int:
+    from eqdrive_ros.baselines.mlp import MlpConfig, predict_mlp, save_mlp, train_mlp_baseline
+    from eqdrive_ros.metrics import forecast_errors, summarize
+
+    mcfg = MlpConfig(epochs=cfg.epochs)
+    start = time.perf_counter()
+    model = train_mlp_baseline(samples.batch.select(train_rows), mcfg, seed=cfg.seed)
+    seconds = time.perf_counter() - start
+    val = samples.batch.select(val_rows)
+    traj, probs = predict_mlp(model, val)
+    metrics = summarize(forecast_errors(traj, probs, val.future[:, 0]))
+    run["out"].mkdir(parents=True, exist_ok=True)
+    save_mlp(run["out"] / "mlp_baseline.pt", model, {"val": metrics, "train_seconds": seconds,
+                                                     "train_samples": int(len(train_rows))})
+    LOG.info("MLP baseline: %d epochs in %.0f s; val minADE %.3f minFDE %.3f MR %.3f", mcfg.epochs, seconds,
+             metrics["minADE"], metrics["minFDE"], metrics["MR"])
+    print(json.dumps({"val_minFDE": metrics["minFDE"], "val_minADE": metrics["minADE"], "val_MR": metrics["MR"],
+                      "train_seconds": seconds}))
+    return 0
 
 
 if __name__ == "__main__":

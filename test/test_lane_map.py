@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eqdrive_ros.core.lane_map import LaneMap, clean_polyline, densify
+from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
+from eqdrive_ros.geometry import densify
 from eqdrive_ros.data.records import Centerline
 
 

@@ -23,7 +23,8 @@ from eqdrive_ros.data.argoverse1 import AV1_COLUMNS, AV1_NUM_OBSERVED, AV1_NUM_S
 from eqdrive_ros.data.argoverse2 import AV2_NUM_OBSERVED, read_av2_map, read_av2_scenario
 from eqdrive_ros.data.directory import SkippedFile, list_scene_sources, read_scene, read_scenes
 from eqdrive_ros.data.errors import DataError
-from eqdrive_ros.data.navmap import NavMapStore, chain_edges, densify, load_navmap
+from eqdrive_ros.data.navmap import NavMapStore, chain_edges, load_navmap
+from eqdrive_ros.geometry import densify
 from eqdrive_ros.data.records import Centerline, Scene
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

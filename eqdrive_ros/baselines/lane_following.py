@@ -19,6 +19,7 @@ import numpy as np
 from eqdrive_ros.baselines.constant_velocity import predict_constant_velocity
 from eqdrive_ros.baselines.kinematics import last_state
 from eqdrive_ros.core.scene_builder import SceneBatch
+from eqdrive_ros.geometry import arc_lengths, points_at
 
 
 @dataclass(frozen=True)
@@ -49,8 +50,8 @@ def _project(point: np.ndarray, lane: np.ndarray) -> tuple[float, float, np.ndar
 def _advance(lane: np.ndarray, arcs: np.ndarray) -> np.ndarray:
     """Points at arc lengths ``arcs`` along the lane, straight beyond its end. [T, 2]."""
     seg = np.diff(lane, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.sqrt((seg * seg).sum(-1)))])
-    out = np.stack([np.interp(arcs, cum, lane[:, 0]), np.interp(arcs, cum, lane[:, 1])], -1)
+    cum = arc_lengths(lane)
+    out = points_at(lane, arcs, cum)
     beyond = arcs > cum[-1]
     if beyond.any():
         tangent = seg[-1] / max(np.sqrt((seg[-1] ** 2).sum()), 1e-9)
@@ -108,8 +109,7 @@ def predict_lane_following(
             if moving and float(vel[b] @ tangent) / speed[b] < cfg.min_alignment:
                 continue
             # The lane from the agent's projection on, then through its successors.
-            seg = np.diff(lane, axis=0)
-            cum = np.concatenate([[0.0], np.cumsum(np.sqrt((seg * seg).sum(-1)))])
+            cum = arc_lengths(lane)
             ahead = np.vstack([closest[None], lane[cum > arc]])
             if len(ahead) < 2:
                 ahead = np.vstack([closest[None], closest[None] + tangent])

@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from eqdrive_ros.data.records import Centerline
+from eqdrive_ros.geometry import arc_lengths, densify, points_at
 
 DEFAULT_MAX_SPACING_M = 2.0
 MIN_LANE_POINTS = 2
@@ -28,21 +29,6 @@ class LaneHit:
     lane: int  # index into LaneMap.lanes
     distance: float  # metres from the query point to the polyline
     arc: float  # arc length (m) along the lane of the closest point
-
-
-def densify(xy: np.ndarray, max_spacing: float) -> np.ndarray:
-    """Insert points so no segment is longer than ``max_spacing``. [n, 2] -> [m, 2]."""
-    seg = np.diff(xy, axis=0)  # [n-1, 2]
-    length = np.sqrt((seg * seg).sum(-1))  # [n-1]
-    pieces = np.maximum(np.ceil(length / max_spacing).astype(np.int64), 1)  # [n-1]
-    if np.all(pieces == 1):
-        return xy
-    # Fractions 0, 1/p, ..., (p-1)/p of every segment, then the final point.
-    seg_index = np.repeat(np.arange(len(seg)), pieces)  # [m-1]
-    offsets = np.arange(len(seg_index)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-    frac = offsets / pieces[seg_index]  # [m-1]
-    out = xy[seg_index] + seg[seg_index] * frac[:, None]
-    return np.vstack([out, xy[-1:]])
 
 
 def clean_polyline(xy: np.ndarray) -> np.ndarray | None:
@@ -69,10 +55,9 @@ class LaneMap:
             if xy is None:
                 continue
             xy = densify(xy, max_spacing)
-            seg = np.diff(xy, axis=0)
             self.lane_ids.append(cl.lane_id)
             self.lanes.append(xy)
-            self.arcs.append(np.concatenate([[0.0], np.cumsum(np.sqrt((seg * seg).sum(-1)))]))
+            self.arcs.append(arc_lengths(xy))
         self.max_spacing = max_spacing
         if self.lanes:
             sizes = np.array([len(x) for x in self.lanes])
@@ -136,5 +121,4 @@ class LaneMap:
         """Resample the lane between two arc lengths (clipped to the lane) to [num_points, 2]."""
         arc = self.arcs[lane]
         xy = self.lanes[lane]
-        s = np.linspace(max(arc_from, 0.0), min(arc_to, arc[-1]), num_points)
-        return np.stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])], axis=-1)
+        return points_at(xy, np.linspace(max(arc_from, 0.0), min(arc_to, arc[-1]), num_points), arc)

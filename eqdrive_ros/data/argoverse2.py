@@ -7,7 +7,6 @@ A scenario folder holds ``scenario_<id>.parquet`` (one row per track per timeste
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from eqdrive_ros.data.errors import DataError
+from eqdrive_ros.data.json_file import read_json
 from eqdrive_ros.data.records import Centerline, Scene
 
 AV2_NUM_OBSERVED = 50  # 5 s at 10 Hz
@@ -179,14 +179,7 @@ def read_av2_map(path: Path) -> list[Centerline]:
             fewer than 2 points or non-numeric / non-finite coordinates.
     """
     path = Path(path)
-    try:
-        document = json.loads(path.read_bytes())
-    except FileNotFoundError:
-        raise DataError(path, "map file not found") from None
-    except OSError as error:
-        raise DataError(path, f"cannot read map file: {error.strerror or error}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise DataError(path, f"invalid JSON: {error}") from None
+    document = read_json(path, "map file")
     segments = document.get("lane_segments") if isinstance(document, Mapping) else None
     if not isinstance(segments, Mapping):
         raise DataError(path, "no 'lane_segments' object")

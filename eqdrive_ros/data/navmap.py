@@ -21,7 +21,6 @@ Conversion:
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import re
@@ -31,7 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from eqdrive_ros.data.errors import DataError
+from eqdrive_ros.data.json_file import read_json
 from eqdrive_ros.data.records import Centerline
+from eqdrive_ros.geometry import densify_many
 
 logger = logging.getLogger(__name__)
 
@@ -163,48 +164,9 @@ def chain_edges(successors: Sequence[Sequence[int]], two_way_roads: bool = True)
     return chains
 
 
-def densify(points: np.ndarray, spacing: float) -> np.ndarray:
-    """Polyline ``points`` [n, 2] resampled so no step exceeds ``spacing``: [m, 2].
-
-    Every input point is kept; each segment of length ``L`` is split into
-    ``ceil(L / spacing)`` equal parts. Repeated consecutive points are dropped.
-    """
-    return densify_many([points], spacing)[0]
-
-
-def densify_many(polylines: Sequence[np.ndarray], spacing: float) -> list[np.ndarray]:
-    """:func:`densify` for many polylines [n_i, 2] at once (one vectorised pass)."""
-    if not polylines:
-        return []
-    sizes = np.array([len(line) for line in polylines])  # [C]
-    if (sizes < 1).any():
-        raise ValueError("cannot densify an empty polyline")
-    points = np.concatenate(polylines, axis=0).astype(np.float64, copy=False)  # [P, 2]
-    last = np.zeros(len(points), dtype=bool)  # [P] last point of its polyline
-    last[np.cumsum(sizes) - 1] = True
-    steps = np.zeros_like(points)  # [P, 2] vector to the next point of the same polyline
-    steps[:-1] = points[1:] - points[:-1]
-    steps[last] = 0.0
-    lengths = np.hypot(steps[:, 0], steps[:, 1])  # [P]
-    emitted = np.where(last, 1, np.ceil(lengths / spacing).astype(np.int64))  # [P] points each emits
-    source = np.repeat(np.arange(len(points)), emitted)  # [M]
-    offset = np.arange(source.size) - np.repeat(np.cumsum(emitted) - emitted, emitted)  # [M]
-    fraction = offset / np.maximum(emitted, 1)[source]  # [M]
-    dense = points[source] + fraction[:, None] * steps[source]  # [M, 2]
-    per_line = np.add.reduceat(emitted, np.cumsum(sizes) - sizes)  # [C]
-    return np.split(dense, np.cumsum(per_line)[:-1])
-
-
 def _read_graph(path: Path) -> tuple[list[object], np.ndarray, list[list[int]]]:
     """Node ids [V], node positions [V, 2] float64 and successor positions per node."""
-    try:
-        document = json.loads(path.read_bytes())
-    except FileNotFoundError:
-        raise DataError(path, "navmap file not found") from None
-    except OSError as error:
-        raise DataError(path, f"cannot read navmap file: {error.strerror or error}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise DataError(path, f"invalid JSON: {error}") from None
+    document = read_json(path, "navmap file")
     if not isinstance(document, Mapping):
         raise DataError(path, "not a node-link graph (expected a JSON object)")
     nodes, adjacency = document.get("nodes"), document.get("adjacency")

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eqdrive_ros.geometry import points_at
+
 CITY = "PIT"  # the readers accept the Argoverse cities only; the map file is our own
 CENTRE = np.array([2650.0, 1150.0])  # city-frame metres, Argoverse-like magnitude
 ROAD_HALF_LENGTH_M = 160.0
@@ -99,12 +101,6 @@ def write_navmap(folder: Path) -> Path:
     return path
 
 
-def _along(poly: np.ndarray, s: np.ndarray) -> np.ndarray:
-    seg = np.diff(poly, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.sqrt((seg * seg).sum(-1)))])
-    return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], -1)
-
-
 @dataclass
 class SyntheticTrack:
     track_id: str
@@ -129,7 +125,7 @@ def make_scene(rng: np.random.Generator, num_others: int = 3) -> list[SyntheticT
         s_t0 = ROAD_HALF_LENGTH_M - JUNCTION_HALF_M - rng.uniform(5.0, 35.0)
         t = np.arange(NUM_STEPS) - 19
         s = s_t0 + speed * STEP_S * t
-        xy = _along(poly, s) + rng.normal(0.0, POSITION_NOISE_M, (NUM_STEPS, 2))
+        xy = points_at(poly, s) + rng.normal(0.0, POSITION_NOISE_M, (NUM_STEPS, 2))
         steps = np.arange(NUM_STEPS)
         if kind == "OTHERS" and rng.random() < 0.4:  # partial track
             a = int(rng.integers(0, 15))

@@ -16,6 +16,7 @@ import numpy as np
 
 from eqdrive_ros.baselines.constant_velocity import predict_constant_velocity
 from eqdrive_ros.baselines.lane_following import predict_lane_following
+from eqdrive_ros.baselines.mlp import MlpBaseline, predict_mlp
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.metrics import forecast_errors, summarize
@@ -72,12 +73,14 @@ def model_method(forecaster: Forecaster) -> Method:
     return run
 
 
-def default_methods(forecaster: Forecaster | None, t_out: int) -> dict[str, Method]:
+def default_methods(forecaster: Forecaster | None, t_out: int, mlp: MlpBaseline | None = None) -> dict[str, Method]:
     methods: dict[str, Method] = {}
     if forecaster is not None:
         methods["model"] = model_method(forecaster)
     methods["constant_velocity"] = lambda b: predict_constant_velocity(b, t_out)
     methods["lane_following"] = lambda b: predict_lane_following(b, t_out)
+    if mlp is not None:
+        methods["mlp"] = lambda b: predict_mlp(mlp, b)
     return methods
 
 
