@@ -1,0 +1,100 @@
+"""eqdrive-eval and eqdrive-plot: files, numbers, errors; real data when present."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from eqdrive_ros import evaluate as eval_cli
+from eqdrive_ros import plot as plot_cli
+from eqdrive_ros.data.synthetic import write_dataset
+from eqdrive_ros.model.checkpoint import save_checkpoint
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.model.eqdrive import EqDrive
+from eqdrive_ros.resources import default_model_path
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic_eval")
+    write_dataset(root, num_scenes=12, seed=5, compress=True)
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("m") / "tiny.pt"
+    save_checkpoint(path, EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1)), {})
+    return path
+
+
+def test_eval_writes_json_and_per_scene_csv(synthetic: Path, tiny_model: Path, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "eval.json"
+    code = eval_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"),
+                          "--model", str(tiny_model), "--json", str(out), "--workers", "1", "--no-progress"])
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "| model |" in table and "| lane_following |" in table
+    report = json.loads(out.read_text())
+    assert report["scenes"] == 12
+    for method in ("model", "constant_velocity", "lane_following"):
+        for key in ("minADE", "minFDE", "MR", "brier_minFDE", "minADE_indep", "minFDE_1s", "minFDE_2s"):
+            assert np.isfinite(report[method][key]), (method, key)
+    # On the synthetic junction, following the lanes must beat constant velocity clearly.
+    assert report["lane_following"]["minFDE"] < 0.5 * report["constant_velocity"]["minFDE"]
+    rows = list(csv.DictReader(open(out.with_suffix(".scenes.csv"))))
+    assert len(rows) == 12
+    mean = np.mean([float(r["model.minFDE"]) for r in rows])
+    assert mean == pytest.approx(report["model"]["minFDE"], abs=1e-3)
+
+
+def test_eval_errors_are_clear(synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert eval_cli.main(["--data", str(tmp_path / "missing"), "--no-model"]) == 2
+    assert "not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_text("garbage")
+    assert eval_cli.main(["--data", str(synthetic / "scenes"), "--model", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.pt" in err and "Traceback" not in err
+    assert eval_cli.main(["--data", str(synthetic / "scenes"), "--no-model", "--limit", "0"]) == 2
+
+
+def test_plot_writes_png(synthetic: Path, tiny_model: Path, tmp_path: Path) -> None:
+    png = tmp_path / "fig.png"
+    assert plot_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"),
+                          "--model", str(tiny_model), "--limit", "4", "-o", str(png)]) == 0
+    data = png.read_bytes()
+    assert data[:8] == PNG_MAGIC and len(data) > 20_000
+
+
+def test_shipped_model_beats_baselines_on_real_scenes(shared_data: Path, tmp_path: Path) -> None:
+    model = default_model_path()
+    if not model.exists():
+        pytest.skip(f"no shipped model at {model}")
+    out = tmp_path / "real.json"
+    code = eval_cli.main(["--data", str(shared_data / "argoverse1" / "forecasting"),
+                          "--map", str(shared_data / "argoverse1" / "navmap"),
+                          "--split", "val", "--limit", "400", "--json", str(out), "--no-progress"])
+    assert code == 0
+    r = json.loads(out.read_text())
+    assert r["model"]["minFDE"] < 0.6 * r["constant_velocity"]["minFDE"]
+    assert r["model"]["minFDE"] < r["lane_following"]["minFDE"]
+
+
+def test_av2_scenarios_bring_their_lanes(shared_data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "av2.json"
+    code = eval_cli.main(["--data", str(shared_data / "argoverse2" / "forecasting"), "--no-model",
+                          "--json", str(out), "--no-progress"])
+    assert code == 0
+    r = json.loads(out.read_text())
+    assert r["scenes"] == 8  # the test-split scenario has no future and is skipped
+    assert r["lane_following"]["minFDE"] < r["constant_velocity"]["minFDE"]
