@@ -44,9 +44,15 @@ install: $(STAMP)
 test: install
 	$(ROS_ENV) $(PY) -m pytest -q -rs
 
+# Until the bag tool lands (issue #5), the demo scores the shipped model against the
+# baselines on generated junction scenes and draws them (no real data involved).
+DEMO_DIR ?= out/demo
 demo: install
-	@echo "nothing to demo yet: the sample bag and replay land with the bag issue (#5)."
-	$(ROS_ENV) $(VENV)/bin/eqdrive info
+	$(ROS_ENV) $(VENV)/bin/eqdrive synth $(DEMO_DIR)/data --scenes 12 --seed 1
+	$(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap \
+		--json $(DEMO_DIR)/eval.json --no-progress
+	$(ROS_ENV) $(VENV)/bin/eqdrive-plot --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap \
+		--limit 6 -o $(DEMO_DIR)/scenes.png
 
 bench: install
 	@for b in bench/*.py; do echo "== $$b"; $(ROS_ENV) $(PY) $$b || exit 1; done

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from eqdrive_ros import __version__
 from eqdrive_ros.resources import default_model_path, default_params_path, share_dir
@@ -32,6 +33,18 @@ def _info(_: argparse.Namespace) -> int:
     return 0
 
 
+def _synth(args: argparse.Namespace) -> int:
+    """Write generated Argoverse-format scenes and their navmap (no real data involved)."""
+    from eqdrive_ros.data.synthetic import write_dataset
+
+    if args.scenes < 1:
+        print("eqdrive synth: error: --scenes must be >= 1", file=sys.stderr)
+        return 2
+    paths = write_dataset(args.out, args.scenes, seed=args.seed, compress=args.gzip)
+    print(f"wrote {len(paths)} scenes to {args.out / 'scenes'} and the junction map to {args.out / 'navmap'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="eqdrive",
@@ -44,6 +57,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     info = sub.add_parser("info", help="print version and resolved install paths")
     info.set_defaults(func=_info)
+    synth = sub.add_parser(
+        "synth",
+        help="generate Argoverse-format scenes at a synthetic junction (for demos and tests)",
+        description="Write N scenes in the Argoverse 1 forecasting CSV format plus a navmap "
+        "JSON of the junction they drive through. Usable wherever real AV1 data is: "
+        "eqdrive-eval --data OUT/scenes --map OUT/navmap.",
+    )
+    synth.add_argument("out", type=Path, help="output folder (gets scenes/ and navmap/)")
+    synth.add_argument("--scenes", type=int, default=12, help="number of scenes (default 12)")
+    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--gzip", action="store_true", help="write .csv.gz instead of .csv")
+    synth.set_defaults(func=_synth)
     return parser
 
 

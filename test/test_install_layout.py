@@ -99,3 +99,13 @@ def test_wheel_install_has_the_ament_layout(tmp_path: Path) -> None:
     out = subprocess.run([str(shim), "--version"], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert eqdrive_ros.__version__ in out.stdout
+
+
+def test_cli_synth_writes_readable_scenes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from eqdrive_ros.data.directory import read_scenes
+
+    assert cli.main(["synth", str(tmp_path / "d"), "--scenes", "3", "--gzip"]) == 0
+    scenes, skipped = read_scenes(tmp_path / "d" / "scenes")
+    assert len(scenes) == 3 and not skipped
+    assert (tmp_path / "d" / "navmap" / "PIT.json").is_file()
+    assert cli.main(["synth", str(tmp_path / "e"), "--scenes", "0"]) == 2
