@@ -89,3 +89,5 @@ def test_prediction_time_is_newest_observation(core: PredictorCore) -> None:
     t0 = _feed(core, 1)
     assert core.prediction_time(t0 + NS) == t0
     assert core.prediction_time(t0 - NS) is None  # data from the future of the clock
+    assert core.prediction_time(t0 + 3 * NS) is None  # silent for longer than the timeout
+    assert len(core.buffer) == 0

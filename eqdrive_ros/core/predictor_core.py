@@ -113,7 +113,9 @@ class PredictorCore:
 
     # --- one cycle ---------------------------------------------------------------
     def prediction_time(self, now_ns: int) -> int | None:
-        """t0 = the newest observation not after ``now`` (None if nothing recent)."""
+        """t0 = the newest observation, if it is not after ``now`` and not older than the
+        track timeout (None: nothing to predict; tracks that went silent expire here)."""
+        self.buffer.expire(now_ns)
         newest = self.buffer.newest_stamp_ns
         if newest is None or newest > now_ns + int(self.cfg.step_s * NS_PER_S / 2):
             return None

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
-import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
@@ -34,6 +33,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from eqdrive_ros.core.predictor_core import CoreConfig, PredictorCore
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
+from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
 from eqdrive_ros.resources import default_model_path
 from eqdrive_ros.ros.encoders import encode_paths, encode_prediction_markers
 
@@ -105,7 +105,9 @@ class PredictorNode(Node):
             values[p.name] = self.get_parameter(p.name).value
         self.params = values
         if values["torch_threads"]:
-            torch.set_num_threads(int(values["torch_threads"]))
+            configure_cpu(int(values["torch_threads"]))  # threads + malloc tuned for a service
+        else:
+            tune_malloc()
         model_path = Path(values["model_path"]) if values["model_path"] else default_model_path()
         try:
             forecaster = Forecaster.from_checkpoint(model_path)
