@@ -30,6 +30,8 @@ def _info(_: argparse.Namespace) -> int:
         print("ament prefix:    ament_index_python not installed")
     except PackageNotFoundError:
         print("ament prefix:    not in the ament index (run `make install`)")
+    except OSError:
+        print("ament prefix:    AMENT_PREFIX_PATH is not set (source your workspace or export it)")
     return 0
 
 

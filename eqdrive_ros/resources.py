@@ -7,6 +7,7 @@ checkout works before anything is installed.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 PACKAGE = "eqdrive_ros"
@@ -21,18 +22,25 @@ def source_root() -> Path:
 
 
 def share_dir() -> Path:
-    """``share/eqdrive_ros`` of the install, or the source root of a checkout."""
+    """``share/eqdrive_ros`` of the install, or the source root of a checkout.
+
+    Order: the ament index on ``AMENT_PREFIX_PATH`` (a sourced ROS workspace), then the
+    running interpreter's prefix (a pip install used without sourcing anything), then the
+    source tree.
+    """
     try:
         from ament_index_python.packages import (
             PackageNotFoundError,
             get_package_share_directory,
         )
-    except ImportError:  # ament_index_python not installed: source checkout only
-        return source_root()
-    try:
+
         return Path(get_package_share_directory(PACKAGE))
-    except (PackageNotFoundError, ValueError, LookupError):
-        return source_root()
+    except (ImportError, PackageNotFoundError, ValueError, LookupError, OSError):
+        pass  # not importable, not indexed, or AMENT_PREFIX_PATH unset (OSError)
+    marker = Path(sys.prefix) / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
+    if marker.exists():
+        return Path(sys.prefix) / "share" / PACKAGE
+    return source_root()
 
 
 def default_model_path() -> Path:

@@ -109,3 +109,14 @@ def test_cli_synth_writes_readable_scenes(tmp_path: Path, capsys: pytest.Capture
     assert len(scenes) == 3 and not skipped
     assert (tmp_path / "d" / "navmap" / "PIT.json").is_file()
     assert cli.main(["synth", str(tmp_path / "e"), "--scenes", "0"]) == 2
+
+
+def test_share_dir_resolves_without_ament_prefix_path() -> None:
+    """A pip-installed venv works without sourcing anything (no traceback, right files)."""
+    env = {k: v for k, v in os.environ.items() if k != "AMENT_PREFIX_PATH"}
+    code = "from eqdrive_ros.resources import share_dir; print(share_dir())"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert (Path(out.stdout.strip()) / "package.xml").is_file()
+    info = subprocess.run([sys.executable, "-m", "eqdrive_ros.cli", "info"], env=env, capture_output=True, text=True)
+    assert info.returncode == 0 and "AMENT_PREFIX_PATH is not set" in info.stdout

@@ -130,11 +130,10 @@ def test_executable_is_in_the_ament_lib_dir() -> None:
 
 def test_empty_result_when_no_agents(running) -> None:
     _, client = running
-    msg = client.predictions[-1]
-    assert msg.markers[0].action == Marker.DELETEALL
-    assert decode_predictions(msg).track_ids == [] or True  # stale agents from other tests may exist
+    # Before any track arrived the node already published, every cycle: DELETEALL only.
     first = client.predictions[0]
     assert len(first.markers) == 1 and first.markers[0].action == Marker.DELETEALL
+    assert decode_predictions(first).track_ids == []
 
 
 def test_predicts_straight_car_ahead_with_ranked_modes(running) -> None:
@@ -280,3 +279,49 @@ def test_sigint_shuts_down_cleanly_within_2s(tiny_model: Path, tmp_path: Path) -
     code, seconds = proc.stop(signal.SIGINT)
     assert code == 0, proc.output()
     assert seconds < 2.0
+
+
+def test_sim_time_and_clock_jump_back(tiny_model: Path, tmp_path: Path) -> None:
+    """use_sim_time: stamps follow /clock; a jump back (bag loop) clears the buffers."""
+    from rosgraph_msgs.msg import Clock
+
+    proc = NodeProcess("-p", f"model_path:={tiny_model}", "-p", "use_sim_time:=true", "-r", "__ns:=/simtime",
+                       log=tmp_path / "sim.log")
+    harness = RosHarness("eqdrive_test_simtime")
+    try:
+        client = Client(harness, prefix=f"/simtime{TOPIC}")
+        clock = harness.node.create_publisher(Clock, "/clock", 10)
+        sim = 1000 * NS
+
+        def tick(t_ns: int) -> None:
+            clock.publish(Clock(clock=Time(sec=t_ns // NS, nanosec=t_ns % NS)))
+
+        # The node's timer runs on sim time: nothing is published until /clock advances.
+        assert harness.spin_until(lambda: client.tracks.get_subscription_count() > 0, START_TIMEOUT), proc.output()
+        for k in range(25):
+            tick(sim + k * NS // 10)
+            harness.spin_for(0.02)
+        t0 = client.send_history(sim + 24 * NS // 10, {"s": (0.0, 0.0, 4.0, 0.0)})
+        for k in range(25, 60):
+            tick(sim + k * NS // 10)
+            harness.spin_for(0.03)
+        pred = client.prediction_with({"s"}, 0)
+        assert pred is not None, proc.output()
+        assert decode_predictions(pred).stamp_ns == t0
+        # Jump back by 500 s: the old track must disappear, new ones be accepted at once.
+        before = len(client.predictions)
+        back = sim - 500 * NS
+        for k in range(10):
+            tick(back + k * NS // 10)
+            harness.spin_for(0.03)
+        t1 = client.send_history(back + 30 * NS // 10, {"fresh": (0.0, 50.0, 3.0, 0.0)})
+        for k in range(10, 50):
+            tick(back + k * NS // 10)
+            harness.spin_for(0.03)
+        got = [decode_predictions(p) for p in client.predictions[before:]]
+        assert any(g.track_ids == ["fresh"] and g.stamp_ns == t1 for g in got), [g.track_ids for g in got]
+        assert not any("s" in g.track_ids for g in got[-5:])
+    finally:
+        harness.close()
+        code, _ = proc.stop()
+    assert code == 0

@@ -134,3 +134,19 @@ def test_overfits_8_real_scenes(shared_data: Path, tmp_path: Path) -> None:
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.35 * losses[0], (losses[0], losses[-1])
+
+
+def test_mlp_baseline_trains_and_is_scored(synthetic: Path, tmp_path: Path) -> None:
+    from eqdrive_ros import evaluate as eval_cli
+
+    out = tmp_path / "mlp"
+    assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--out", str(out),
+                   "--epochs", "3", "--mlp-baseline"]) == 0
+    ckpt = out / "mlp_baseline.pt"
+    assert ckpt.exists()
+    report = tmp_path / "r.json"
+    assert eval_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--no-model",
+                          "--mlp", str(ckpt), "--json", str(report), "--workers", "1", "--no-progress"]) == 0
+    r = json.loads(report.read_text())
+    assert set(r) >= {"scenes", "constant_velocity", "lane_following", "mlp"}
+    assert np.isfinite(r["mlp"]["minFDE"])

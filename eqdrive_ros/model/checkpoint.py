@@ -24,6 +24,7 @@ from .config import EqDriveConfig
 from .eqdrive import EqDrive
 
 FORMAT = "eqdrive-checkpoint"
+CHECKPOINT_MODE = 0o644
 VERSION = 1
 
 
@@ -70,6 +71,7 @@ def save_checkpoint(path: str | os.PathLike, model: EqDrive, extra: dict | None 
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, CHECKPOINT_MODE)  # mkstemp makes 0600; checkpoints are shared files
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
