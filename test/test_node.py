@@ -293,31 +293,26 @@ def test_sim_time_and_clock_jump_back(tiny_model: Path, tmp_path: Path) -> None:
         clock = harness.node.create_publisher(Clock, "/clock", 10)
         sim = 1000 * NS
 
-        def tick(t_ns: int) -> None:
-            clock.publish(Clock(clock=Time(sec=t_ns // NS, nanosec=t_ns % NS)))
+        def run_clock(base_ns: int, steps: range) -> None:
+            """Publish /clock at base + 0.1 s·k for k in steps, letting the node tick."""
+            for k in steps:
+                t_ns = base_ns + k * NS // 10
+                clock.publish(Clock(clock=Time(sec=t_ns // NS, nanosec=t_ns % NS)))
+                harness.spin_for(0.03)
 
-        # The node's timer runs on sim time: nothing is published until /clock advances.
         assert harness.spin_until(lambda: client.tracks.get_subscription_count() > 0, START_TIMEOUT), proc.output()
-        for k in range(25):
-            tick(sim + k * NS // 10)
-            harness.spin_for(0.02)
+        run_clock(sim, range(25))
         t0 = client.send_history(sim + 24 * NS // 10, {"s": (0.0, 0.0, 4.0, 0.0)})
-        for k in range(25, 60):
-            tick(sim + k * NS // 10)
-            harness.spin_for(0.03)
+        run_clock(sim, range(25, 60))
         pred = client.prediction_with({"s"}, 0)
         assert pred is not None, proc.output()
         assert decode_predictions(pred).stamp_ns == t0
         # Jump back by 500 s: the old track must disappear, new ones be accepted at once.
         before = len(client.predictions)
         back = sim - 500 * NS
-        for k in range(10):
-            tick(back + k * NS // 10)
-            harness.spin_for(0.03)
+        run_clock(back, range(10))
         t1 = client.send_history(back + 30 * NS // 10, {"fresh": (0.0, 50.0, 3.0, 0.0)})
-        for k in range(10, 50):
-            tick(back + k * NS // 10)
-            harness.spin_for(0.03)
+        run_clock(back, range(10, 50))
         got = [decode_predictions(p) for p in client.predictions[before:]]
         assert any(g.track_ids == ["fresh"] and g.stamp_ns == t1 for g in got), [g.track_ids for g in got]
         assert not any("s" in g.track_ids for g in got[-5:])
