@@ -30,7 +30,7 @@ from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.summary import parameter_summary
-from eqdrive_ros.training.distributed import init_distributed, shutdown_distributed
+from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
 from eqdrive_ros.training.samples import cached_samples, is_validation_scene
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
@@ -152,14 +152,12 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
                                 num_lanes=model_cfg.num_lanes, lane_points=model_cfg.lane_points)
         t0 = time.perf_counter()
         # Rank 0 builds the cache first; the others then load it.
-        if ctx.enabled and not ctx.is_main:
-            from eqdrive_ros.training.distributed import barrier
+        if not ctx.is_main:
             barrier(ctx)
         samples = cached_samples(run["data"], run["map"], scene_cfg, run["cache_dir"], limit=run.get("limit"),
                                  workers=run.get("workers"), progress=progress and ctx.is_main)
-        if ctx.enabled and ctx.is_main:
-            from eqdrive_ros.training.distributed import barrier
-            barrier(ctx)
+        if ctx.is_main:
+            barrier(ctx)  # a no-op for a world of one
         is_val_scene = np.array([is_validation_scene(s, cfg.val_fraction) for s in samples.scene_ids])
         val_rows = np.flatnonzero(is_val_scene[samples.scene_of] & samples.is_focal)  # AGENT only
         train_rows = np.flatnonzero(~is_val_scene[samples.scene_of])  # every full-length track
