@@ -72,3 +72,54 @@ def test_empty_map() -> None:
     lm = LaneMap([])
     assert len(lm) == 0
     assert lm.nearest(np.zeros(2), 10, 50.0) == []
+
+
+def _brute_nearest(lanes: list[np.ndarray], point: np.ndarray, count: int, radius: float) -> list[tuple[int, float, float]]:
+    """Reference: exact distance from the point to every segment of every lane."""
+    best = []
+    for li, xy in enumerate(lanes):
+        a, b = xy[:-1], xy[1:]
+        ab = b - a
+        u = np.clip(((point - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+        d = np.sqrt((((a + ab * u[:, None]) - point) ** 2).sum(-1))
+        k = int(np.argmin(d))
+        seg_len = np.sqrt((ab * ab).sum(-1))
+        arc = float(seg_len[:k].sum() + u[k] * seg_len[k])
+        if d[k] <= radius:
+            best.append((li, float(d[k]), arc))
+    best.sort(key=lambda t: (t[1], t[0]))
+    return best[:count]
+
+
+def test_nearest_many_equals_brute_force_on_random_curvy_lanes() -> None:
+    rng = np.random.default_rng(3)
+    centerlines = []
+    for i in range(40):  # random walks: bends, U-turns and crossings
+        steps = rng.normal(0.0, 1.0, (int(rng.integers(2, 30)), 2)) * rng.uniform(0.5, 15.0)
+        centerlines.append(Centerline(f"l{i}", 3000.0 + rng.uniform(-80, 80, 2) + np.cumsum(steps, axis=0)))
+    lm = LaneMap(centerlines)
+    points = 3000.0 + rng.uniform(-100, 100, (200, 2))
+    hits = lm.nearest_many(points, count=10, radius=30.0)
+    assert hits.lane.shape == (200, 10)
+    for q, point in enumerate(points):
+        ref = _brute_nearest(lm.lanes, point, 10, 30.0)
+        got = [(int(li), d, s) for li, d, s in zip(hits.lane[q], hits.distance[q], hits.arc[q]) if li >= 0]
+        assert [g[0] for g in got] == [r[0] for r in ref], q
+        np.testing.assert_allclose([g[1] for g in got], [r[1] for r in ref], atol=1e-9)
+        np.testing.assert_allclose([g[2] for g in got], [r[2] for r in ref], atol=1e-6)
+        assert not hits.mask[q, len(ref):].any()
+
+
+def test_windows_equal_per_lane_interpolation() -> None:
+    rng = np.random.default_rng(4)
+    lm = LaneMap([Centerline(f"l{i}", np.cumsum(rng.normal(0, 5, (12, 2)), axis=0) + 1e4) for i in range(6)])
+    lane = rng.integers(0, len(lm), 50)
+    lo = rng.uniform(-20, 60, 50)
+    hi = lo + rng.uniform(0, 80, 50)
+    got = lm.windows(lane, lo, hi, 100)  # [50, 100, 2]
+    for n, li in enumerate(lane):
+        arc, xy = lm.arcs[li], lm.lanes[li]
+        s = np.linspace(max(lo[n], 0.0), min(hi[n], arc[-1]), 100)
+        ref = np.stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])], axis=-1)
+        np.testing.assert_allclose(got[n], ref, atol=1e-9)
+    assert lm.windows(lane[:0], lo[:0], hi[:0], 100).shape == (0, 100, 2)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eqdrive_ros.core.track_buffer import BufferConfig, Rejection, TrackBuffer, resample
+from eqdrive_ros.core.track_buffer import BufferConfig, Rejection, TrackBuffer, resample, resample_many
 
 T0 = 1_700_000_000.0  # realistic epoch seconds
 NS = 1_000_000_000
@@ -102,3 +102,35 @@ def test_future_observations_are_not_used() -> None:
 def test_bad_config_rejected() -> None:
     with pytest.raises(ValueError, match="timeout_s"):
         BufferConfig(timeout_s=0.0)
+
+
+def test_resample_many_equals_one_track_at_a_time() -> None:
+    """The vectorised window (rows padded with +inf) against each track on its own."""
+    rng = np.random.default_rng(5)
+    grid = 3.0 - 0.1 * np.arange(19, -1, -1)
+    rows = []
+    for _ in range(30):
+        n = int(rng.integers(1, 40))
+        stamps = np.sort(rng.choice(np.arange(0.0, 3.5, 0.05) + rng.normal(0, 0.01, 70), n, replace=False))
+        rows.append((stamps, rng.normal(0, 100, (n, 2))))
+    width = max(len(r[0]) for r in rows)
+    stamps = np.full((len(rows), width), np.inf)
+    xy = np.zeros((len(rows), width, 2))
+    for i, (st, pts) in enumerate(rows):
+        stamps[i, : len(st)], xy[i, : len(st)] = st, pts
+    out, valid = resample_many(stamps, xy, grid, 0.05, 0.35)
+    for i, (st, pts) in enumerate(rows):
+        # reference: the scalar per-grid-time rule written out longhand
+        for t, g in enumerate(grid):
+            d = np.abs(st - g)
+            assert valid[i, t] == (d.min() <= 0.05)
+            if not valid[i, t]:
+                assert np.isnan(out[i, t]).all()
+                continue
+            after = np.flatnonzero(st >= g)
+            if len(after) and after[0] > 0 and 0 < st[after[0]] - st[after[0] - 1] <= 0.35:
+                r, l = after[0], after[0] - 1
+                w = (g - st[l]) / (st[r] - st[l])
+                np.testing.assert_allclose(out[i, t], pts[l] * (1 - w) + pts[r] * w, atol=1e-9)
+            else:
+                np.testing.assert_allclose(out[i, t], pts[int(np.argmin(d))], atol=1e-9)

@@ -16,10 +16,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from eqdrive_ros.data.records import Centerline
-from eqdrive_ros.geometry import arc_lengths, densify, points_at
+from eqdrive_ros.geometry import arc_lengths, densify
 
 DEFAULT_MAX_SPACING_M = 2.0
 MIN_LANE_POINTS = 2
+PRUNE_SLACK_M = 1e-6  # rounding margin of the exact candidate pruning in nearest_many
 
 
 @dataclass(frozen=True)
@@ -43,8 +44,26 @@ def clean_polyline(xy: np.ndarray) -> np.ndarray | None:
     return xy if len(xy) >= MIN_LANE_POINTS else None
 
 
+@dataclass(frozen=True)
+class LaneHits:
+    """The nearest lanes of F query points, best first; padded slots have lane = -1."""
+
+    lane: np.ndarray  # [F, count] int64 index into LaneMap.lanes, -1 = no lane
+    distance: np.ndarray  # [F, count] float64 metres (inf where padded)
+    arc: np.ndarray  # [F, count] float64 arc length of the closest point (0 where padded)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """[F, count] bool: slot holds a lane."""
+        return self.lane >= 0
+
+
 class LaneMap:
-    """Immutable index over a set of centerlines (build a new one when the map changes)."""
+    """Immutable index over a set of centerlines (build a new one when the map changes).
+
+    All lanes live in flat arrays (points, per-point arc length) so that queries for many
+    agents and windows of many lanes are single vectorised passes.
+    """
 
     def __init__(self, centerlines: Sequence[Centerline], max_spacing: float = DEFAULT_MAX_SPACING_M):
         self.lane_ids: list[str] = []
@@ -59,66 +78,128 @@ class LaneMap:
             self.lanes.append(xy)
             self.arcs.append(arc_lengths(xy))
         self.max_spacing = max_spacing
-        if self.lanes:
-            sizes = np.array([len(x) for x in self.lanes])
-            self._points = np.vstack(self.lanes)  # [P, 2]
-            self._lane_of = np.repeat(np.arange(len(self.lanes)), sizes)  # [P]
-            starts = np.cumsum(sizes) - sizes
-            # Index of the segment's start point; the last point of a lane starts none.
-            is_last = np.zeros(len(self._points), dtype=bool)
-            is_last[starts + sizes - 1] = True
-            self._is_last = is_last
-            self._start_of = np.repeat(starts, sizes)  # [P] first point index of its lane
-            self._tree = cKDTree(self._points)
-        else:
-            self._tree = None
+        self._tree = None
+        if not self.lanes:
+            return
+        sizes = np.array([len(x) for x in self.lanes])  # [nL]
+        self._points = np.vstack(self.lanes)  # [P, 2]
+        self._x, self._y = self._points[:, 0].copy(), self._points[:, 1].copy()  # [P] each
+        self._arc = np.concatenate(self.arcs)  # [P] arc length along its own lane
+        self._lane_of = np.repeat(np.arange(len(self.lanes)), sizes)  # [P]
+        self._lane_start = np.cumsum(sizes) - sizes  # [nL] first point index of each lane
+        self._lane_end = self._lane_start + sizes - 1  # [nL] last point index
+        self._lane_length = self._arc[self._lane_end]  # [nL]
+        # Arc lengths made strictly increasing across lanes, for one searchsorted over all.
+        shift = np.cumsum(self._lane_length + 1.0) - (self._lane_length + 1.0)  # [nL]
+        self._arc_global = self._arc + shift[self._lane_of]  # [P]
+        self._lane_shift = shift
+        is_last = np.zeros(len(self._points), dtype=bool)  # the last point of a lane starts no segment
+        is_last[self._lane_end] = True
+        self._is_last = is_last
+        self._start_of = np.repeat(self._lane_start, sizes)  # [P] first point index of its lane
+        self._tree = cKDTree(self._points)
 
     def __len__(self) -> int:
         return len(self.lanes)
 
-    def nearest(self, point: np.ndarray, count: int, radius: float) -> list[LaneHit]:
-        """The ``count`` lanes nearest to ``point`` ([2], map frame) within ``radius`` m.
-
-        Sorted by distance, ties by lane index (deterministic).
-        """
-        if self._tree is None or count <= 0:
-            return []
-        point = np.asarray(point, dtype=np.float64)
+    def nearest_many(self, points: np.ndarray, count: int, radius: float) -> LaneHits:
+        """The ``count`` lanes nearest to each of ``points`` ([F, 2], map frame) within
+        ``radius`` m, by exact point-to-segment distance; ties by lane index."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        n_query = len(points)
+        lane_out = np.full((n_query, max(count, 0)), -1, dtype=np.int64)
+        dist_out = np.full(lane_out.shape, np.inf)
+        arc_out = np.zeros(lane_out.shape)
+        if self._tree is None or count <= 0 or n_query == 0:
+            return LaneHits(lane_out, dist_out, arc_out)
         # A point of the polyline lies within max_spacing/2 of any closer segment point.
-        idx = np.asarray(self._tree.query_ball_point(point, radius + self.max_spacing), dtype=np.int64)
-        if idx.size == 0:
-            return []
+        found = self._tree.query_ball_point(points, radius + self.max_spacing, return_sorted=False)  # [F] lists
+        sizes = np.fromiter((len(f) for f in found), dtype=np.int64, count=n_query)
+        if sizes.sum() == 0:
+            return LaneHits(lane_out, dist_out, arc_out)
+        idx = np.concatenate([np.asarray(f, dtype=np.int64) for f in found])  # [C]
+        query = np.repeat(np.arange(n_query), sizes)  # [C]
+        nearby = np.flatnonzero(np.bincount(self._lane_of[idx], minlength=len(self.lanes)))  # [nN] ascending
+        local = np.zeros(len(self.lanes), dtype=np.int64)
+        local[nearby] = np.arange(len(nearby))
+        # Prune exactly: the closest segment of a lane (at distance d <= the lane's nearest
+        # vertex distance dv) has an endpoint within d + spacing/2, so only vertices within
+        # dv + spacing/2 can start or end it.
+        diff = self._points[idx] - points[query]
+        vdist = np.sqrt((diff * diff).sum(-1))  # [C]
+        key = query * len(nearby) + local[self._lane_of[idx]]  # [C] (query, nearby lane)
+        vbest = np.full(n_query * len(nearby), np.inf)
+        np.minimum.at(vbest, key, vdist)
+        keep = vdist <= vbest[key] + self.max_spacing / 2 + PRUNE_SLACK_M
+        idx, query = idx[keep], query[keep]
         # Candidate segments: those starting at a candidate point and those ending there.
-        starts = np.concatenate([idx[~self._is_last[idx]], idx[idx > self._start_of[idx]] - 1])
-        starts = np.unique(starts)
-        a = self._points[starts]  # [S, 2]
-        b = self._points[starts + 1]  # [S, 2]
-        ab = b - a
+        starts_a, starts_b = ~self._is_last[idx], idx > self._start_of[idx]
+        seg = np.concatenate([idx[starts_a], idx[starts_b] - 1])  # [S] segment start points
+        query = np.concatenate([query[starts_a], query[starts_b]])  # [S]
+        p = points[query]  # [S, 2]
+        a = self._points[seg]
+        ab = self._points[seg + 1] - a
         denom = np.maximum((ab * ab).sum(-1), 1e-12)
-        u = np.clip(((point - a) * ab).sum(-1) / denom, 0.0, 1.0)  # [S]
-        closest = a + ab * u[:, None]
-        diff = closest - point
+        u = np.clip(((p - a) * ab).sum(-1) / denom, 0.0, 1.0)  # [S]
+        diff = a + ab * u[:, None] - p
         dist = np.sqrt((diff * diff).sum(-1))  # [S]
-        lane = self._lane_of[starts]
-        # Best segment per lane: sort by (lane, dist) and keep the first of each lane.
-        order = np.lexsort((dist, lane))
-        lane, dist, starts, u = lane[order], dist[order], starts[order], u[order]
-        first = np.ones(len(lane), dtype=bool)
-        first[1:] = lane[1:] != lane[:-1]
-        lane, dist, starts, u = lane[first], dist[first], starts[first], u[first]
-        inside = dist <= radius
-        lane, dist, starts, u = lane[inside], dist[inside], starts[inside], u[inside]
-        order = np.lexsort((lane, dist))[:count]
-        hits = []
-        for k in order:
-            li = int(lane[k])
-            local = int(starts[k] - self._start_of[starts[k]])
-            arc = self.arcs[li]
-            hits.append(LaneHit(li, float(dist[k]), float(arc[local] + u[k] * (arc[local + 1] - arc[local]))))
-        return hits
+        lane = self._lane_of[seg]
+        # Best segment per (query, lane) by scatter-min into a dense [F, nearby lanes] table
+        # (no sort of the candidates): the smallest distance, ties to the lowest segment.
+        key = query * len(nearby) + local[lane]  # [S]
+        best = np.full(n_query * len(nearby), np.inf)
+        np.minimum.at(best, key, dist)
+        winner = dist == best[key]
+        best_seg = np.full(best.shape, np.iinfo(np.int64).max)
+        np.minimum.at(best_seg, key[winner], seg[winner])
+        best = best.reshape(n_query, len(nearby))  # [F, nN]
+        # Rank per query by (distance, lane): a stable sort keeps lane order on ties.
+        take = min(count, len(nearby))
+        order = np.argsort(best, axis=1, kind="stable")[:, :take]  # [F, take]
+        dist_top = np.take_along_axis(best, order, axis=1)
+        found = dist_top <= radius
+        rows = np.broadcast_to(np.arange(n_query)[:, None], order.shape)[found]
+        seg_top = best_seg.reshape(n_query, len(nearby))[rows, order[found]]  # [N]
+        a = self._points[seg_top]
+        ab = self._points[seg_top + 1] - a
+        denom = np.maximum((ab * ab).sum(-1), 1e-12)
+        u = np.clip(((points[rows] - a) * ab).sum(-1) / denom, 0.0, 1.0)
+        lane_out[:, :take][found] = nearby[order[found]]
+        dist_out[:, :take][found] = dist_top[found]
+        arc_out[:, :take][found] = self._arc[seg_top] + u * (self._arc[seg_top + 1] - self._arc[seg_top])
+        return LaneHits(lane_out, dist_out, arc_out)
+
+    def nearest(self, point: np.ndarray, count: int, radius: float) -> list[LaneHit]:
+        """The ``count`` lanes nearest to one ``point`` ([2]) within ``radius`` m, best first."""
+        hits = self.nearest_many(np.asarray(point, dtype=np.float64)[None], count, radius)
+        return [LaneHit(int(li), float(d), float(s))
+                for li, d, s in zip(hits.lane[0], hits.distance[0], hits.arc[0]) if li >= 0]
+
+    def windows(self, lane: np.ndarray, arc_from: np.ndarray, arc_to: np.ndarray, num_points: int) -> np.ndarray:
+        """Resample lanes between arc lengths (clipped to each lane): [N] each -> [N, num_points, 2].
+
+        Point k of window n lies at arc length lo + (hi - lo)·k/(num_points - 1), clamped to
+        the lane (a window beyond an end collapses onto it).
+        """
+        lane = np.asarray(lane, dtype=np.int64).reshape(-1)
+        if lane.size == 0:
+            return np.zeros((0, num_points, 2))
+        lo = np.maximum(np.asarray(arc_from, dtype=np.float64).reshape(-1), 0.0)  # [N]
+        hi = np.minimum(np.asarray(arc_to, dtype=np.float64).reshape(-1), self._lane_length[lane])
+        frac = np.linspace(0.0, 1.0, num_points)  # [K]
+        length = self._lane_length[lane][:, None]  # [N, 1]
+        s = np.clip(lo[:, None] + (hi - lo)[:, None] * frac, 0.0, length)  # [N, K] arc along the lane
+        # Segment j of the lane with arc[j] <= s < arc[j + 1] (the last segment at its end).
+        j = np.searchsorted(self._arc_global, s + self._lane_shift[lane][:, None], side="right") - 1
+        j = np.clip(j, self._lane_start[lane][:, None], self._lane_end[lane][:, None] - 1)  # [N, K]
+        s0 = self._arc[j]
+        t = (s - s0) / (self._arc[j + 1] - s0)  # [N, K] position within the segment
+        out = np.empty(s.shape + (2,))  # [N, K, 2]
+        for axis, coord in enumerate((self._x, self._y)):  # 1-D gathers are much faster than 2-D
+            c0 = coord[j]
+            out[..., axis] = c0 + t * (coord[j + 1] - c0)
+        return out
 
     def window(self, lane: int, arc_from: float, arc_to: float, num_points: int) -> np.ndarray:
-        """Resample the lane between two arc lengths (clipped to the lane) to [num_points, 2]."""
-        arc = self.arcs[lane]
-        xy = self.lanes[lane]
-        return points_at(xy, np.linspace(max(arc_from, 0.0), min(arc_to, arc[-1]), num_points), arc)
+        """Resample one lane between two arc lengths (clipped to the lane) to [num_points, 2]."""
+        return self.windows(np.array([lane]), np.array([arc_from]), np.array([arc_to]), num_points)[0]

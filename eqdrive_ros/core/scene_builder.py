@@ -142,18 +142,19 @@ class SceneBuilder:
             order = np.pad(order, ((0, 0), (0, cfg.num_agents - count)), constant_values=-1)
         return order.astype(np.int64)
 
-    def lanes_for(self, lane_map: LaneMap | None, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The L nearest lane windows around ``point``: ([L, K, 2] float64 map frame, [L] mask)."""
+    def lanes_for(self, lane_map: LaneMap | None, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The L nearest lane windows around each of ``points`` [B, 2], all in one pass:
+        ([B, L, K, 2] float64 map frame, 0 where masked; [B, L] mask)."""
         cfg = self.cfg
-        lanes = np.zeros((cfg.num_lanes, cfg.lane_points, 2), dtype=np.float64)
-        mask = np.zeros(cfg.num_lanes, dtype=bool)
-        if lane_map is None:
-            return lanes, mask
-        for slot, hit in enumerate(lane_map.nearest(point, cfg.num_lanes, cfg.lane_radius_m)):
-            lanes[slot] = lane_map.window(
-                hit.lane, hit.arc - cfg.lane_behind_m, hit.arc + cfg.lane_ahead_m, cfg.lane_points
-            )
-            mask[slot] = True
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        lanes = np.zeros((len(points), cfg.num_lanes, cfg.lane_points, 2), dtype=np.float64)
+        if lane_map is None or len(lane_map) == 0:
+            return lanes, np.zeros((len(points), cfg.num_lanes), dtype=bool)
+        hits = lane_map.nearest_many(points, cfg.num_lanes, cfg.lane_radius_m)  # [B, L]
+        mask = hits.mask
+        arc = hits.arc[mask]  # [N]
+        lanes[mask] = lane_map.windows(hits.lane[mask], arc - cfg.lane_behind_m, arc + cfg.lane_ahead_m,
+                                       cfg.lane_points)  # [N, K, 2]
         return lanes, mask
 
     def build(
@@ -173,12 +174,8 @@ class SceneBuilder:
         centred = window.xy[safe] - origin[:, None, None, :]  # [B, A, T_in, 2] float64
         agents = np.where(mask[..., None], centred, 0.0).astype(np.float32)
 
-        lanes = np.zeros((len(focal), cfg.num_lanes, cfg.lane_points, 2), dtype=np.float32)
-        lane_mask = np.zeros((len(focal), cfg.num_lanes), dtype=bool)
-        for b in range(len(focal)):
-            xy, m = self.lanes_for(lane_map, origin[b])
-            lanes[b] = np.where(m[:, None, None], xy - origin[b], 0.0)
-            lane_mask[b] = m
+        lane_xy, lane_mask = self.lanes_for(lane_map, origin)  # [B, L, K, 2] map frame, [B, L]
+        lanes = np.where(lane_mask[..., None, None], lane_xy - origin[:, None, None, :], 0.0).astype(np.float32)
 
         future = future_mask = None
         if window.future is not None and window.future_valid is not None:

@@ -156,39 +156,55 @@ class TrackBuffer:
         t0 = self._seconds(t0_ns)
         grid = t0 - cfg.step_s * np.arange(cfg.history_steps - 1, -1, -1, dtype=np.float64)  # [T]
         ids = list(self._tracks)
-        xy = np.full((len(ids), cfg.history_steps, 2), np.nan)
-        valid = np.zeros((len(ids), cfg.history_steps), dtype=bool)
-        horizon = t0 + cfg.tolerance_s
-        for i, tid in enumerate(ids):
-            tr = self._tracks[tid]
-            stamps = np.asarray(tr.stamps)
-            keep = stamps <= horizon
-            if not keep.any():
-                continue
-            stamps = stamps[keep]
-            pts = np.asarray(tr.xy)[keep]
-            xy[i], valid[i] = resample(stamps, pts, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
-        return AgentWindow(ids, xy, valid)
+        counts = np.fromiter((len(tr.stamps) for tr in self._tracks.values()), dtype=np.int64, count=len(ids))
+        width = int(counts.max()) if len(ids) else 0
+        stamps = np.full((len(ids), width), np.inf)  # [N, M] padded with +inf (sorted rows)
+        xy = np.zeros((len(ids), width, 2))  # [N, M, 2]
+        for i, tr in enumerate(self._tracks.values()):
+            stamps[i, : counts[i]] = tr.stamps
+            xy[i, : counts[i]] = tr.xy
+        stamps[stamps > t0 + cfg.tolerance_s] = np.inf  # observations after t0 do not count
+        grid_xy, valid = resample_many(stamps, xy, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
+        return AgentWindow(ids, grid_xy, valid)
 
 
-def resample(stamps: np.ndarray, xy: np.ndarray, grid: np.ndarray, tolerance: float, max_gap: float) -> tuple[np.ndarray, np.ndarray]:
-    """Observations (sorted stamps [n], xy [n, 2]) -> grid positions [T, 2] and mask [T].
+def resample_many(stamps: np.ndarray, xy: np.ndarray, grid: np.ndarray, tolerance: float,
+                  max_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Observations of N tracks -> grid positions [N, T, 2] and mask [N, T].
 
+    stamps: [N, M] sorted per row, padded at the end with +inf; xy: [N, M, 2].
     A grid time is valid when an observation lies within ``tolerance``; its position is
     interpolated linearly between the bracketing observations when they are at most
     ``max_gap`` apart, else it is the nearest observation.
     """
-    right = np.searchsorted(stamps, grid)  # first observation at or after each grid time
-    left = np.clip(right - 1, 0, len(stamps) - 1)
-    right_c = np.clip(right, 0, len(stamps) - 1)
-    d_left = np.abs(grid - stamps[left])
-    d_right = np.abs(stamps[right_c] - grid)
+    n_tracks, n_grid = len(stamps), len(grid)
+    count = np.isfinite(stamps).sum(axis=1)[:, None]  # [N, 1] real observations per track
+    if stamps.shape[1] == 0:
+        return np.full((n_tracks, n_grid, 2), np.nan), np.zeros((n_tracks, n_grid), dtype=bool)
+    last = np.maximum(count - 1, 0)
+    right = (stamps[:, :, None] < grid[None, None, :]).sum(axis=1)  # [N, T] first obs at/after
+    left = np.minimum(np.maximum(right - 1, 0), last)
+    right_c = np.minimum(right, last)
+    s_left = np.take_along_axis(stamps, left, axis=1)  # [N, T]
+    s_right = np.take_along_axis(stamps, right_c, axis=1)
+    with np.errstate(invalid="ignore"):
+        d_left = np.abs(grid - s_left)
+        d_right = np.abs(s_right - grid)
+        valid = (np.minimum(d_left, d_right) <= tolerance) & (count > 0)
+        gap = s_right - s_left
+        interp = (right > 0) & (right < count) & (gap > 0) & (gap <= max_gap)
+        w = np.where(interp, (grid - s_left) / np.where(interp, gap, 1.0), 0.0)[..., None]  # [N, T, 1]
     nearest = np.where(d_left <= d_right, left, right_c)
-    valid = np.minimum(d_left, d_right) <= tolerance
-    gap = stamps[right_c] - stamps[left]
-    interp = (right > 0) & (right < len(stamps)) & (gap > 0) & (gap <= max_gap)
-    w = np.where(interp, (grid - stamps[left]) / np.where(gap > 0, gap, 1.0), 0.0)[:, None]
-    lin = xy[left] * (1.0 - w) + xy[right_c] * w
-    out = np.where(interp[:, None], lin, xy[nearest])
+    xy_left = np.take_along_axis(xy, left[..., None], axis=1)  # [N, T, 2]
+    xy_right = np.take_along_axis(xy, right_c[..., None], axis=1)
+    lin = xy_left * (1.0 - w) + xy_right * w
+    out = np.where(interp[..., None], lin, np.take_along_axis(xy, nearest[..., None], axis=1))
     out[~valid] = np.nan
     return out, valid
+
+
+def resample(stamps: np.ndarray, xy: np.ndarray, grid: np.ndarray, tolerance: float, max_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """One track: sorted stamps [n], xy [n, 2] -> grid positions [T, 2] and mask [T]."""
+    out, valid = resample_many(np.asarray(stamps, dtype=np.float64)[None], np.asarray(xy, dtype=np.float64)[None],
+                               grid, tolerance, max_gap)
+    return out[0], valid[0]

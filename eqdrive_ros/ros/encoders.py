@@ -14,9 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import struct
+
 import numpy as np
 
-from eqdrive_ros.ros.cdr import CdrWriter
+from eqdrive_ros.ros.cdr import HEADER_SIZE, CdrWriter
 
 NS_PER_S = 1_000_000_000
 MARKER_LINE_STRIP = 4
@@ -86,25 +88,45 @@ def encode_paths(xy: np.ndarray, stamp_ns: int, step_ns: int, frame_id: str) -> 
 
 
 
-def _marker(w: CdrWriter, stamp_ns: int, frame_id: str, ns: str, marker_id: int, action: int,
-            points: np.ndarray | None, rgba: tuple[float, float, float, float], width: float,
-            lifetime_ns: int, text: str) -> None:
+def _marker_head(w: CdrWriter, stamp_ns: int, frame_id: str, ns: str, marker_id: int, action: int) -> None:
+    """Marker fields before the pose: header, ns, id, type, action (4-byte aligned only)."""
     w.header(stamp_ns, frame_id)
     w.string(ns)
     w.i32(marker_id)
     w.i32(MARKER_LINE_STRIP)
     w.i32(action)
+
+
+@dataclass(frozen=True)
+class _BodyLayout:
+    """Where the per-marker values sit in a marker body (byte offsets from its start)."""
+
+    alpha: int
+    points: int
+    text: int
+    size: int  # unpadded length
+
+
+def _marker_body(w: CdrWriter, points: np.ndarray | None, rgba: tuple[float, float, float, float],
+                 width: float, lifetime_ns: int, text: str) -> _BodyLayout:
+    """Marker fields from the pose on. Starts 8-byte aligned, so its bytes do not depend
+    on where in the message it is written: one template serves every marker of a cycle."""
+    start = w.offset
     w.f64s(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # pose: identity
     w.f64s(width, 0.0, 0.0)  # scale
     w.f32s(*rgba)  # color
+    alpha_at = w.offset - 4
     w.time(lifetime_ns)  # lifetime (Duration)
     w.boolean(False)  # frame_locked
     if points is None:
         w.u32(0)
+        points_at = w.offset
     else:
         w.u32(len(points))
         pts = np.zeros((len(points), 3), dtype="<f8")
         pts[:, :2] = points
+        w.align(8)
+        points_at = w.offset
         w.f64_array(pts)
     w.u32(0)  # colors
     w.string("")  # texture_resource
@@ -113,14 +135,23 @@ def _marker(w: CdrWriter, stamp_ns: int, frame_id: str, ns: str, marker_id: int,
     w.u32(0)  # texture.data
     w.u32(0)  # uv_coordinates
     w.string(text)
+    text_at = w.offset - len(text.encode("utf-8")) - 1
     w.string("")  # mesh_resource
     w.string("")  # mesh_file.filename
     w.u32(0)  # mesh_file.data
     w.boolean(False)  # mesh_use_embedded_materials
+    return _BodyLayout(alpha_at - start, points_at - start, text_at - start, w.offset - start)
 
 
 def probability_text(p: float) -> str:
     return f"{p:.4f}"
+
+
+def marker_alpha(probs: np.ndarray, style: MarkerStyle) -> np.ndarray:
+    """Colour alpha from probability: min_alpha + (1 - min_alpha)·p, p clipped to [0, 1]
+    (a non-finite p draws at min_alpha)."""
+    p = np.clip(np.nan_to_num(np.asarray(probs, dtype=np.float64), nan=0.0), 0.0, 1.0)
+    return style.min_alpha + (1.0 - style.min_alpha) * p
 
 
 def encode_prediction_markers(
@@ -131,18 +162,69 @@ def encode_prediction_markers(
 
     xy: [A, H, n, 2] map frame (poses[0] = current pose); probs: [A, H], modes ranked.
     ns = track id, id = rank, text = probability, alpha grows with probability.
+
+    The bodies of all markers (pose onwards: colour, points, text) share one layout and are
+    written in one numpy pass; per marker only the short head (header, ns, id) is joined.
     """
     style = style or MarkerStyle()
     xy = np.asarray(xy, dtype=np.float64)
+    probs = np.asarray(probs, dtype=np.float64)
     n_agents, n_modes = probs.shape
+    n_markers = n_agents * n_modes
     w = CdrWriter()
-    w.u32(1 + n_agents * n_modes)
-    _marker(w, stamp_ns, frame_id, "", 0, MARKER_DELETEALL, None, (0.0, 0.0, 0.0, 0.0), 0.0, 0, "")
+    w.u32(1 + n_markers)
+    _marker_head(w, stamp_ns, frame_id, "", 0, MARKER_DELETEALL)
+    _marker_body(w, None, (0.0, 0.0, 0.0, 0.0), 0.0, 0, "")
+    if n_markers == 0:
+        return w.bytes()
+    texts = [probability_text(float(p)).encode("ascii") for p in probs.reshape(-1)]
+    if len({len(t) for t in texts}) != 1:  # e.g. a NaN: lay each marker out on its own
+        return _encode_markers_one_by_one(w, track_ids, xy, probs, stamp_ns, frame_id, style)
+    n_points, text_len = xy.shape[2], len(texts[0])
+    tw = CdrWriter()  # one body with placeholders, at an 8-aligned offset (0)
+    at = _marker_body(tw, np.zeros((n_points, 2)), (*style.rgb, 0.0), style.line_width_m,
+                      style.lifetime_ns, "x" * text_len)
+    size = at.size + (-at.size) % 4  # the next marker's head is 4-aligned
+    template = np.zeros(size, dtype=np.uint8)
+    template[: at.size] = np.frombuffer(tw.bytes(), dtype=np.uint8)[HEADER_SIZE:]
+    bodies = np.tile(template, (n_markers, 1))  # [M, size]
+    alpha = marker_alpha(probs.reshape(-1), style)
+    bodies[:, at.alpha : at.alpha + 4] = alpha.astype("<f4").view(np.uint8).reshape(n_markers, 4)
+    pts = np.zeros((n_markers, n_points, 3), dtype="<f8")
+    pts[..., :2] = xy.reshape(n_markers, n_points, 2)
+    bodies[:, at.points : at.points + 24 * n_points] = pts.view(np.uint8).reshape(n_markers, -1)
+    bodies[:, at.text : at.text + text_len] = np.frombuffer(b"".join(texts), dtype=np.uint8).reshape(n_markers, -1)
+    body_bytes = bodies.tobytes()
+
+    head = CdrWriter()  # header bytes shared by all markers, written at a 4-aligned offset
+    head.header(stamp_ns, frame_id)
+    head.align(4)
+    header_bytes = head.bytes()[HEADER_SIZE:]
+    mode_bytes = [struct.pack("<iii", h, MARKER_LINE_STRIP, MARKER_ADD) for h in range(n_modes)]
+    out = [w.bytes(), b"\x00" * ((-w.offset) % 4)]
+    offset = w.offset + (-w.offset) % 4  # relative to the alignment origin
+    m = 0
+    for tid in track_ids:
+        data = tid.encode("utf-8")
+        ns_bytes = struct.pack("<I", len(data) + 1) + data + b"\x00" * (1 + (-(len(data) + 1)) % 4)
+        for h in range(n_modes):
+            offset += len(header_bytes) + len(ns_bytes) + 12
+            pad = b"\x00" * ((-offset) % 8)
+            offset += len(pad) + size
+            out += (header_bytes, ns_bytes, mode_bytes[h], pad, body_bytes[m * size : (m + 1) * size])
+            m += 1
+    joined = b"".join(out)
+    return joined[: len(joined) - (size - at.size)]  # the message ends at the last byte
+
+
+def _encode_markers_one_by_one(w: CdrWriter, track_ids: list[str], xy: np.ndarray, probs: np.ndarray,
+                               stamp_ns: int, frame_id: str, style: MarkerStyle) -> bytes:
     r, g, b = style.rgb
     for a, tid in enumerate(track_ids):
-        for h in range(n_modes):
+        for h in range(probs.shape[1]):
             p = float(probs[a, h])
-            alpha = style.min_alpha + (1.0 - style.min_alpha) * min(max(p, 0.0), 1.0)
-            _marker(w, stamp_ns, frame_id, tid, h, MARKER_ADD, xy[a, h], (r, g, b, alpha),
-                    style.line_width_m, style.lifetime_ns, probability_text(p))
+            alpha = float(marker_alpha(np.array([p]), style)[0])
+            _marker_head(w, stamp_ns, frame_id, tid, h, MARKER_ADD)
+            _marker_body(w, xy[a, h], (r, g, b, alpha), style.line_width_m, style.lifetime_ns,
+                         probability_text(p))
     return w.bytes()
