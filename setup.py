@@ -31,6 +31,7 @@ CONSOLE_SCRIPTS = {
     "eqdrive-train": "eqdrive_ros.train:main",
     "eqdrive-eval": "eqdrive_ros.evaluate:main",
     "eqdrive-plot": "eqdrive_ros.plot:main",
+    "eqdrive-bag": "eqdrive_ros.bags.cli:main",
     "predictor": "eqdrive_ros.ros.node:main",
 }
 

@@ -85,7 +85,7 @@ def rclpy_markers(ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_ns: i
             m.scale.x = 0.25
             m.color.r, m.color.g, m.color.a = 1.0, 0.55, float(0.15 + 0.85 * probs[a, h])
             m.points = [Point(x=float(x), y=float(y)) for x, y in xy[a, h]]
-            m.text = f"{probs[a, h]:.4f}"
+            m.text = f"{probs[a, h]:.6f}"
             arr.markers.append(m)
     return serialize_message(arr)
 

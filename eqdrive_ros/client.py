@@ -46,7 +46,8 @@ class Predictions:
         return len(self.track_ids)
 
 
-def _stamp_ns(stamp: Any) -> int:
+def stamp_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
@@ -83,4 +84,4 @@ def decode_predictions(msg: Any) -> Predictions:
                 probs[a, h] = float(m.text)
             except ValueError:
                 raise PredictionFormatError(f"agent {tid!r} rank {h}: text {m.text!r} is not a probability") from None
-    return Predictions(_stamp_ns(strips[0].header.stamp), frame, ids, xy, probs)
+    return Predictions(stamp_ns(strips[0].header.stamp), frame, ids, xy, probs)

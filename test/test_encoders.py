@@ -60,7 +60,7 @@ def reference_markers(ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_n
             p = float(probs[a, h])
             m.color.a = style.min_alpha + (1 - style.min_alpha) * (min(max(p, 0.0), 1.0) if p == p else 0.0)
             m.points = [Point(x=float(x), y=float(y)) for x, y in xy[a, h]]
-            m.text = f"{probs[a, h]:.4f}"
+            m.text = f"{probs[a, h]:.6f}"
             arr.markers.append(m)
     return serialize_message(arr)
 
@@ -106,7 +106,7 @@ def test_markers_match_rclpy_bytes_for_every_alignment(frame: str) -> None:
     assert back.markers[0].action == Marker.DELETEALL
     m = back.markers[1 + 9 * 6 + 2]  # the non-ASCII id, rank 2
     assert (m.ns, m.id, m.type, m.header.frame_id) == ("é-ü-ß-9", 2, Marker.LINE_STRIP, frame)
-    assert m.text == f"{probs[9, 2]:.4f}"
+    assert m.text == f"{probs[9, 2]:.6f}"
     got = np.array([[p.x, p.y] for p in m.points])
     np.testing.assert_array_equal(got, xy[9, 2])
 

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from eqdrive_ros.data.records import Centerline
-from eqdrive_ros.geometry import arc_lengths, densify
+from eqdrive_ros.geometry import arc_lengths, densify_many
 
 DEFAULT_MAX_SPACING_M = 2.0
 MIN_LANE_POINTS = 2
@@ -69,14 +69,14 @@ class LaneMap:
         self.lane_ids: list[str] = []
         self.lanes: list[np.ndarray] = []  # each [m, 2] float64, densified
         self.arcs: list[np.ndarray] = []  # each [m] cumulative arc length
+        cleaned = []
         for cl in centerlines:
             xy = clean_polyline(cl.xy)
-            if xy is None:
-                continue
-            xy = densify(xy, max_spacing)
-            self.lane_ids.append(cl.lane_id)
-            self.lanes.append(xy)
-            self.arcs.append(arc_lengths(xy))
+            if xy is not None:
+                self.lane_ids.append(cl.lane_id)
+                cleaned.append(xy)
+        self.lanes = densify_many(cleaned, max_spacing)  # one vectorised pass over all lanes
+        self.arcs = [arc_lengths(xy) for xy in self.lanes]
         self.max_spacing = max_spacing
         self._tree = None
         if not self.lanes:
@@ -101,6 +101,19 @@ class LaneMap:
 
     def __len__(self) -> int:
         return len(self.lanes)
+
+    def lanes_near(self, points: np.ndarray, radius: float) -> np.ndarray:
+        """Indices (ascending) of the lanes with a (densified) point within ``radius`` m of
+        any of ``points`` [P, 2]; radius r + max_spacing covers every lane within r."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if self._tree is None or len(points) == 0:
+            return np.zeros(0, dtype=np.int64)
+        lo, hi = points.min(axis=0) - radius, points.max(axis=0) + radius
+        cand = np.flatnonzero(((self._points >= lo) & (self._points <= hi)).all(axis=1))  # in the box
+        if cand.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        dist, _ = cKDTree(points).query(self._points[cand], k=1, distance_upper_bound=radius)
+        return np.unique(self._lane_of[cand[dist <= radius]])
 
     def nearest_many(self, points: np.ndarray, count: int, radius: float) -> LaneHits:
         """The ``count`` lanes nearest to each of ``points`` ([F, 2], map frame) within

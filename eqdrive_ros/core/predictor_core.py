@@ -121,6 +121,20 @@ class PredictorCore:
             return None
         return newest
 
+    def tick(self, now_ns: int) -> CycleResult | None:
+        """One timer tick at clock time ``now``: the forecast at t0 = the newest observation,
+        or None when there is nothing to predict (publish an empty result then).
+
+        The node's timer and the offline bag replay both call exactly this. A clock that
+        went back by more than a step (a bag looped) predicts at ``now``, which makes
+        :meth:`step` clear all buffers.
+        """
+        step_ns = int(round(self.cfg.step_s * NS_PER_S))
+        t0 = self.prediction_time(now_ns)
+        if self.last_t0_ns is not None and now_ns < self.last_t0_ns - step_ns:
+            t0 = now_ns
+        return None if t0 is None else self.step(t0)
+
     def step(self, t0_ns: int) -> CycleResult:
         """Predict every track seen at t0 with enough history, in ONE batched forward."""
         tick = time.perf_counter()

@@ -13,6 +13,7 @@ Tests check every byte decodes, with rclpy's own deserializer, to the intended m
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import struct
 
@@ -144,7 +145,7 @@ def _marker_body(w: CdrWriter, points: np.ndarray | None, rgba: tuple[float, flo
 
 
 def probability_text(p: float) -> str:
-    return f"{p:.4f}"
+    return f"{p:.6f}"
 
 
 def marker_alpha(probs: np.ndarray, style: MarkerStyle) -> np.ndarray:
@@ -227,4 +228,89 @@ def _encode_markers_one_by_one(w: CdrWriter, track_ids: list[str], xy: np.ndarra
             _marker_head(w, stamp_ns, frame_id, tid, h, MARKER_ADD)
             _marker_body(w, xy[a, h], (r, g, b, alpha), style.line_width_m, style.lifetime_ns,
                          probability_text(p))
+    return w.bytes()
+
+
+class CycleResultLike(Protocol):
+    """What :func:`encode_result` reads (PredictorCore's CycleResult)."""
+
+    stamp_ns: int
+    track_ids: list[str]
+    xy: np.ndarray  # [A, H, n, 2] map frame, poses[0] = current
+    probs: np.ndarray  # [A, H]
+
+
+def encode_result(result: CycleResultLike | None, now_ns: int, step_ns: int, frame_id: str,
+                  with_paths: bool = True) -> tuple[list[bytes], bytes]:
+    """One cycle's outputs, serialized: (Paths, MarkerArray). ``result`` None = nothing to
+    predict: no Paths and a DELETEALL-only MarkerArray stamped ``now``. The node and the
+    offline bag replay both publish/record exactly this."""
+    if result is None:
+        return [], encode_prediction_markers([], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)), now_ns, frame_id)
+    n_poses = result.xy.shape[2]
+    paths = encode_paths(result.xy.reshape(-1, n_poses, 2), result.stamp_ns, step_ns, frame_id) if with_paths else []
+    return paths, encode_prediction_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, frame_id)
+
+
+def encode_odometry_track(stamps_ns: np.ndarray, frame_id: str, child_frame_id: str, xy: np.ndarray,
+                          yaw: np.ndarray, speed: np.ndarray) -> list[bytes]:
+    """nav_msgs/Odometry messages of one track, serialized: one per stamp [n].
+
+    pose = (x, y, 0) with the heading ``yaw`` [n]; twist in the child (body) frame as
+    REP 105 has it: linear.x = ``speed`` [n]; covariances zero. Every message of a track
+    has the same layout, so one template is filled with numpy.
+    """
+    stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+    w = CdrWriter()
+    w.header(0, frame_id)
+    w.string(child_frame_id)
+    w.align(8)
+    values_at = len(w.buf)
+    w.f64s(*([0.0] * (7 + 36 + 6 + 36)))  # pose, pose covariance, twist, twist covariance
+    template = np.frombuffer(w.bytes(), dtype=np.uint8)
+    n = len(stamps_ns)
+    if n == 0:
+        return []
+    buf = np.tile(template, (n, 1))  # [n, size]
+    sec, nsec = np.divmod(stamps_ns, NS_PER_S)
+    stamp = np.empty((n, 2), dtype="<u4")
+    stamp[:, 0] = sec.astype("<i4").view("<u4")
+    stamp[:, 1] = nsec
+    buf[:, HEADER_SIZE : HEADER_SIZE + 8] = stamp.view(np.uint8).reshape(n, 8)
+    vals = np.zeros((n, 7 + 36 + 6), dtype="<f8")  # up to the twist's linear/angular part
+    vals[:, 0:2] = xy
+    vals[:, 5] = np.sin(np.asarray(yaw) / 2)
+    vals[:, 6] = np.cos(np.asarray(yaw) / 2)
+    vals[:, 43] = speed  # twist.twist.linear.x
+    buf[:, values_at : values_at + vals.shape[1] * 8] = vals.view(np.uint8).reshape(n, -1)
+    return [row.tobytes() for row in buf]
+
+
+def encode_clock(stamp_ns: int) -> bytes:
+    """rosgraph_msgs/Clock."""
+    w = CdrWriter()
+    w.time(stamp_ns)
+    return w.bytes()
+
+
+def encode_string(text: str) -> bytes:
+    """std_msgs/String."""
+    w = CdrWriter()
+    w.string(text)
+    return w.bytes()
+
+
+def encode_line_strips(keys: list[tuple[str, int]], polylines: list[np.ndarray], stamp_ns: int, frame_id: str,
+                       texts: list[str] | None = None, width_m: float = 0.2,
+                       rgba: tuple[float, float, float, float] = (0.6, 0.6, 0.6, 1.0)) -> bytes:
+    """A visualization_msgs/MarkerArray that replaces a set of polylines: DELETEALL, then
+    one LINE_STRIP ADD per (ns, id) key with its [n_i, 2] points (the centerline format
+    the node reads). ``texts`` (optional) is carried per marker, e.g. the source lane id."""
+    w = CdrWriter()
+    w.u32(1 + len(keys))
+    _marker_head(w, stamp_ns, frame_id, "", 0, MARKER_DELETEALL)
+    _marker_body(w, None, (0.0, 0.0, 0.0, 0.0), 0.0, 0, "")
+    for i, ((ns, marker_id), xy) in enumerate(zip(keys, polylines)):
+        _marker_head(w, stamp_ns, frame_id, ns, marker_id, MARKER_ADD)
+        _marker_body(w, np.asarray(xy, dtype=np.float64), rgba, width_m, 0, texts[i] if texts else "")
     return w.bytes()

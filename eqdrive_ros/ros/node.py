@@ -16,7 +16,6 @@ import logging
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,16 +27,18 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from visualization_msgs.msg import Marker, MarkerArray
+from visualization_msgs.msg import MarkerArray
 
-from eqdrive_ros.core.predictor_core import CoreConfig, PredictorCore
+from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, core_config
+from eqdrive_ros.core.predictor_core import CycleResult, PredictorCore
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
 from eqdrive_ros.resources import default_model_path
-from eqdrive_ros.ros.encoders import encode_paths, encode_prediction_markers
+from eqdrive_ros.ros.encoders import encode_result
+from eqdrive_ros.ros.inputs import apply_centerlines, stamp_ns
 
-NODE_NAME = "eqdrive_predictor"
+
 TRACKS_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 LANES_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -48,28 +49,6 @@ LATENCY_WINDOW = 100
 
 class StartupError(Exception):
     """The node cannot start (bad parameter, missing model); the message says why."""
-
-
-@dataclass(frozen=True)
-class Param:
-    name: str
-    default: object
-    description: str
-    low: float | None = None
-    high: float | None = None
-
-
-PARAMS = (
-    Param("model_path", "", "EqDrive checkpoint; empty = the shipped share/eqdrive_ros/models/eqdrive_av1.pt"),
-    Param("frame_id", "map", "the fixed frame: inputs in any other frame are dropped, outputs use it"),
-    Param("rate_hz", 10.0, "prediction cycles per second", 0.1, 50.0),
-    Param("history_steps", 20, "observed 0.1 s steps fed to the model (must match the model's t_in)", 2, 200),
-    Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
-    Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 1, 100_000),
-    Param("max_agents", 128, "agents predicted per cycle at most (the most recently seen first)", 1, 4096),
-    Param("lane_search_radius_m", 50.0, "centerlines farther than this from an agent are ignored", 1.0, 1000.0),
-    Param("torch_threads", 2, "torch CPU threads (0 = torch default)", 0, 256),
-)
 
 
 def _descriptor(p: Param) -> ParameterDescriptor:
@@ -87,10 +66,6 @@ def _descriptor(p: Param) -> ParameterDescriptor:
     else:
         d.type = ParameterType.PARAMETER_STRING
     return d
-
-
-def stamp_ns(stamp) -> int:  # builtin_interfaces/Time
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 class PredictorNode(Node):
@@ -117,10 +92,7 @@ class PredictorNode(Node):
         if values["history_steps"] != t_in:
             raise StartupError(f"history_steps={values['history_steps']} but the model {model_path} "
                                f"was trained with {t_in} steps; set history_steps: {t_in}")
-        self.core = PredictorCore(forecaster, CoreConfig(
-            frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
-            max_tracks=values["max_tracks"], max_agents=values["max_agents"],
-            lane_search_radius_m=values["lane_search_radius_m"]))
+        self.core = PredictorCore(forecaster, core_config(values))
         self.step_ns = 100_000_000
         self.frame_id = values["frame_id"]
         self.create_subscription(Odometry, "~/input/tracks", self._on_track, TRACKS_QOS)
@@ -152,18 +124,8 @@ class PredictorNode(Node):
             self._warn(f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
 
     def _on_centerlines(self, msg: MarkerArray) -> None:
-        for m in msg.markers:
-            if m.action == Marker.DELETEALL:
-                self.core.clear_lanes()
-            elif m.action == Marker.DELETE:
-                self.core.delete_lane(m.ns, m.id)
-            elif m.action == Marker.ADD and m.type == Marker.LINE_STRIP:
-                pts = np.array([(q.x, q.y) for q in m.points], dtype=np.float64).reshape(-1, 2)
-                if not self.core.set_lane(m.ns, m.id, pts, m.header.frame_id):
-                    self._warn(f"dropping centerline markers (counts by reason: {dict(self.core.dropped)})")
-            else:
-                self.core.drop("unsupported_marker")
-                self._warn(f"ignoring marker {m.ns}/{m.id}: only LINE_STRIP ADD, DELETE and DELETEALL are used")
+        for problem in apply_centerlines(self.core, msg):
+            self._warn(problem)
 
     # --- the cycle ---------------------------------------------------------------
     def _on_tick(self) -> None:
@@ -173,13 +135,7 @@ class PredictorNode(Node):
             return
         start = time.perf_counter()
         now_ns = self.get_clock().now().nanoseconds
-        t0 = self.core.prediction_time(now_ns)
-        if self.core.last_t0_ns is not None and now_ns < self.core.last_t0_ns - self.step_ns:
-            t0 = now_ns  # the clock jumped back (bag loop): step() clears the buffers
-        if t0 is None:
-            self._publish_empty(now_ns)
-        else:
-            self._publish(self.core.step(t0))
+        self._publish(self.core.tick(now_ns), now_ns)
         wall = time.perf_counter() - start
         self._latencies.append(wall * 1e3)
         self._cycle_walls.append(time.monotonic())
@@ -188,22 +144,18 @@ class PredictorNode(Node):
             self._skip_next = True
             self._warn(f"cycle took {wall * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms: skipping a tick")
 
-    def _publish_empty(self, now_ns: int) -> None:
-        self.markers_pub.publish(encode_prediction_markers([], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)), now_ns, self.frame_id))
-        self.last_agents = 0
-
-    def _publish(self, result) -> None:
+    def _publish(self, result: CycleResult | None, now_ns: int) -> None:
         t = time.perf_counter()
-        n_agents, n_modes, n_poses, _ = result.xy.shape
-        paths = encode_paths(result.xy.reshape(-1, n_poses, 2), result.stamp_ns, self.step_ns, self.frame_id)
-        markers = encode_prediction_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, self.frame_id)
+        paths, markers = encode_result(result, now_ns, self.step_ns, self.frame_id)
         serialized = time.perf_counter()
         for p in paths:
             self.paths_pub.publish(p)
         self.markers_pub.publish(markers)
         done = time.perf_counter()
-        self.last_agents = n_agents
-        self._last_timings = {**result.timings_ms, "serialize_ms": (serialized - t) * 1e3, "publish_ms": (done - serialized) * 1e3}
+        self.last_agents = 0 if result is None else len(result.track_ids)
+        if result is not None:
+            self._last_timings = {**result.timings_ms, "serialize_ms": (serialized - t) * 1e3,
+                                  "publish_ms": (done - serialized) * 1e3}
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name=f"{NODE_NAME}: prediction cycle", hardware_id=NODE_NAME)

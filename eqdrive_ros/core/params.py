@@ -1,0 +1,93 @@
+"""The predictor's parameters: names, defaults, ranges, and the params-file format.
+
+One table for the ROS node (which declares them with descriptors and ranges) and the
+offline bag replay (which reads the same ``--params-file`` YAML without ROS).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from eqdrive_ros.core.predictor_core import CoreConfig
+from eqdrive_ros.errors import UsageError
+
+NODE_NAME = "eqdrive_predictor"
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: object
+    description: str
+    low: float | None = None
+    high: float | None = None
+
+
+PARAMS = (
+    Param("model_path", "", "EqDrive checkpoint; empty = the shipped share/eqdrive_ros/models/eqdrive_av1.pt"),
+    Param("frame_id", "map", "the fixed frame: inputs in any other frame are dropped, outputs use it"),
+    Param("rate_hz", 10.0, "prediction cycles per second", 0.1, 50.0),
+    Param("history_steps", 20, "observed 0.1 s steps fed to the model (must match the model's t_in)", 2, 200),
+    Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
+    Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 1, 100_000),
+    Param("max_agents", 128, "agents predicted per cycle at most (the most recently seen first)", 1, 4096),
+    Param("lane_search_radius_m", 50.0, "centerlines farther than this from an agent are ignored", 1.0, 1000.0),
+    Param("torch_threads", 2, "torch CPU threads (0 = torch default)", 0, 256),
+)
+
+
+def defaults() -> dict[str, Any]:
+    return {p.name: p.default for p in PARAMS}
+
+
+def validate(values: dict[str, Any]) -> dict[str, Any]:
+    """Type and range check (the node gets the same checks from rclpy's descriptors)."""
+    out = defaults()
+    for p in PARAMS:
+        if p.name not in values:
+            continue
+        v = values[p.name]
+        kind = type(p.default)
+        if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+            raise UsageError(f"parameter {p.name}: expected {kind.__name__}, got {v!r}")
+        if p.low is not None and not (p.low <= v <= p.high):
+            raise UsageError(f"parameter {p.name}: {v} is outside [{p.low:g}, {p.high:g}]")
+        out[p.name] = v
+    return out
+
+
+def load_params_file(path: Path, node_name: str = NODE_NAME) -> dict[str, Any]:
+    """The ``ros__parameters`` of ``node_name`` in a ROS 2 params file (keys like
+    ``/**/eqdrive_predictor``, ``eqdrive_predictor`` or ``/**``), validated."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except OSError as exc:
+        raise UsageError(f"cannot read the params file {path}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise UsageError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{path}: expected a mapping of node names to ros__parameters")
+    values: dict[str, Any] = {}
+    for key, block in data.items():
+        name = str(key).rstrip("/").split("/")[-1]
+        if name in (node_name, "**") and isinstance(block, dict):
+            values.update(block.get("ros__parameters") or {})
+    unknown = sorted(set(values) - {p.name for p in PARAMS} - {"use_sim_time"})
+    if unknown:
+        raise UsageError(f"{path}: unknown parameter(s) {', '.join(unknown)}")
+    values.pop("use_sim_time", None)
+    return validate(values)
+
+
+def core_config(values: dict[str, Any]) -> CoreConfig:
+    """The PredictorCore settings among the parameters."""
+    return CoreConfig(frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
+                      max_tracks=values["max_tracks"], max_agents=values["max_agents"],
+                      lane_search_radius_m=values["lane_search_radius_m"])
