@@ -21,12 +21,13 @@ ROS_ENV = ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
 	VIRTUAL_ENV=$(ABS_VENV) \
 	PATH=$(ABS_VENV)/bin:$$PATH
 
-.PHONY: install test demo bench clean help
+.PHONY: install test demo sample-bag bench clean help
 
 help:
 	@echo "make test   - install into $(VENV) if needed and run the test suite"
 	@echo "make demo   - install into $(VENV) if needed and run the demo"
 	@echo "make bench  - run the benchmark scripts under bench/ (prints figures)"
+	@echo "make sample-bag - rebuild bags/sample from generated scenes"
 	@echo "make clean  - remove $(VENV) and build artefacts"
 
 $(PY):
@@ -44,15 +45,28 @@ install: $(STAMP)
 test: install
 	$(ROS_ENV) $(PY) -m pytest -q -rs
 
-# Until the bag tool lands (issue #5), the demo scores the shipped model against the
-# baselines on generated junction scenes and draws them (no real data involved).
+# The demo replays the bundled sample bag (bags/sample: generated junction scenes, no
+# real data) through the predictor's logic offline, scores it, draws it, and scores the
+# same scenes directly with eqdrive-eval: the two tables agree (no train/serve skew).
 DEMO_DIR ?= out/demo
+SAMPLE_BAG := bags/sample
+SAMPLE_SEED := 1
+SAMPLE_SCENES := 9
 demo: install
-	$(ROS_ENV) $(VENV)/bin/eqdrive synth $(DEMO_DIR)/data --scenes 12 --seed 1
-	$(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap \
-		--json $(DEMO_DIR)/eval.json --no-progress
-	$(ROS_ENV) $(VENV)/bin/eqdrive-plot --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap \
-		--limit 6 -o $(DEMO_DIR)/scenes.png
+	@rm -rf $(DEMO_DIR) && mkdir -p $(DEMO_DIR)
+	@echo '+ eqdrive-bag replay $(SAMPLE_BAG) --offline --record $(DEMO_DIR)/sample.predictions --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag replay $(SAMPLE_BAG) --offline --record $(DEMO_DIR)/sample.predictions --no-progress
+	@echo '+ eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json
+	@echo '+ eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png
+	@echo "== the same scenes scored directly (eqdrive-eval on the CSVs the bag was made from):"
+	@$(ROS_ENV) $(VENV)/bin/eqdrive synth $(DEMO_DIR)/data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED) > /dev/null
+	@echo '+ eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap --no-progress
+
+# Rebuild bags/sample exactly as it was made (test_sample_bag checks the committed one).
+sample-bag: install
+	@rm -rf $(SAMPLE_BAG) build/sample-data
+	@echo '+ eqdrive synth build/sample-data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED)' && $(ROS_ENV) $(VENV)/bin/eqdrive synth build/sample-data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED)
+	@echo '+ eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/navmap --concat' && \
+		$(ROS_ENV) $(VENV)/bin/eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/navmap --concat --no-progress
 
 bench: install
 	@for b in bench/*.py; do echo "== $$b"; $(ROS_ENV) $(PY) $$b || exit 1; done

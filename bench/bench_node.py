@@ -17,18 +17,17 @@ from pathlib import Path
 import numpy as np
 import rclpy
 import torch
-from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.serialization import serialize_message
-from visualization_msgs.msg import Marker, MarkerArray
+from visualization_msgs.msg import MarkerArray
 
 from eqdrive_ros.core.predictor_core import CoreConfig, PredictorCore
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.resources import default_model_path
-from eqdrive_ros.ros.encoders import encode_paths, encode_prediction_markers, path_yaws
+from eqdrive_ros.ros.encoders import encode_paths, encode_prediction_markers
+from eqdrive_ros.ros.reference import reference_markers, reference_paths
 
 NS = 1_000_000_000
 T0 = 1_700_000_000 * NS
@@ -53,41 +52,6 @@ def make_core(model: Path | None, agents: int, rng: np.random.Generator) -> Pred
             x, y = start[a] + vel[a] * 0.1 * k
             core.on_track(f"agent-{a:04d}", t, float(x), float(y), "map")
     return core
-
-
-def rclpy_paths(xy: np.ndarray, stamp_ns: int, frame: str) -> list[bytes]:
-    yaw = path_yaws(xy)
-    out = []
-    for p in range(xy.shape[0]):
-        msg = PathMsg()
-        msg.header.frame_id = frame
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, NS)
-        for k in range(xy.shape[1]):
-            ps = PoseStamped()
-            ps.header.frame_id = frame
-            ps.header.stamp.sec, ps.header.stamp.nanosec = divmod(stamp_ns + k * NS // 10, NS)
-            ps.pose.position.x, ps.pose.position.y = float(xy[p, k, 0]), float(xy[p, k, 1])
-            ps.pose.orientation.z, ps.pose.orientation.w = float(np.sin(yaw[p, k] / 2)), float(np.cos(yaw[p, k] / 2))
-            msg.poses.append(ps)
-        out.append(serialize_message(msg))
-    return out
-
-
-def rclpy_markers(ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_ns: int, frame: str) -> bytes:
-    arr = MarkerArray()
-    arr.markers.append(Marker(action=Marker.DELETEALL))
-    for a, tid in enumerate(ids):
-        for h in range(probs.shape[1]):
-            m = Marker(ns=tid, id=h, type=Marker.LINE_STRIP, action=Marker.ADD)
-            m.header.frame_id = frame
-            m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, NS)
-            m.pose.orientation.w = 1.0
-            m.scale.x = 0.25
-            m.color.r, m.color.g, m.color.a = 1.0, 0.55, float(0.15 + 0.85 * probs[a, h])
-            m.points = [Point(x=float(x), y=float(y)) for x, y in xy[a, h]]
-            m.text = f"{probs[a, h]:.6f}"
-            arr.markers.append(m)
-    return serialize_message(arr)
 
 
 def pct(values: list[float], q: float) -> float:
@@ -154,8 +118,8 @@ def main() -> None:
         ours = (time.perf_counter() - a) / reps * 1e3
         a = time.perf_counter()
         for _ in range(reps):
-            rclpy_paths(flat, result.stamp_ns, "map")
-            rclpy_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, "map")
+            reference_paths(flat, result.stamp_ns, NS // 10, "map")
+            reference_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, "map")
         theirs = (time.perf_counter() - a) / reps * 1e3
         encoder_rows.append((agents, ours, theirs))
     print()

@@ -12,57 +12,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
-from eqdrive_ros.ros.encoders import MarkerStyle, encode_paths, encode_prediction_markers, path_yaws
+from eqdrive_ros.ros.encoders import MarkerStyle, encode_paths, encode_prediction_markers
+from eqdrive_ros.ros.reference import reference_markers, reference_paths
 
 NS = 1_000_000_000
 STEP = NS // 10
-
-
-def reference_paths(xy: np.ndarray, stamp_ns: int, frame: str) -> list[bytes]:
-    yaw = path_yaws(xy)
-    out = []
-    for p in range(xy.shape[0]):
-        msg = PathMsg()
-        msg.header.frame_id = frame
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, NS)
-        for k in range(xy.shape[1]):
-            ps = PoseStamped()
-            ps.header.frame_id = frame
-            ps.header.stamp.sec, ps.header.stamp.nanosec = divmod(stamp_ns + k * STEP, NS)
-            ps.pose.position.x, ps.pose.position.y = float(xy[p, k, 0]), float(xy[p, k, 1])
-            ps.pose.orientation.z = float(np.sin(yaw[p, k] / 2))
-            ps.pose.orientation.w = float(np.cos(yaw[p, k] / 2))
-            msg.poses.append(ps)
-        out.append(serialize_message(msg))
-    return out
-
-
-def reference_markers(ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_ns: int, frame: str,
-                      style: MarkerStyle) -> bytes:
-    arr = MarkerArray()
-    clear = Marker(action=Marker.DELETEALL, type=Marker.LINE_STRIP)  # stamped and framed like the rest
-    clear.header.frame_id = frame
-    clear.header.stamp.sec, clear.header.stamp.nanosec = divmod(stamp_ns, NS)
-    arr.markers.append(clear)
-    for a, tid in enumerate(ids):
-        for h in range(probs.shape[1]):
-            m = Marker(ns=tid, id=h, type=Marker.LINE_STRIP, action=Marker.ADD)
-            m.header.frame_id = frame
-            m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, NS)
-            m.pose.orientation.w = 1.0
-            m.scale.x = style.line_width_m
-            m.color.r, m.color.g, m.color.b = style.rgb
-            p = float(probs[a, h])
-            m.color.a = style.min_alpha + (1 - style.min_alpha) * (min(max(p, 0.0), 1.0) if p == p else 0.0)
-            m.points = [Point(x=float(x), y=float(y)) for x, y in xy[a, h]]
-            m.text = f"{probs[a, h]:.6f}"
-            arr.markers.append(m)
-    return serialize_message(arr)
 
 
 def same_message(ours: bytes, reference: bytes, msg_type: type) -> bool:
@@ -77,7 +35,7 @@ def test_paths_match_rclpy_bytes(frame: str, stamp_ns: int) -> None:
     xy = rng.normal(3000.0, 50.0, (5, 31, 2))
     xy[0, 10:12] = xy[0, 9]  # a stop: repeated poses keep the previous heading
     ours = encode_paths(xy, stamp_ns, STEP, frame)
-    reference = reference_paths(xy, stamp_ns, frame)
+    reference = reference_paths(xy, stamp_ns, STEP, frame)
     assert len(ours) == len(reference)
     assert all(same_message(o, r, PathMsg) for o, r in zip(ours, reference))
     msg = deserialize_message(ours[0], PathMsg)
@@ -127,3 +85,39 @@ def test_empty_cycle_is_deleteall_only() -> None:
     assert same_message(ours, reference, MarkerArray)
     (only,) = deserialize_message(ours, MarkerArray).markers
     assert only.action == Marker.DELETEALL
+
+
+def test_odometry_clock_string_and_line_strips_match_rclpy() -> None:
+    from nav_msgs.msg import Odometry
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+
+    from eqdrive_ros.ros.decoders import decode_odometry, marker_array_stamp
+    from eqdrive_ros.ros.encoders import encode_clock, encode_line_strips, encode_odometry_track, encode_string
+
+    stamps = np.array([1_700_000_000 * NS + 5, 1_700_000_000 * NS + STEP + 7])
+    xy = np.array([[4321.5, -1234.25], [4322.0, -1234.0]])
+    for child in ["", "a", "abcd", "scene-17/track-é"]:
+        ours = encode_odometry_track(stamps, "map", child, xy, np.array([0.3, -2.0]), np.array([5.0, 0.0]))
+        for k in range(2):
+            ref = Odometry()
+            ref.header.frame_id, ref.child_frame_id = "map", child
+            ref.header.stamp.sec, ref.header.stamp.nanosec = divmod(int(stamps[k]), NS)
+            ref.pose.pose.position.x, ref.pose.pose.position.y = float(xy[k, 0]), float(xy[k, 1])
+            yaw = [0.3, -2.0][k]
+            ref.pose.pose.orientation.z, ref.pose.pose.orientation.w = float(np.sin(yaw / 2)), float(np.cos(yaw / 2))
+            ref.twist.twist.linear.x = [5.0, 0.0][k]
+            assert same_message(ours[k], serialize_message(ref), Odometry)
+            fields = decode_odometry(serialize_message(ref))  # the fast reader on rclpy's bytes
+            assert (fields.stamp_ns, fields.frame_id, fields.child_frame_id, fields.x, fields.y) == (
+                int(stamps[k]), "map", child, xy[k, 0], xy[k, 1])
+    assert deserialize_message(encode_clock(12 * NS + 34), Clock).clock.nanosec == 34
+    assert deserialize_message(encode_string('{"a": "é"}'), String).data == '{"a": "é"}'
+
+    lanes = [np.array([[0.0, 0.0], [1.0, 2.0]]), np.array([[5.0, 5.0], [6.0, 5.0], [7.0, 4.0]])]
+    raw = encode_line_strips([("lanes", 0), ("lanes", 7)], lanes, 3 * NS + 1, "map", texts=["a", "bb"])
+    msg = deserialize_message(raw, MarkerArray)
+    assert [m.action for m in msg.markers] == [Marker.DELETEALL, Marker.ADD, Marker.ADD]
+    assert [(m.ns, m.id, m.text) for m in msg.markers[1:]] == [("lanes", 0, "a"), ("lanes", 7, "bb")]
+    np.testing.assert_array_equal([[p.x, p.y] for p in msg.markers[2].points], lanes[1])
+    assert marker_array_stamp(raw) == 3 * NS + 1

@@ -15,8 +15,7 @@ from pathlib import Path
 from eqdrive_ros import __version__
 from eqdrive_ros.bags.errors import BagError
 from eqdrive_ros.data.errors import DataError
-from eqdrive_ros.errors import UsageError
-from eqdrive_ros.model.checkpoint import CheckpointError
+from eqdrive_ros.errors import CheckpointError, UsageError
 
 LOG = logging.getLogger("eqdrive-bag")
 

@@ -20,6 +20,8 @@ from typing import Any
 
 import torch
 
+from eqdrive_ros.errors import CheckpointError  # defined torch-free, so CLIs can catch it cheaply
+
 from .config import EqDriveConfig
 from .eqdrive import EqDrive
 
@@ -27,9 +29,7 @@ FORMAT = "eqdrive-checkpoint"
 CHECKPOINT_MODE = 0o644
 VERSION = 1
 
-
-class CheckpointError(Exception):
-    """A checkpoint could not be loaded (missing, corrupt, or not matching the model)."""
+__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
 
 
 def _plain(value: Any, where: str) -> Any:

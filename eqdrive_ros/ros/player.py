@@ -156,7 +156,8 @@ def play(bag_path: Path, record: Path | None = None, record_paths: bool = False,
     node = rclpy.create_node("eqdrive_bag_player", context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
     clock_now = [messages[0][1]]
     out_topics = [PREDICTIONS] + ([PATHS] if record_paths else [])
     writer = BagWriter(record, out_topics) if record else None
@@ -172,6 +173,7 @@ def play(bag_path: Path, record: Path | None = None, record_paths: bool = False,
         raise
     finally:
         executor.shutdown(timeout_sec=1.0)
+        spinner.join(timeout=5.0)  # a spin thread alive at exit aborts the process
         node.destroy_node()
         rclpy.shutdown(context=context)
         if proc is not None:

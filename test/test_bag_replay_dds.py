@@ -1,0 +1,67 @@
+"""``eqdrive-bag replay --spawn``: the sample bag played over localhost DDS into the real
+predictor executable on sim time, its outputs recorded and scored.
+
+Over DDS the node's own timer decides when cycles run; the player sends each /clock half
+a step after its step's tracks, so a node that keeps up sees complete steps and scores
+like the deterministic offline replay. On a loaded machine a cycle can still start on
+part of a burst (then that scene's forecast misses a neighbour), so the test asserts
+every scene scored, most of them identical, and close means.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from eqdrive_ros.bags.reader import SceneBag
+from eqdrive_ros.bags.topics import PATHS, PREDICTIONS
+
+BIN = Path(sys.prefix) / "bin"
+SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
+
+
+def bag_tool(*args: object) -> subprocess.CompletedProcess:
+    proc = subprocess.run([str(BIN / "eqdrive-bag"), *map(str, args)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"eqdrive-bag {args}:\n{proc.stdout}\n{proc.stderr}"
+    return proc
+
+
+def test_dds_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -> None:
+    live = tmp_path / "live"
+    out = bag_tool("replay", SAMPLE, "--spawn", "--rate", "2", "--record", live, "--record-paths", "--no-progress")
+    assert "recorded" in out.stdout
+    with SceneBag(live) as rec:
+        counts = {topic: sum(1 for _ in rec.messages([topic])) for topic in (PREDICTIONS, PATHS)}
+    assert counts[PREDICTIONS] > 300  # ~10 Hz over the bag's 54 s of sim time
+    assert counts[PATHS] > 1000  # 6 per predicted agent and cycle
+
+    offline = tmp_path / "offline"
+    bag_tool("replay", SAMPLE, "--offline", "--record", offline, "--no-progress")
+    scores = {}
+    for name, rec in (("live", live), ("offline", offline)):
+        bag_tool("score", rec, "--input", SAMPLE, "--json", tmp_path / f"{name}.json", "--csv", tmp_path / f"{name}.csv")
+        with open(tmp_path / f"{name}.csv") as f:
+            scores[name] = {r["scene_id"]: r for r in csv.DictReader(f)}
+    live_summary = json.loads((tmp_path / "live.json").read_text())
+    assert live_summary["scenes"] == 9 and live_summary["not_scored"] == []
+    same = [sid for sid in scores["offline"] if scores["live"][sid] == scores["offline"][sid]]
+    assert len(same) >= 6, f"only scenes {same} scored identically over DDS"
+    method = "eqdrive (bag replay)"
+    offline_summary = json.loads((tmp_path / "offline.json").read_text())
+    assert live_summary[method]["minADE"] == pytest.approx(offline_summary[method]["minADE"], abs=0.1)
+
+
+def test_replay_without_a_predictor_says_what_to_do(tmp_path: Path) -> None:
+    proc = subprocess.run([str(BIN / "python"), "-c", (
+        "import sys\n"
+        "from eqdrive_ros.ros.player import PlayConfig, play\n"
+        "from eqdrive_ros.bags.errors import BagError\n"
+        f"try:\n    play({str(SAMPLE)!r}, cfg=PlayConfig(discovery_timeout_s=2), progress=False)\n"
+        "except BagError as e:\n    print(e); sys.exit(3)\n")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 3, proc.stderr
+    assert "no predictor subscribed" in proc.stdout and "--spawn" in proc.stdout
