@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -37,8 +38,10 @@ def test_dds_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -
     assert "recorded" in out.stdout
     with SceneBag(live) as rec:
         counts = {topic: sum(1 for _ in rec.messages([topic])) for topic in (PREDICTIONS, PATHS)}
+        # every cycle's MarkerArray holds DELETEALL + 6 strips per agent; as many Paths were sent
+        strips = sum(struct.unpack_from("<I", raw, 4)[0] - 1 for _, _, raw in rec.messages([PREDICTIONS]))
     assert counts[PREDICTIONS] > 300  # ~10 Hz over the bag's 54 s of sim time
-    assert counts[PATHS] > 1000  # 6 per predicted agent and cycle
+    assert counts[PATHS] == strips > 1000  # none lost on the way to the recording
 
     offline = tmp_path / "offline"
     bag_tool("replay", SAMPLE, "--offline", "--record", offline, "--no-progress")

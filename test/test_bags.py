@@ -279,3 +279,46 @@ def test_offline_replay_survives_malformed_messages(tmp_path: Path) -> None:
         stats = replay_offline(b, core, None, progress=False)
     assert stats.cycles == 5 and stats.dropped["malformed"] == 10
     assert stats.predicted_agents == 4  # the good track, from its 2nd step on
+
+
+def test_duplicate_scene_ids_are_skipped_not_merged(synth: Path, tmp_path: Path) -> None:
+    one = synth / "scenes" / "1.csv"
+    copy = tmp_path / "again"
+    copy.mkdir()
+    (copy / "1.csv").write_bytes(one.read_bytes())
+    proc = run("eqdrive-bag", "convert", one, copy, "-o", tmp_path / "cat", "--concat", "--map", synth / "navmap",
+               "--no-progress", check=False)
+    assert proc.returncode == 1 and "duplicate scene id '1'" in proc.stderr
+    infos = [json.loads(d.data) for topic, _, d, _ in mcap_messages(tmp_path / "cat") if topic == SCENE_INFO]
+    assert [i["scene_id"] for i in infos] == ["1"]
+
+
+def test_scenes_without_future_are_reported_not_scored(synth: Path, tmp_path: Path) -> None:
+    """A test-split scene (observation only) replays, but cannot be scored: say so."""
+    lines = (synth / "scenes" / "1.csv").read_text().splitlines()
+    stamps = sorted({float(line.split(",")[0]) for line in lines[1:]})
+    keep = [lines[0]] + [line for line in lines[1:] if float(line.split(",")[0]) <= stamps[19]]
+    scenes = tmp_path / "test_split"
+    scenes.mkdir()
+    (scenes / "1.csv").write_text("\n".join(keep) + "\n")
+    run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "bag", "--concat", "--map", synth / "navmap", "--no-progress")
+    run("eqdrive-bag", "replay", tmp_path / "bag", "--offline", "--record", tmp_path / "rec", "--no-progress")
+    proc = run("eqdrive-bag", "score", tmp_path / "rec", "--input", tmp_path / "bag", check=False)
+    assert proc.returncode == 2 and "0 future steps in the bag, 30 needed" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_malformed_scene_info_is_a_clear_error(tmp_path: Path) -> None:
+    from eqdrive_ros.bags.topics import INPUT_TOPICS
+    from eqdrive_ros.bags.writer import BagWriter
+    from eqdrive_ros.ros.encoders import encode_clock, encode_string
+
+    with BagWriter(tmp_path / "bag", INPUT_TOPICS) as w:
+        w.write(SCENE_INFO, NS, b"\x00\x01\x00\x00\xff\xff\xff\x7f")  # a string longer than the message
+        w.write(CLOCK, NS, encode_clock(NS))
+        w.write(SCENE_INFO, 2 * NS, encode_string('{"scene_id": "x"}'))  # valid String, incomplete JSON
+    for rec in ("a", "b"):
+        proc = run("eqdrive-bag", "replay", tmp_path / "bag", "--offline", "--ticks", "scored", "--record",
+                   tmp_path / rec, "--no-progress", check=False)
+        assert proc.returncode == 2 and "malformed scene info" in proc.stderr and "Traceback" not in proc.stderr
+        assert not (tmp_path / rec).exists()

@@ -159,9 +159,9 @@ MALFORMED_AV1: dict[str, tuple[Callable[[Path], Path], str]] = {
     "inf": (edit_row(3, Y="inf"), "line 5: non-finite Y 'inf'"),
     "nan timestamp": (edit_row(0, TIMESTAMP="NaN"), "non-finite TIMESTAMP"),
     "49 timesteps": (edit_rows(lambda rows: [r for r in rows if r["TIMESTAMP"] != last_stamp(rows)]),
-                     "only 49 timesteps, expected 50"),
+                     "only 49 timesteps, expected 50 (or 20 for a test-split scene)"),
     "51 timesteps": (edit_rows(lambda rows: rows + [{**rows[-1], "TIMESTAMP": repr(T0 + 99.0)}]),
-                     "51 timesteps, expected 50"),
+                     "51 timesteps, expected 50 (or 20 for a test-split scene)"),
     "unknown city": (edit_rows(lambda rows: [{**r, "CITY_NAME": "LAX"} for r in rows]),
                      "unknown city 'LAX' (expected MIA or PIT)"),
     "two cities": (edit_row(5, CITY_NAME="MIA"), "several cities MIA, PIT"),
@@ -596,3 +596,15 @@ def test_real_navmaps_near_agents() -> None:
         last = scene.xy[scene.focal_index, scene.num_observed - 1]  # [2]
         distances.append(np.sqrt(((points[scene.city] - last) ** 2).sum(axis=1)).min())
     assert np.median(distances) < MAX_MEDIAN_ROAD_DISTANCE_M
+
+
+def test_av1_test_split_scene_is_observation_only(tmp_path: Path) -> None:
+    from eqdrive_ros.data.synthetic import write_dataset
+
+    (src,) = write_dataset(tmp_path / "syn", 1, seed=2)
+    lines = src.read_text().splitlines()
+    stamps = sorted({float(line.split(",")[0]) for line in lines[1:]})
+    test_split = tmp_path / "7.csv"
+    test_split.write_text("\n".join([lines[0]] + [ln for ln in lines[1:] if float(ln.split(",")[0]) <= stamps[19]]))
+    scene = read_av1_csv(test_split)
+    assert scene.num_steps == scene.num_observed == 20 and not scene.has_future

@@ -78,7 +78,7 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     from eqdrive_ros.bags.reader import SceneBag
     from eqdrive_ros.bags.topics import PATHS, PREDICTIONS
     from eqdrive_ros.bags.writer import BagWriter
-    from eqdrive_ros.core.params import core_config, defaults, load_params_file
+    from eqdrive_ros.core.params import check_model, core_config, defaults, load_params_file
     from eqdrive_ros.core.predictor_core import PredictorCore
     from eqdrive_ros.inference import Forecaster
     from eqdrive_ros.resources import default_model_path
@@ -92,12 +92,13 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     if values["torch_threads"]:
         torch.set_num_threads(int(values["torch_threads"]))
     forecaster = Forecaster.from_checkpoint(model)
+    check_model(values, forecaster.model.cfg.t_in, model)
     core = PredictorCore(forecaster, core_config(values))
     t0 = time.perf_counter()
     topics = [PREDICTIONS] + ([PATHS] if args.record_paths else [])
     with SceneBag(args.bag) as bag, BagWriter(record, topics) as writer:
         stats = replay_offline(bag, core, writer, ticks=args.ticks, record_paths=args.record_paths,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, rate_hz=values["rate_hz"])
     took = time.perf_counter() - t0
     print(f"replayed {stats.messages:,} messages of {stats.scenes} scenes offline: {stats.cycles} cycles, "
           f"{stats.predicted_agents:,} agent predictions in {took:.1f} s; recorded into {record}")
@@ -181,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("recorded", type=Path, metavar="RECORDED")
     g.add_argument("--input", type=Path, required=True, metavar="BAG")
     g.add_argument("-o", "--output", type=Path, required=True, metavar="PNG")
-    g.add_argument("--limit", type=int, default=6, help="panels at most (default 6)")
+    g.add_argument("--limit", type=int, default=6, help="panels at most, without --scene (default 6)")
     g.add_argument("--scene", action="append", metavar="ID", help="plot this scene (repeatable)")
     g.set_defaults(run=_plot)
     return p
@@ -194,6 +195,10 @@ def main(argv: list[str] | None = None) -> int:
         return args.run(args)
     except (UsageError, DataError, BagError, CheckpointError) as exc:
         print(f"eqdrive-bag: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. --json into a folder, a read-only output folder
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"eqdrive-bag: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("eqdrive-bag: interrupted", file=sys.stderr)

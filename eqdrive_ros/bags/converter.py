@@ -98,12 +98,22 @@ def _bag_name(scene_id: str) -> str:
 
 
 def iter_scenes(sources: Sequence[Path], skipped: list[SkippedFile]) -> Iterator[Scene]:
+    """The readable scenes, each scene id once (a repeat would merge or overwrite bags)."""
+    seen: dict[str, Path] = {}
     for src in sources:
         try:
-            yield read_scene(src)
+            scene = read_scene(src)
         except DataError as exc:
             LOG.warning("skipping %s", exc)
             skipped.append(SkippedFile(src, exc.problem))
+            continue
+        if scene.scene_id in seen:
+            problem = f"duplicate scene id {scene.scene_id!r} (also in {seen[scene.scene_id]})"
+            LOG.warning("skipping %s: %s", src, problem)
+            skipped.append(SkippedFile(src, problem))
+            continue
+        seen[scene.scene_id] = src
+        yield scene
 
 
 def convert(inputs: Sequence[Path], out: Path, navmap: Path | None = None, concat: bool = False,
@@ -135,6 +145,8 @@ def convert(inputs: Sequence[Path], out: Path, navmap: Path | None = None, conca
                 raise BagError(out, "no scene could be read, nothing written (see the warnings above)")
         result.bags.append(out)
         return result
+    if out.exists() and not out.is_dir():
+        raise BagError(out, "exists and is not a folder (one bag per scene needs an output folder)")
     out.mkdir(parents=True, exist_ok=True)
     for scene in scenes:
         path = out / _bag_name(scene.scene_id)

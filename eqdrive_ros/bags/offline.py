@@ -19,7 +19,7 @@ from typing import Iterator, Literal
 from tqdm import tqdm
 
 from eqdrive_ros.bags.errors import BagError
-from eqdrive_ros.bags.reader import SceneBag, deserialize
+from eqdrive_ros.bags.reader import MalformedMessage, SceneBag, deserialize
 from eqdrive_ros.bags.topics import CENTERLINES, CLOCK, PATHS, PREDICTIONS, SCENE_INFO, TRACKS
 from eqdrive_ros.bags.writer import BagWriter
 from eqdrive_ros.core.predictor_core import PredictorCore
@@ -40,23 +40,31 @@ class ReplayStats:
     dropped: dict[str, int] = field(default_factory=dict)
 
 
-def _tick_times(bag: SceneBag, ticks: Ticks, step_ns: int) -> Iterator[int]:
+def _tick_times(bag: SceneBag, ticks: Ticks, period_ns: int) -> Iterator[int]:
     if ticks == "scored":
         yield from sorted({info.observation_end_ns for info in bag.scene_infos()})
         return
     t, end = bag.start_ns, bag.end_ns
     while t <= end:
         yield t
-        t += step_ns
+        t += period_ns
 
 
 def replay_offline(bag: SceneBag, core: PredictorCore, record: BagWriter | None, ticks: Ticks = "all",
-                   record_paths: bool = False, progress: bool = True) -> ReplayStats:
-    """Play ``bag`` into ``core``; write each cycle's outputs to ``record`` (if given)."""
+                   record_paths: bool = False, progress: bool = True, rate_hz: float = 10.0) -> ReplayStats:
+    """Play ``bag`` into ``core``; write each cycle's outputs to ``record`` (if given).
+    ``rate_hz`` is the node's cycle rate (ticks every 1/rate_hz s with ``ticks="all"``)."""
     bag.require(TRACKS, CLOCK)
-    step_ns = int(round(core.cfg.step_s * 1e9))
-    stats = ReplayStats(scenes=len(bag.scene_infos()) if SCENE_INFO in bag.topics else 0)
-    times = list(_tick_times(bag, ticks, step_ns))
+    step_ns = int(round(core.cfg.step_s * 1e9))  # the path poses' spacing
+    period_ns = int(round(1e9 / rate_hz))
+    try:
+        scenes = len(bag.scene_infos()) if SCENE_INFO in bag.topics else 0
+    except BagError:
+        if ticks == "scored":
+            raise
+        scenes = 0  # every-tick replay does not need the scene info
+    stats = ReplayStats(scenes=scenes)
+    times = list(_tick_times(bag, ticks, period_ns))
     bar = tqdm(total=len(times), desc="replay", unit="tick", disable=not progress)
     frame = core.cfg.frame_id
     pending = iter(times)
@@ -88,7 +96,7 @@ def replay_offline(bag: SceneBag, core: PredictorCore, record: BagWriter | None,
         else:
             try:
                 msg = deserialize(raw, "visualization_msgs/msg/MarkerArray")
-            except Exception as exc:  # rosbags raises several types on corrupt CDR
+            except MalformedMessage as exc:
                 core.drop("malformed")
                 LOG.warning("skipping a malformed centerline message at %d: %s", stamp, exc)
                 continue

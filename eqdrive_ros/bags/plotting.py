@@ -22,7 +22,7 @@ HISTORY_S = 2.0  # how much of the other agents' past to draw
 
 def plot_scenes(recorded_path: Path, input_path: Path, out: Path, limit: int = 6,
                 scene_ids: Sequence[str] | None = None, columns: int = 3) -> Path:
-    """Write a PNG with one panel per scene (the first ``limit``, or ``scene_ids``)."""
+    """Write a PNG with one panel per scene: ``scene_ids``, or else the first ``limit``."""
     with SceneBag(recorded_path) as recorded, SceneBag(input_path) as inputs:
         pairs, missing = collect(recorded, inputs)
         if scene_ids:
@@ -30,7 +30,8 @@ def plot_scenes(recorded_path: Path, input_path: Path, out: Path, limit: int = 6
             if unknown:
                 raise BagError(recorded_path, f"no scored prediction for scene(s) {', '.join(unknown)}")
             pairs = [p for p in pairs if p.info.scene_id in set(scene_ids)]
-        pairs = pairs[:limit]
+        else:
+            pairs = pairs[:limit]
         if not pairs:
             raise BagError(recorded_path, "no scene with a prediction of its focal agent to plot")
         lane_sets = inputs.centerlines()

@@ -26,8 +26,16 @@ def typestore() -> Any:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
+class MalformedMessage(ValueError):
+    """Bytes that do not deserialize as the topic's message type."""
+
+
 def deserialize(raw: bytes, msgtype: str) -> Any:
-    return typestore().deserialize_cdr(raw, msgtype)
+    """CDR bytes -> message object; :class:`MalformedMessage` on bad bytes."""
+    try:
+        return typestore().deserialize_cdr(raw, msgtype)
+    except Exception as exc:  # rosbags raises SerdeError, struct.error, IndexError, ...
+        raise MalformedMessage(f"not a valid {msgtype}: {type(exc).__name__}: {exc}") from None
 
 
 @dataclass
@@ -125,7 +133,10 @@ class SceneBag:
         replacing the previous set."""
         out: list[tuple[int, list[np.ndarray]]] = []
         for _, stamp, raw in self.messages([CENTERLINES]):
-            msg = deserialize(raw, "visualization_msgs/msg/MarkerArray")
+            try:
+                msg = deserialize(raw, "visualization_msgs/msg/MarkerArray")
+            except MalformedMessage:
+                continue  # the node drops it too
             lanes = [np.array([(p.x, p.y) for p in m.points], dtype=np.float64).reshape(-1, 2)
                      for m in msg.markers if m.action == 0 and m.type == 4]
             out.append((stamp, lanes))

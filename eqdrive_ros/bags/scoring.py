@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from eqdrive_ros.bags.errors import BagError
-from eqdrive_ros.bags.reader import SceneBag, deserialize
+from eqdrive_ros.bags.reader import MalformedMessage, SceneBag, deserialize
 from eqdrive_ros.bags.topics import PREDICTIONS, SceneInfo
 from eqdrive_ros.client import PredictionFormatError, Predictions, decode_predictions
 from eqdrive_ros.evaluation.evaluator import EvalReport
@@ -75,7 +75,7 @@ def focal_predictions(recorded: SceneBag, infos: list[SceneInfo]) -> dict[str, P
             continue
         try:
             pred = decode_predictions(deserialize(raw, "visualization_msgs/msg/MarkerArray"))
-        except (PredictionFormatError, ValueError) as exc:
+        except (PredictionFormatError, MalformedMessage) as exc:
             raise BagError(recorded.path, f"malformed prediction message at t0={t0}: {exc}") from None
         for info in scenes:
             if info.focal_track_id in pred.track_ids:
@@ -101,7 +101,10 @@ def collect(recorded: SceneBag, inputs: SceneBag) -> tuple[list[ScenePrediction]
         if info.future_steps < t_out:
             missing.append((info.scene_id, f"{info.future_steps} future steps in the bag, {t_out} needed"))
             continue
-        track = tracks[info.focal_track_id]
+        track = tracks.get(info.focal_track_id)
+        if track is None:
+            missing.append((info.scene_id, "no track messages of the focal agent in the input bag"))
+            continue
         future_ns = info.observation_end_ns + info.step_ns * np.arange(0, t_out + 1, dtype=np.int64)
         xy, ok = track.at(future_ns)
         if not ok.all():
@@ -117,8 +120,9 @@ def score(recorded_path: Path, input_path: Path) -> ScoreReport:
     with SceneBag(recorded_path) as recorded, SceneBag(input_path) as inputs:
         pairs, missing = collect(recorded, inputs)
     if not pairs:
-        raise BagError(recorded_path, f"no scene could be scored ({len(missing)} without a usable prediction: "
-                       f"{missing[0][1] if missing else 'none'}); was it recorded from {input_path}?")
+        reasons = sorted({why for _, why in missing})
+        hint = f"; was it recorded from {input_path}?" if any("no prediction" in r for r in reasons) else ""
+        raise BagError(recorded_path, f"no scene could be scored ({len(missing)} scene(s): {'; '.join(reasons)}){hint}")
     # Centred on the focal agent at t0, as eqdrive-eval's SceneBatch is (float32 truth).
     origin = np.stack([p.origin for p in pairs])[:, None, :]  # [N, 1, 2]
     truth = (np.stack([p.truth for p in pairs]) - origin).astype(np.float32)  # [N, T, 2]

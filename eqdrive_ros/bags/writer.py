@@ -43,16 +43,23 @@ class BagWriter:
             raise BagError(self.path, "exists already; remove it or choose another output")
         if self._partial.exists():  # left over from a killed run
             shutil.rmtree(self._partial)
-        self._partial.mkdir(parents=True)
-        typestore = get_typestore(Stores.ROS2_JAZZY)
-        writer = Writer(self._partial / self.path.name, version=ROSBAG2_VERSION, storage_plugin=StoragePlugin.MCAP)
-        if self.compress:
-            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        writer.open()
-        self._writer = writer
-        for topic in self.topics:
-            self._connections[topic] = writer.add_connection(
-                topic, MSGTYPES[topic], typestore=typestore, offered_qos_profiles=[QOS[topic]])
+        try:
+            self._partial.mkdir(parents=True)
+            typestore = get_typestore(Stores.ROS2_JAZZY)
+            writer = Writer(self._partial / self.path.name, version=ROSBAG2_VERSION, storage_plugin=StoragePlugin.MCAP)
+            if self.compress:
+                writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+            writer.open()
+            self._writer = writer
+            for topic in self.topics:
+                self._connections[topic] = writer.add_connection(
+                    topic, MSGTYPES[topic], typestore=typestore, offered_qos_profiles=[QOS[topic]])
+        except OSError as exc:
+            self.__exit__(type(exc), exc, None)
+            raise BagError(self.path, f"cannot write the bag: {exc.strerror or exc}") from None
+        except BaseException as exc:
+            self.__exit__(type(exc), exc, None)
+            raise
         return self
 
     def write(self, topic: str, stamp_ns: int, raw: bytes) -> None:

@@ -33,7 +33,7 @@ PARAMS = (
     Param("rate_hz", 10.0, "prediction cycles per second", 0.1, 50.0),
     Param("history_steps", 20, "observed 0.1 s steps fed to the model (must match the model's t_in)", 2, 200),
     Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
-    Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 1, 100_000),
+    Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 2, 100_000),
     Param("max_agents", 128, "agents predicted per cycle at most (the most recently seen first)", 1, 4096),
     Param("lane_search_radius_m", 50.0, "centerlines farther than this from an agent are ignored", 1.0, 1000.0),
     Param("torch_threads", 2, "torch CPU threads (0 = torch default)", 0, 256),
@@ -77,8 +77,11 @@ def load_params_file(path: Path, node_name: str = NODE_NAME) -> dict[str, Any]:
     values: dict[str, Any] = {}
     for key, block in data.items():
         name = str(key).rstrip("/").split("/")[-1]
-        if name in (node_name, "**") and isinstance(block, dict):
-            values.update(block.get("ros__parameters") or {})
+        if name in (node_name, "**"):
+            params = block.get("ros__parameters") if isinstance(block, dict) else None
+            if not isinstance(params, dict):
+                raise UsageError(f"{path}: '{key}' needs a 'ros__parameters' mapping")
+            values.update(params)
     unknown = sorted(set(values) - {p.name for p in PARAMS} - {"use_sim_time"})
     if unknown:
         raise UsageError(f"{path}: unknown parameter(s) {', '.join(unknown)}")
@@ -91,3 +94,10 @@ def core_config(values: dict[str, Any]) -> CoreConfig:
     return CoreConfig(frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
                       max_tracks=values["max_tracks"], max_agents=values["max_agents"],
                       lane_search_radius_m=values["lane_search_radius_m"])
+
+
+def check_model(values: dict[str, Any], t_in: int, model_path: Path) -> None:
+    """The node's start-up check: the history length must be the model's."""
+    if values["history_steps"] != t_in:
+        raise UsageError(f"history_steps={values['history_steps']} but the model {model_path} was trained with "
+                         f"{t_in} steps; set history_steps: {t_in}")

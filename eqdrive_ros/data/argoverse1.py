@@ -96,9 +96,11 @@ def read_av1_csv(path: Path) -> Scene:
     city = _single_city(path, columns[column[COL_CITY]])
 
     timestamps, step = np.unique(stamps, return_inverse=True)  # [T], [R]
-    if timestamps.size != AV1_NUM_STEPS:
-        few = "only " if timestamps.size < AV1_NUM_STEPS else ""
-        raise DataError(path, f"{few}{timestamps.size} timesteps, expected {AV1_NUM_STEPS}")
+    num_steps = timestamps.size  # 50 (train/val), or 20 (test split: the observation only)
+    if num_steps not in (AV1_NUM_OBSERVED, AV1_NUM_STEPS):
+        few = "only " if num_steps < AV1_NUM_STEPS else ""
+        raise DataError(path, f"{few}{num_steps} timesteps, expected {AV1_NUM_STEPS} "
+                        f"(or {AV1_NUM_OBSERVED} for a test-split scene)")
 
     track, first_rows, track_ids = _index_tracks(columns[column[COL_TRACK_ID]])
     num_tracks = len(track_ids)
@@ -110,10 +112,10 @@ def read_av1_csv(path: Path) -> Scene:
         found = "no" if not agents else f"{len(agents)}"
         raise DataError(path, f"{found} {AV1_FOCAL_TYPE} tracks, expected exactly one")
 
-    xy = np.full((num_tracks, AV1_NUM_STEPS, 2), np.nan, dtype=np.float64)  # [N, T, 2]
+    xy = np.full((num_tracks, num_steps, 2), np.nan, dtype=np.float64)  # [N, T, 2]
     xy[track, step, 0] = x
     xy[track, step, 1] = y
-    valid = np.zeros((num_tracks, AV1_NUM_STEPS), dtype=bool)  # [N, T]
+    valid = np.zeros((num_tracks, num_steps), dtype=bool)  # [N, T]
     valid[track, step] = True
 
     return Scene(

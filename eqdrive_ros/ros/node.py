@@ -29,7 +29,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
-from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, core_config
+from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config
+from eqdrive_ros.errors import UsageError
 from eqdrive_ros.core.predictor_core import CycleResult, PredictorCore
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
@@ -88,10 +89,10 @@ class PredictorNode(Node):
             forecaster = Forecaster.from_checkpoint(model_path)
         except CheckpointError as exc:
             raise StartupError(f"cannot load the model: {exc}") from None
-        t_in = forecaster.model.cfg.t_in
-        if values["history_steps"] != t_in:
-            raise StartupError(f"history_steps={values['history_steps']} but the model {model_path} "
-                               f"was trained with {t_in} steps; set history_steps: {t_in}")
+        try:
+            check_model(values, forecaster.model.cfg.t_in, model_path)
+        except UsageError as exc:
+            raise StartupError(str(exc)) from None
         self.core = PredictorCore(forecaster, core_config(values))
         self.step_ns = 100_000_000
         self.frame_id = values["frame_id"]

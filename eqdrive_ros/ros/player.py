@@ -17,8 +17,10 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import rclpy
 from nav_msgs.msg import Odometry
@@ -37,6 +39,7 @@ from eqdrive_ros.bags.writer import BagWriter
 from eqdrive_ros.ros.encoders import encode_clock
 
 LOG = logging.getLogger(__name__)
+RECORD_DEPTH = 10_000
 MSG_CLASSES = {CLOCK: Clock, SCENE_INFO: String, CENTERLINES: MarkerArray, TRACKS: Odometry,
                PREDICTIONS: MarkerArray, PATHS: PathMsg}
 
@@ -71,8 +74,20 @@ def _qos(topic: str) -> QoSProfile:
 def spawn_predictor(extra_ros_args: list[str], log_path: Path | None) -> subprocess.Popen:
     """Start ``predictor`` (this Python's) on sim time; its output goes to ``log_path``."""
     cmd = [sys.executable, "-m", "eqdrive_ros.ros.node", "--ros-args", "-p", "use_sim_time:=true", *extra_ros_args]
-    out = open(log_path, "w") if log_path else subprocess.DEVNULL
-    return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=dict(os.environ))
+    if log_path is None:
+        return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, env=dict(os.environ))
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "w") as log:  # the child keeps its own descriptor
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+
+
+def stop_predictor(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 class _Recorder:
@@ -81,8 +96,10 @@ class _Recorder:
     def __init__(self, node, writer: BagWriter | None, topics: list[str], clock: list[int]):
         self.writer, self.clock, self.count = writer, clock, 0
         self.lock = threading.Lock()
-        for topic in topics:
-            node.create_subscription(MSG_CLASSES[topic], topic, self._callback(topic), _qos(topic), raw=True)
+        for topic in topics:  # deep queues: a cycle publishes 6 Paths per agent at once
+            qos = _qos(topic)
+            qos.depth = RECORD_DEPTH
+            node.create_subscription(MSG_CLASSES[topic], topic, self._callback(topic), qos, raw=True)
 
     def _callback(self, topic: str):
         def on_message(raw: bytes) -> None:
@@ -93,13 +110,29 @@ class _Recorder:
         return on_message
 
 
-def pubs_for(node) -> dict:
-    return {t: node.create_publisher(MSG_CLASSES[t], t, _qos(t)) for t in INPUT_TOPICS}
+def _timeline(bag: SceneBag, lag_ns: int, tail_ns: int, step_ns: int) -> Iterator[tuple[int, str, int, bytes]]:
+    """(due bag time, topic, stamp, raw) in due order, streamed: each /clock is due
+    ``lag_ns`` after its stamp; then /clock for ``tail_ns`` past the last message."""
+    clocks: list[tuple[int, int, bytes]] = []  # pending (due, stamp, raw), in order
+    last = None
+    for topic, stamp, raw in bag.messages([t for t in INPUT_TOPICS if t in bag.topics]):
+        while clocks and clocks[0][0] <= stamp:
+            due, t, r = clocks.pop(0)
+            yield due, CLOCK, t, r
+        if topic == CLOCK:
+            clocks.append((stamp + lag_ns, stamp, raw))
+        else:
+            yield stamp, topic, stamp, raw
+        last = stamp
+    for due, t, r in clocks:
+        yield due, CLOCK, t, r
+    if last is not None:
+        for t in range(last + step_ns, last + tail_ns + 1, step_ns):
+            yield t + lag_ns, CLOCK, t, encode_clock(t)
 
 
-def _publish_all(node, pubs: dict, messages: list[tuple[str, int, bytes]], recorder: _Recorder, clock_now: list[int],
-                 proc: subprocess.Popen | None, bag_path: Path, cfg: PlayConfig, stats: PlayStats, progress: bool,
-                 predictor_log: Path | None) -> None:
+def _wait_for_predictor(node, pubs: dict, proc: subprocess.Popen | None, bag_path: Path, cfg: PlayConfig,
+                        predictor_log: Path | None) -> None:
     deadline = time.monotonic() + cfg.discovery_timeout_s
     while pubs[TRACKS].get_subscription_count() == 0 or node.count_publishers(PREDICTIONS) == 0:
         if proc is not None and proc.poll() is not None:
@@ -110,17 +143,17 @@ def _publish_all(node, pubs: dict, messages: list[tuple[str, int, bytes]], recor
                            "start one with use_sim_time:=true, or pass --spawn")
         time.sleep(0.05)
     time.sleep(0.5)  # let the recorder's subscriptions match the predictor's publishers
-    first, last = messages[0][1], messages[-1][1]
+
+
+def _publish_all(bag: SceneBag, pubs: dict, clock_now: list[int], cfg: PlayConfig, stats: PlayStats,
+                 progress: bool) -> None:
     step = 100_000_000
-    tail = [(CLOCK, t, encode_clock(t)) for t in range(last + step, last + int(cfg.tail_s * 1e9) + 1, step)]
+    total = sum(bag.reader.topics[t].msgcount for t in INPUT_TOPICS if t in bag.topics)
+    bar = tqdm(total=total, desc="play", unit="msg", disable=not progress)
+    first = bag.start_ns
     wall0 = time.monotonic()
-    bar = tqdm(total=len(messages) + len(tail), desc="play", unit="msg", disable=not progress)
-    lag_ns = int(cfg.clock_lag_s * 1e9)
-    schedule = sorted(((stamp + (lag_ns if topic == CLOCK else 0), i) for i, (topic, stamp, _) in
-                       enumerate(messages + tail)))
-    timeline = messages + tail
-    for due, i in schedule:
-        topic, stamp, raw = timeline[i]
+    last_stamp = first
+    for due, topic, stamp, raw in _timeline(bag, int(cfg.clock_lag_s * 1e9), int(cfg.tail_s * 1e9), step):
         wait = wall0 + (due - first) / 1e9 / cfg.rate - time.monotonic()
         if wait > 0:
             time.sleep(wait)
@@ -128,13 +161,12 @@ def _publish_all(node, pubs: dict, messages: list[tuple[str, int, bytes]], recor
             clock_now[0] = stamp
         pubs[topic].publish(raw)
         stats.published += 1
+        last_stamp = stamp
         bar.update()
     bar.close()
     time.sleep(cfg.drain_s)
     stats.wall_s = time.monotonic() - wall0
-    stats.bag_s = ((tail[-1][1] if tail else last) - first) / 1e9
-    with recorder.lock:
-        stats.recorded = recorder.count
+    stats.bag_s = (last_stamp - first) / 1e9
 
 
 def play(bag_path: Path, record: Path | None = None, record_paths: bool = False, spawn: bool = False,
@@ -145,43 +177,34 @@ def play(bag_path: Path, record: Path | None = None, record_paths: bool = False,
     if not cfg.rate > 0:
         raise ValueError("rate must be > 0")
     stats = PlayStats()
-    with SceneBag(bag_path) as bag:
-        bag.require(TRACKS, CLOCK)
-        messages = list(bag.messages([t for t in INPUT_TOPICS if t in bag.topics]))
-    if not messages:
-        raise BagError(bag_path, "the bag holds no messages")
-    proc = spawn_predictor(predictor_args or [], predictor_log) if spawn else None
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("eqdrive_bag_player", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    clock_now = [messages[0][1]]
     out_topics = [PREDICTIONS] + ([PATHS] if record_paths else [])
-    writer = BagWriter(record, out_topics) if record else None
-    failure: BaseException | None = None
-    try:
-        if writer:
-            writer.__enter__()
-        recorder = _Recorder(node, writer, out_topics, clock_now)
-        _publish_all(node, pubs_for(node), messages, recorder, clock_now, proc, bag_path, cfg, stats, progress,
-                     predictor_log)
-    except BaseException as exc:
-        failure = exc
-        raise
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        spinner.join(timeout=5.0)  # a spin thread alive at exit aborts the process
-        node.destroy_node()
-        rclpy.shutdown(context=context)
+    with ExitStack() as stack:  # unwinds in reverse: writer last, after everything stopped
+        bag = stack.enter_context(SceneBag(bag_path))
+        bag.require(TRACKS, CLOCK)
+        writer = stack.enter_context(BagWriter(record, out_topics)) if record else None
+        proc = spawn_predictor(predictor_args or [], predictor_log) if spawn else None
         if proc is not None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        if writer:  # after the executor stopped: nothing writes any more
-            writer.__exit__(type(failure) if failure else None, failure, None)
+            stack.callback(stop_predictor, proc)
+        context = rclpy.Context()
+        rclpy.init(context=context)
+        stack.callback(rclpy.try_shutdown, context=context)
+        node = rclpy.create_node("eqdrive_bag_player", context=context)
+        stack.callback(node.destroy_node)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        clock_now = [bag.start_ns]
+        recorder = _Recorder(node, writer, out_topics, clock_now)
+        pubs = {t: node.create_publisher(MSG_CLASSES[t], t, _qos(t)) for t in INPUT_TOPICS}
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+
+        def stop_spinning() -> None:
+            executor.shutdown(timeout_sec=1.0)
+            spinner.join(timeout=5.0)  # a spin thread alive at exit aborts the process
+
+        stack.callback(stop_spinning)
+        _wait_for_predictor(node, pubs, proc, bag_path, cfg, predictor_log)
+        _publish_all(bag, pubs, clock_now, cfg, stats, progress)
+        with recorder.lock:
+            stats.recorded = recorder.count
     return stats
