@@ -12,5 +12,6 @@
     max_tracks: 512              # bounded memory: more ids evict the least recently seen
     max_agents: 128              # agents predicted per cycle (most recently seen first)
     lane_search_radius_m: 50.0   # centerlines farther than this from an agent are ignored
+    input_settle_ms: 20.0        # predict the previous step while the newest burst may still arrive
     torch_threads: 2             # 0 = torch's default
     use_sim_time: false          # true when replaying bags that publish /clock

@@ -1,11 +1,11 @@
 """``eqdrive-bag replay --spawn``: the sample bag played over localhost DDS into the real
 predictor executable on sim time, its outputs recorded and scored.
 
-Over DDS the node's own timer decides when cycles run; the player sends each /clock half
-a step after its step's tracks, so a node that keeps up sees complete steps and scores
-like the deterministic offline replay. On a loaded machine a cycle can still start on
-part of a burst (then that scene's forecast misses a neighbour), so the test asserts
-every scene scored, most of them identical, and close means.
+Over DDS the node's own timer decides when cycles run. The player sends each /clock half
+a step after its step's tracks, and the node does not predict a step whose burst is
+still arriving (input_settle_ms), so at real time its cycles see complete steps and score
+like the deterministic offline replay: 9 of 9 scenes identical in every run here. The
+test allows one scene to differ (a stalled process on a loaded CI machine).
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ def bag_tool(*args: object) -> subprocess.CompletedProcess:
 
 def test_dds_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -> None:
     live = tmp_path / "live"
-    out = bag_tool("replay", SAMPLE, "--spawn", "--rate", "2", "--record", live, "--record-paths", "--no-progress")
+    out = bag_tool("replay", SAMPLE, "--spawn", "--rate", "1", "--record", live, "--record-paths", "--no-progress")
     assert "recorded" in out.stdout
     with SceneBag(live) as rec:
         counts = {topic: sum(1 for _ in rec.messages([topic])) for topic in (PREDICTIONS, PATHS)}
         # every cycle's MarkerArray holds DELETEALL + 6 strips per agent; as many Paths were sent
         strips = sum(struct.unpack_from("<I", raw, 4)[0] - 1 for _, _, raw in rec.messages([PREDICTIONS]))
-    assert counts[PREDICTIONS] > 300  # ~10 Hz over the bag's 54 s of sim time
+    assert counts[PREDICTIONS] > 400  # ~10 Hz over the bag's 54 s of sim time
     assert counts[PATHS] == strips > 1000  # none lost on the way to the recording
 
     offline = tmp_path / "offline"
@@ -53,7 +53,7 @@ def test_dds_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -
     live_summary = json.loads((tmp_path / "live.json").read_text())
     assert live_summary["scenes"] == 9 and live_summary["not_scored"] == []
     same = [sid for sid in scores["offline"] if scores["live"][sid] == scores["offline"][sid]]
-    assert len(same) >= 6, f"only scenes {same} scored identically over DDS"
+    assert len(same) >= 8, f"only scenes {same} scored identically over DDS"
     method = "eqdrive (bag replay)"
     offline_summary = json.loads((tmp_path / "offline.json").read_text())
     assert live_summary[method]["minADE"] == pytest.approx(offline_summary[method]["minADE"], abs=0.1)

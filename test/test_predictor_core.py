@@ -91,3 +91,20 @@ def test_prediction_time_is_newest_observation(core: PredictorCore) -> None:
     assert core.prediction_time(t0 - NS) is None  # data from the future of the clock
     assert core.prediction_time(t0 + 3 * NS) is None  # silent for longer than the timeout
     assert len(core.buffer) == 0
+
+
+def test_a_step_still_arriving_is_not_predicted_yet(core: PredictorCore) -> None:
+    """input_settle: while the newest step's burst may still be arriving (first message
+    less than settle_s ago), the cycle predicts the previous, complete step."""
+    base, step = T0, NS // 10
+    for k in range(3):  # two agents, three complete steps, each burst at wall k
+        for name, y in (("a", 0.0), ("b", 5.0)):
+            assert core.on_track(name, base + k * step, 10.0 * k, y, "map", received_s=float(k))
+    core.on_track("a", base + 3 * step, 30.0, 0.0, "map", received_s=3.0)  # step 3: only "a" so far
+    now = base + 3 * step
+    early = core.tick(now, wall_s=3.005, settle_s=0.02)
+    assert early.stamp_ns == base + 2 * step and sorted(early.track_ids) == ["a", "b"]
+    late = core.tick(now, wall_s=3.05, settle_s=0.02)
+    assert late.stamp_ns == now and late.track_ids == ["a"]  # "b" was not seen at step 3
+    assert core.tick(now).stamp_ns == now  # no wall time (offline): always the newest step
+    assert core.settled_cycles == 1

@@ -64,13 +64,21 @@ class PredictorCore:
         self.last_t0_ns: int | None = None
         self.clock_resets = 0
         self.truncated_agents = 0
+        self.settled_cycles = 0  # cycles that predicted the previous step (newest still arriving)
+        # The two newest distinct observation stamps, and when (wall time) the newest first
+        # arrived: a step whose burst may still be arriving is not predicted yet.
+        self._latest_ns: int | None = None
+        self._latest_since_s = 0.0
+        self._previous_ns: int | None = None
 
     # --- inputs ------------------------------------------------------------------
     def drop(self, reason: str) -> None:
         self.dropped[reason] += 1
 
-    def on_track(self, track_id: str, stamp_ns: int, x: float, y: float, frame_id: str) -> bool:
-        """One observation of one agent; False if rejected (counted by reason)."""
+    def on_track(self, track_id: str, stamp_ns: int, x: float, y: float, frame_id: str,
+                 received_s: float = 0.0) -> bool:
+        """One observation of one agent; False if rejected (counted by reason).
+        ``received_s``: arrival (monotonic wall) time, used by ``tick(settle_s=...)``."""
         if frame_id != self.cfg.frame_id:
             self.drop("wrong_frame")
             return False
@@ -78,6 +86,10 @@ class PredictorCore:
         if reason is not None:
             self.drop(reason.value)
             return False
+        if self._latest_ns is None or stamp_ns > self._latest_ns:
+            self._previous_ns, self._latest_ns, self._latest_since_s = self._latest_ns, stamp_ns, received_s
+        elif stamp_ns < self._latest_ns and (self._previous_ns is None or stamp_ns > self._previous_ns):
+            self._previous_ns = stamp_ns
         return True
 
     def set_lane(self, ns: str, lane_id: int, points: np.ndarray, frame_id: str) -> bool:
@@ -112,25 +124,35 @@ class PredictorCore:
         return self._lane_map
 
     # --- one cycle ---------------------------------------------------------------
-    def prediction_time(self, now_ns: int) -> int | None:
+    def prediction_time(self, now_ns: int, wall_s: float | None = None, settle_s: float = 0.0) -> int | None:
         """t0 = the newest observation, if it is not after ``now`` and not older than the
-        track timeout (None: nothing to predict; tracks that went silent expire here)."""
+        track timeout (None: nothing to predict; tracks that went silent expire here).
+
+        With ``wall_s`` (monotonic now) and ``settle_s`` > 0: if the newest step's first
+        observation arrived less than ``settle_s`` ago, its burst may still be arriving,
+        so t0 is the previous step (complete by then) instead.
+        """
         self.buffer.expire(now_ns)
         newest = self.buffer.newest_stamp_ns
         if newest is None or newest > now_ns + int(self.cfg.step_s * NS_PER_S / 2):
             return None
+        fresh = wall_s is not None and settle_s > 0 and wall_s - self._latest_since_s < settle_s
+        if fresh and newest == self._latest_ns and self._previous_ns is not None:
+            self.settled_cycles += 1
+            return self._previous_ns
         return newest
 
-    def tick(self, now_ns: int) -> CycleResult | None:
-        """One timer tick at clock time ``now``: the forecast at t0 = the newest observation,
-        or None when there is nothing to predict (publish an empty result then).
+    def tick(self, now_ns: int, wall_s: float | None = None, settle_s: float = 0.0) -> CycleResult | None:
+        """One timer tick at clock time ``now``: the forecast at t0 = the newest observation
+        (see :meth:`prediction_time`), or None when there is nothing to predict (publish an
+        empty result then).
 
-        The node's timer and the offline bag replay both call exactly this. A clock that
-        went back by more than a step (a bag looped) predicts at ``now``, which makes
-        :meth:`step` clear all buffers.
+        The node's timer and the offline bag replay both call exactly this (the offline
+        replay without wall time: deterministic). A clock that went back by more than a
+        step (a bag looped) predicts at ``now``, which makes :meth:`step` clear all buffers.
         """
         step_ns = int(round(self.cfg.step_s * NS_PER_S))
-        t0 = self.prediction_time(now_ns)
+        t0 = self.prediction_time(now_ns, wall_s, settle_s)
         if self.last_t0_ns is not None and now_ns < self.last_t0_ns - step_ns:
             t0 = now_ns
         return None if t0 is None else self.step(t0)
@@ -142,6 +164,7 @@ class PredictorCore:
             LOG.warning("clock jumped back by %.3f s: clearing all track buffers",
                         (self.last_t0_ns - t0_ns) / NS_PER_S)
             self.buffer.clear()
+            self._latest_ns = self._previous_ns = None
             self.clock_resets += 1
         self.last_t0_ns = t0_ns
         self.buffer.expire(t0_ns)

@@ -102,6 +102,7 @@ class PredictorNode(Node):
         self.markers_pub = self.create_publisher(MarkerArray, "~/output/predictions", OUTPUT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
         self.period_s = 1.0 / values["rate_hz"]
+        self.settle_s = values["input_settle_ms"] / 1e3
         self.timer = self.create_timer(self.period_s, self._on_tick)
         self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self._skip_next = False
@@ -120,7 +121,8 @@ class PredictorNode(Node):
 
     def _on_track(self, msg: Odometry) -> None:
         p = msg.pose.pose.position
-        ok = self.core.on_track(msg.child_frame_id, stamp_ns(msg.header.stamp), p.x, p.y, msg.header.frame_id)
+        ok = self.core.on_track(msg.child_frame_id, stamp_ns(msg.header.stamp), p.x, p.y, msg.header.frame_id,
+                                received_s=time.monotonic())
         if not ok:
             self._warn(f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
 
@@ -136,7 +138,7 @@ class PredictorNode(Node):
             return
         start = time.perf_counter()
         now_ns = self.get_clock().now().nanoseconds
-        self._publish(self.core.tick(now_ns), now_ns)
+        self._publish(self.core.tick(now_ns, time.monotonic(), self.settle_s), now_ns)
         wall = time.perf_counter() - start
         self._latencies.append(wall * 1e3)
         self._cycle_walls.append(time.monotonic())
@@ -172,7 +174,8 @@ class PredictorNode(Node):
             "latency_ms_max": f"{lat.max():.2f}", "cycles": str(self.cycles), "skipped_ticks": str(self.skipped_ticks),
             "tracks": str(len(self.core.buffer)), "lanes": str(self.core.num_lanes),
             "predicted_agents": str(self.last_agents), "evicted_tracks": str(self.core.buffer.evicted),
-            "clock_resets": str(self.core.clock_resets), "truncated_agents": str(self.core.truncated_agents),
+            "clock_resets": str(self.core.clock_resets), "settled_cycles": str(self.core.settled_cycles),
+            "truncated_agents": str(self.core.truncated_agents),
             **{k: f"{v:.2f}" for k, v in self._last_timings.items()},
             **{f"dropped_{k}": str(v) for k, v in sorted(self.core.dropped.items())},
         }
