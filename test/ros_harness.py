@@ -12,7 +12,6 @@ from typing import Callable
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 
 PREFIX = Path(sys.prefix)
 PREDICTOR = PREFIX / "lib" / "eqdrive_ros" / "predictor"  # what `ros2 run eqdrive_ros predictor` runs

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Sequence
 
-import numpy as np
 from tqdm import tqdm
 
 from eqdrive_ros.bags.errors import BagError

@@ -161,7 +161,6 @@ class SceneBuilder:
         self, window: AgentWindow, focal: Sequence[int] | np.ndarray, lane_map: LaneMap | None
     ) -> SceneBatch:
         """One scene per focal index (each must be valid at t0)."""
-        cfg = self.cfg
         focal = np.asarray(focal, dtype=np.int64)
         if focal.size and not window.valid[focal, -1].all():
             raise ValueError("every focal agent must be observed at t0")

@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 
-from eqdrive_ros.client import stamp_ns  # noqa: F401  (re-exported for the adapters)
 from eqdrive_ros.core.predictor_core import PredictorCore
 
 MARKER_LINE_STRIP = 4

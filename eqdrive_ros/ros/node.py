@@ -37,7 +37,8 @@ from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
 from eqdrive_ros.resources import default_model_path
 from eqdrive_ros.ros.encoders import encode_result
-from eqdrive_ros.ros.inputs import apply_centerlines, stamp_ns
+from eqdrive_ros.client import stamp_ns
+from eqdrive_ros.ros.inputs import apply_centerlines
 
 
 TRACKS_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
