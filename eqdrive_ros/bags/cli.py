@@ -24,7 +24,7 @@ examples:
   eqdrive-bag convert ../shared/data/argoverse1/forecasting -o bags/av1 --map ../shared/data/argoverse1/navmap
   eqdrive-bag convert scenes/ -o all.bag --map navmap/ --concat
   eqdrive-bag replay all.bag --offline --record all.predictions        # deterministic, fast
-  eqdrive-bag replay all.bag --spawn --rate 2 --record live.predictions # over DDS, real node
+  eqdrive-bag replay all.bag --spawn --record live.predictions          # over DDS, real node, real time
   eqdrive-bag score all.predictions --input all.bag --json score.json
   eqdrive-bag plot all.predictions --input all.bag -o scenes.png
 """
