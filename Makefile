@@ -55,8 +55,8 @@ SAMPLE_SCENES := 9
 demo: install
 	@rm -rf $(DEMO_DIR) && mkdir -p $(DEMO_DIR)
 	@echo '+ eqdrive-bag replay $(SAMPLE_BAG) --offline --record $(DEMO_DIR)/sample.predictions --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag replay $(SAMPLE_BAG) --offline --record $(DEMO_DIR)/sample.predictions --no-progress
-	@echo '+ eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json
-	@echo '+ eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png
+	@echo '+ eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json --no-progress
+	@echo '+ eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png --limit 9' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png --limit 9 --no-progress
 	@echo "== the same scenes scored directly (eqdrive-eval on the CSVs the bag was made from):"
 	@$(ROS_ENV) $(VENV)/bin/eqdrive synth $(DEMO_DIR)/data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED) > /dev/null
 	@echo '+ eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap --no-progress

@@ -36,6 +36,8 @@ def main() -> int:
     ap.add_argument("--scenes", type=int, default=500, help="AV1 scenes to use (0 = all)")
     ap.add_argument("--data", type=Path, default=SHARED)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--ticks", choices=("scored", "all"), default="scored",
+                    help="offline replay ticks: only the scored cycles (default) or every 0.1 s")
     args = ap.parse_args()
     if not (args.data / "forecasting").is_dir():
         print(f"skipped: no Argoverse 1 data at {args.data}")
@@ -53,7 +55,7 @@ def main() -> int:
         t1 = time.perf_counter()
         core = PredictorCore(Forecaster.from_checkpoint(default_model_path()))
         with SceneBag(bag) as b, BagWriter(rec, [PREDICTIONS]) as w:
-            stats = replay_offline(b, core, w, ticks="scored", progress=False)
+            stats = replay_offline(b, core, w, ticks=args.ticks, progress=False)
         t2 = time.perf_counter()
         report = score(rec, bag)
         t3 = time.perf_counter()
@@ -63,7 +65,7 @@ def main() -> int:
     print()
     print("| stage | wall s | scenes/s |")
     print("|---|---|---|")
-    for name, dt in (("convert (--concat)", t1 - t0), ("replay --offline --ticks scored", t2 - t1),
+    for name, dt in (("convert (--concat)", t1 - t0), (f"replay --offline --ticks {args.ticks}", t2 - t1),
                      ("score", t3 - t2), ("end to end", t3 - t0)):
         print(f"| {name} | {dt:.1f} | {n / dt:.1f} |")
     summary = report.report.summary[METHOD]

@@ -79,8 +79,10 @@ def main() -> None:
     model_name = args.model if args.model.exists() else "random paper-config model (no shipped weights found)"
     print(f"model: {model_name}; torch threads {args.threads}; {args.cycles} cycles per size")
     print()
-    print("| agents | cycle p50 ms | cycle p99 ms | buffer+scene p50 | model p50 | serialize p50 | publish p50 |")
-    print("|---|---|---|---|---|---|---|")
+    print("ms, p50 / p99:")
+    print()
+    print("| agents | cycle | buffer+scene | model | serialize | publish |")
+    print("|---|---|---|---|---|---|")
     encoder_rows = []
     for agents in (16, 64, 128):
         core = make_core(args.model, agents, rng)
@@ -106,8 +108,8 @@ def main() -> None:
                 rows["serialize"].append((s1 - s0) * 1e3)
                 rows["publish"].append((s2 - s1) * 1e3)
         assert n == agents, (n, agents)
-        print(f"| {agents} | {pct(rows['cycle'], 50):.1f} | {pct(rows['cycle'], 99):.1f} | {pct(rows['scene'], 50):.1f} | "
-              f"{pct(rows['model'], 50):.1f} | {pct(rows['serialize'], 50):.1f} | {pct(rows['publish'], 50):.1f} |")
+        cells = [f"{pct(rows[k], 50):.1f} / {pct(rows[k], 99):.1f}" for k in ("cycle", "scene", "model", "serialize", "publish")]
+        print(f"| {agents} | " + " | ".join(cells) + " |")
         # Encoder vs rclpy objects, same data, same run.
         flat = result.xy.reshape(-1, p, 2)
         reps = 5

@@ -68,3 +68,22 @@ def test_replay_without_a_predictor_says_what_to_do(tmp_path: Path) -> None:
         "except BagError as e:\n    print(e); sys.exit(3)\n")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 3, proc.stderr
     assert "no predictor subscribed" in proc.stdout and "--spawn" in proc.stdout
+
+
+def test_replay_into_a_running_predictor(tmp_path: Path) -> None:
+    """Without --spawn: a predictor the user started (use_sim_time:=true) gets the bag."""
+    from eqdrive_ros.data.synthetic import write_dataset
+    from ros_harness import NodeProcess
+
+    write_dataset(tmp_path / "syn", 2, seed=5)
+    bag = tmp_path / "two"
+    bag_tool("convert", tmp_path / "syn" / "scenes", "-o", bag, "--map", tmp_path / "syn" / "navmap", "--concat",
+             "--no-progress")
+    node = NodeProcess("-p", "use_sim_time:=true", log=tmp_path / "node.log")
+    try:
+        bag_tool("replay", bag, "--rate", "2", "--record", tmp_path / "rec", "--no-progress")
+    finally:
+        code, _ = node.stop()
+    assert code == 0, node.output()
+    out = bag_tool("score", tmp_path / "rec", "--input", bag).stdout
+    assert "Scenes: 2" in out

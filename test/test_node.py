@@ -320,3 +320,62 @@ def test_sim_time_and_clock_jump_back(tiny_model: Path, tmp_path: Path) -> None:
         harness.close()
         code, _ = proc.stop()
     assert code == 0
+
+
+def test_in_process_node_declares_described_ranged_parameters_and_skips_ticks_on_overrun(tiny_model: Path) -> None:
+    """PredictorNode in this process: every parameter carries its description and range,
+    and a cycle that takes longer than the period skips the next tick (never queues)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from eqdrive_ros.core.params import PARAMS
+    from eqdrive_ros.ros.node import PredictorNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = PredictorNode(context=context, parameter_overrides=[
+        Parameter("model_path", value=str(tiny_model)), Parameter("rate_hz", value=20.0)])
+    try:
+        descriptors = {p.name: d for p, d in zip(PARAMS, node.describe_parameters([p.name for p in PARAMS]))}
+        for p in PARAMS:
+            d = descriptors[p.name]
+            assert d.description == p.description and d.read_only
+            if p.low is not None:
+                (rng,) = d.floating_point_range or d.integer_range
+                assert (rng.from_value, rng.to_value) == (p.low, p.high), p.name
+
+        real_tick = node.core.tick
+
+        def slow_tick(*args, **kwargs):  # 80 ms cycles against a 50 ms period
+            time.sleep(0.08)
+            return real_tick(*args, **kwargs)
+
+        node.core.tick = slow_tick
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert node.skipped_ticks >= 5  # about every other tick
+        assert node.cycles <= 2.0 / 0.08 + 1  # cycles never pile up behind each other
+        executor.shutdown()
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def test_shipped_params_file_and_latched_lanes_for_a_late_node(tiny_model: Path, tmp_path: Path) -> None:
+    """Lanes published before the node starts reach it (transient_local), and the node
+    starts with the shipped config/predictor.yaml."""
+    h = RosHarness("eqdrive_test_latched")
+    client = Client(h)
+    client.send_lanes({1: [(0.0, 0.0), (50.0, 0.0)], 2: [(0.0, 4.0), (50.0, 4.0)]})
+    params = Path(__file__).resolve().parents[1] / "config" / "predictor.yaml"
+    proc = NodeProcess("--params-file", str(params), "-p", f"model_path:={tiny_model}", log=tmp_path / "node.log")
+    try:
+        client.wait_connected()
+        assert h.spin_until(lambda: client.last_diagnostics().get("lanes") == "2", 10.0), proc.output()
+    finally:
+        proc.stop()
+        h.close()

@@ -110,7 +110,7 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
 def _score(args: argparse.Namespace) -> int:
     from eqdrive_ros.bags.scoring import score
 
-    report = score(args.recorded, args.input)
+    report = score(args.recorded, args.input, progress=not args.no_progress)
     print(report.markdown())
     if args.json:
         report.write_json(args.json)
@@ -124,7 +124,8 @@ def _plot(args: argparse.Namespace) -> int:
 
     if args.limit < 1:
         raise UsageError("--limit must be >= 1")
-    path = plot_scenes(args.recorded, args.input, args.output, limit=args.limit, scene_ids=args.scene)
+    path = plot_scenes(args.recorded, args.input, args.output, limit=args.limit, scene_ids=args.scene,
+                       progress=not args.no_progress)
     print(f"wrote {path}")
     return 0
 
@@ -174,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--input", type=Path, required=True, metavar="BAG", help="the bag that was replayed")
     s.add_argument("--json", type=Path, help="write the summary (and the scenes not scored) as JSON")
     s.add_argument("--csv", type=Path, help="write per-scene metrics as CSV")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(run=_score)
 
     g = sub.add_parser("plot", help="figure of replayed scenes",
@@ -184,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("-o", "--output", type=Path, required=True, metavar="PNG")
     g.add_argument("--limit", type=int, default=6, help="panels at most, without --scene (default 6)")
     g.add_argument("--scene", action="append", metavar="ID", help="plot this scene (repeatable)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(run=_plot)
     return p
 

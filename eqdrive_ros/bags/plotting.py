@@ -21,10 +21,10 @@ HISTORY_S = 2.0  # how much of the other agents' past to draw
 
 
 def plot_scenes(recorded_path: Path, input_path: Path, out: Path, limit: int = 6,
-                scene_ids: Sequence[str] | None = None, columns: int = 3) -> Path:
+                scene_ids: Sequence[str] | None = None, columns: int = 3, progress: bool = False) -> Path:
     """Write a PNG with one panel per scene: ``scene_ids``, or else the first ``limit``."""
     with SceneBag(recorded_path) as recorded, SceneBag(input_path) as inputs:
-        pairs, missing = collect(recorded, inputs)
+        pairs, missing = collect(recorded, inputs, progress)
         if scene_ids:
             unknown = sorted(set(scene_ids) - {p.info.scene_id for p in pairs})
             if unknown:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from eqdrive_ros.bags.errors import BagError
 from eqdrive_ros.bags.reader import MalformedMessage, SceneBag, deserialize
@@ -57,7 +58,7 @@ class ScoreReport:
         path.write_text(json.dumps(self.to_json(), indent=2) + "\n")
 
 
-def focal_predictions(recorded: SceneBag, infos: list[SceneInfo]) -> dict[str, Predictions]:
+def focal_predictions(recorded: SceneBag, infos: list[SceneInfo], progress: bool = False) -> dict[str, Predictions]:
     """The last recorded prediction at each scene's observation end that holds its focal
     agent, by scene id."""
     recorded.require(PREDICTIONS)
@@ -65,7 +66,9 @@ def focal_predictions(recorded: SceneBag, infos: list[SceneInfo]) -> dict[str, P
     for info in infos:
         wanted.setdefault(info.observation_end_ns, []).append(info)
     found: dict[str, Predictions] = {}
-    for _, _, raw in recorded.messages([PREDICTIONS]):
+    total = recorded.reader.topics[PREDICTIONS].msgcount
+    for _, _, raw in tqdm(recorded.messages([PREDICTIONS]), total=total, desc="score", unit="cycle",
+                          disable=not progress):
         try:
             t0 = marker_array_stamp(raw)
         except DecodeError:
@@ -83,12 +86,12 @@ def focal_predictions(recorded: SceneBag, infos: list[SceneInfo]) -> dict[str, P
     return found
 
 
-def collect(recorded: SceneBag, inputs: SceneBag) -> tuple[list[ScenePrediction], list[tuple[str, str]]]:
+def collect(recorded: SceneBag, inputs: SceneBag, progress: bool = False) -> tuple[list[ScenePrediction], list[tuple[str, str]]]:
     """Pair each input scene with its recorded focal prediction and ground truth."""
     infos = inputs.scene_infos()
     if not infos:
         raise BagError(inputs.path, "holds no scene info: nothing to score")
-    preds = focal_predictions(recorded, infos)
+    preds = focal_predictions(recorded, infos, progress)
     tracks = inputs.tracks({i.focal_track_id for i in infos})
     pairs, missing = [], []
     for info in infos:
@@ -115,10 +118,10 @@ def collect(recorded: SceneBag, inputs: SceneBag) -> tuple[list[ScenePrediction]
     return pairs, missing
 
 
-def score(recorded_path: Path, input_path: Path) -> ScoreReport:
+def score(recorded_path: Path, input_path: Path, progress: bool = False) -> ScoreReport:
     """Score the recording ``recorded_path`` against the scene bag ``input_path``."""
     with SceneBag(recorded_path) as recorded, SceneBag(input_path) as inputs:
-        pairs, missing = collect(recorded, inputs)
+        pairs, missing = collect(recorded, inputs, progress)
     if not pairs:
         reasons = sorted({why for _, why in missing})
         hint = f"; was it recorded from {input_path}?" if any("no prediction" in r for r in reasons) else ""

@@ -125,21 +125,18 @@ class LaneMap:
         arc_out = np.zeros(lane_out.shape)
         if self._tree is None or count <= 0 or n_query == 0:
             return LaneHits(lane_out, dist_out, arc_out)
-        # A point of the polyline lies within max_spacing/2 of any closer segment point.
-        found = self._tree.query_ball_point(points, radius + self.max_spacing, return_sorted=False)  # [F] lists
-        sizes = np.fromiter((len(f) for f in found), dtype=np.int64, count=n_query)
-        if sizes.sum() == 0:
+        # A point of the polyline lies within max_spacing/2 of any closer segment point, so
+        # every lane within ``radius`` has a (densified) vertex within radius + max_spacing.
+        pairs = cKDTree(points).sparse_distance_matrix(self._tree, radius + self.max_spacing, output_type="ndarray")
+        if len(pairs) == 0:
             return LaneHits(lane_out, dist_out, arc_out)
-        idx = np.concatenate([np.asarray(f, dtype=np.int64) for f in found])  # [C]
-        query = np.repeat(np.arange(n_query), sizes)  # [C]
+        query, idx, vdist = pairs["i"], pairs["j"], pairs["v"]  # [C] (query, vertex, distance), unordered
         nearby = np.flatnonzero(np.bincount(self._lane_of[idx], minlength=len(self.lanes)))  # [nN] ascending
         local = np.zeros(len(self.lanes), dtype=np.int64)
         local[nearby] = np.arange(len(nearby))
         # Prune exactly: the closest segment of a lane (at distance d <= the lane's nearest
         # vertex distance dv) has an endpoint within d + spacing/2, so only vertices within
         # dv + spacing/2 can start or end it.
-        diff = self._points[idx] - points[query]
-        vdist = np.sqrt((diff * diff).sum(-1))  # [C]
         key = query * len(nearby) + local[self._lane_of[idx]]  # [C] (query, nearby lane)
         vbest = np.full(n_query * len(nearby), np.inf)
         np.minimum.at(vbest, key, vdist)

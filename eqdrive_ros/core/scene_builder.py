@@ -143,18 +143,21 @@ class SceneBuilder:
         return order.astype(np.int64)
 
     def lanes_for(self, lane_map: LaneMap | None, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The L nearest lane windows around each of ``points`` [B, 2], all in one pass:
-        ([B, L, K, 2] float64 map frame, 0 where masked; [B, L] mask)."""
+        """The L nearest lane windows around each of ``points`` [B, 2], all in one pass,
+        centred on their point: ([B, L, K, 2] float32, 0 where masked; [B, L] mask)."""
         cfg = self.cfg
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        lanes = np.zeros((len(points), cfg.num_lanes, cfg.lane_points, 2), dtype=np.float64)
+        lanes = np.zeros((len(points), cfg.num_lanes, cfg.lane_points, 2), dtype=np.float32)
         if lane_map is None or len(lane_map) == 0:
             return lanes, np.zeros((len(points), cfg.num_lanes), dtype=bool)
         hits = lane_map.nearest_many(points, cfg.num_lanes, cfg.lane_radius_m)  # [B, L]
         mask = hits.mask
+        rows = np.nonzero(mask)[0]  # [N] the point of each found lane
         arc = hits.arc[mask]  # [N]
-        lanes[mask] = lane_map.windows(hits.lane[mask], arc - cfg.lane_behind_m, arc + cfg.lane_ahead_m,
-                                       cfg.lane_points)  # [N, K, 2]
+        windows = lane_map.windows(hits.lane[mask], arc - cfg.lane_behind_m, arc + cfg.lane_ahead_m,
+                                   cfg.lane_points)  # [N, K, 2] float64, map frame
+        windows -= points[rows][:, None, :]  # centred while still float64
+        lanes[mask] = windows
         return lanes, mask
 
     def build(
@@ -173,8 +176,7 @@ class SceneBuilder:
         centred = window.xy[safe] - origin[:, None, None, :]  # [B, A, T_in, 2] float64
         agents = np.where(mask[..., None], centred, 0.0).astype(np.float32)
 
-        lane_xy, lane_mask = self.lanes_for(lane_map, origin)  # [B, L, K, 2] map frame, [B, L]
-        lanes = np.where(lane_mask[..., None, None], lane_xy - origin[:, None, None, :], 0.0).astype(np.float32)
+        lanes, lane_mask = self.lanes_for(lane_map, origin)  # [B, L, K, 2] float32 centred, [B, L]
 
         future = future_mask = None
         if window.future is not None and window.future_valid is not None:

@@ -83,8 +83,14 @@ def encode_paths(xy: np.ndarray, stamp_ns: int, step_ns: int, frame_id: str) -> 
     if n_paths == 0:
         return []
     buf = np.tile(template, (n_paths, 1))  # [P, size]
-    cols = offsets[:, None] + np.arange(56)  # [n, 56] byte columns of each pose's 7 doubles
-    buf[:, cols] = _pose_values(xy).view(np.uint8).reshape(n_paths, n_poses, 56)
+    values = _pose_values(xy).view(np.uint8).reshape(n_paths, n_poses, 56)  # each pose's 7 doubles
+    stride = np.diff(offsets)
+    if n_poses > 1 and (stride == stride[0]).all():  # evenly spaced poses: one strided write
+        view = np.lib.stride_tricks.as_strided(buf[:, offsets[0]:], shape=(n_paths, n_poses, 56),
+                                               strides=(buf.strides[0], int(stride[0]), 1))
+        view[...] = values
+    else:
+        buf[:, offsets[:, None] + np.arange(56)] = values
     return [row.tobytes() for row in buf]
 
 
