@@ -197,6 +197,8 @@ def test_bad_input_is_dropped_counted_and_harmless(running) -> None:
 
     assert client.h.spin_until(counted, 8.0), client.last_diagnostics()
     assert proc.alive()
+    # Six track messages were dropped within a second: logged, but throttled (one line per 5 s).
+    assert 1 <= proc.output().count("dropping track messages") <= 2, proc.output()
     # The good track is still predicted and its buffer was not poisoned by the NaNs.
     before = len(client.predictions)
     assert client.h.spin_until(lambda: any("good" in {m.ns for m in p.markers} for p in client.predictions[before:]), 5.0)

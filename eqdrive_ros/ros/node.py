@@ -13,6 +13,7 @@ Topics (relative to the node, remappable with ``--ros-args -r``):
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import time
 from collections import deque
@@ -107,6 +108,7 @@ class PredictorNode(Node):
         self.timer = self.create_timer(self.period_s, self._on_tick)
         self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self._skip_next = False
+        self._last_warned: dict[str, float] = {}
         self.cycles = 0
         self.skipped_ticks = 0
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -117,19 +119,24 @@ class PredictorNode(Node):
                                f"parameters); frame '{self.frame_id}', {values['rate_hz']} Hz")
 
     # --- inputs ------------------------------------------------------------------
-    def _warn(self, text: str) -> None:
-        self.get_logger().warning(text, throttle_duration_sec=LOG_THROTTLE_S)
+    def _warn(self, kind: str, text: str) -> None:
+        """Log a warning at most once per LOG_THROTTLE_S for each kind of problem (rclpy's
+        own throttle is per call site, so every kind would share one window here)."""
+        now = time.monotonic()
+        if now - self._last_warned.get(kind, -math.inf) >= LOG_THROTTLE_S:
+            self._last_warned[kind] = now
+            self.get_logger().warning(text)
 
     def _on_track(self, msg: Odometry) -> None:
         p = msg.pose.pose.position
         ok = self.core.on_track(msg.child_frame_id, stamp_ns(msg.header.stamp), p.x, p.y, msg.header.frame_id,
                                 received_s=time.monotonic())
         if not ok:
-            self._warn(f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
+            self._warn("tracks", f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
 
     def _on_centerlines(self, msg: MarkerArray) -> None:
         for problem in apply_centerlines(self.core, msg):
-            self._warn(problem)
+            self._warn("centerlines", problem)
 
     # --- the cycle ---------------------------------------------------------------
     def _on_tick(self) -> None:
@@ -146,7 +153,7 @@ class PredictorNode(Node):
         self.cycles += 1
         if wall > self.period_s:
             self._skip_next = True
-            self._warn(f"cycle took {wall * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms: skipping a tick")
+            self._warn("overrun", f"cycle took {wall * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms: skipping a tick")
 
     def _publish(self, result: CycleResult | None, now_ns: int) -> None:
         t = time.perf_counter()
