@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from eqdrive_ros.bags.errors import BagError
 from eqdrive_ros.bags.reader import MalformedMessage, SceneBag, deserialize
-from eqdrive_ros.bags.topics import CENTERLINES, CLOCK, PATHS, PREDICTIONS, SCENE_INFO, TRACKS
+from eqdrive_ros.bags.topics import CENTERLINES, CLOCK, PATHS, PREDICTIONS, SCENE_INFO, TRACKS, SceneInfo
 from eqdrive_ros.bags.writer import BagWriter
 from eqdrive_ros.core.predictor_core import PredictorCore
 from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
@@ -40,9 +40,9 @@ class ReplayStats:
     dropped: dict[str, int] = field(default_factory=dict)
 
 
-def _tick_times(bag: SceneBag, ticks: Ticks, period_ns: int) -> Iterator[int]:
+def _tick_times(bag: SceneBag, ticks: Ticks, period_ns: int, infos: list[SceneInfo]) -> Iterator[int]:
     if ticks == "scored":
-        yield from sorted({info.observation_end_ns for info in bag.scene_infos()})
+        yield from sorted({info.observation_end_ns for info in infos})
         return
     t, end = bag.start_ns, bag.end_ns
     while t <= end:
@@ -58,13 +58,13 @@ def replay_offline(bag: SceneBag, core: PredictorCore, record: BagWriter | None,
     step_ns = int(round(core.cfg.step_s * 1e9))  # the path poses' spacing
     period_ns = int(round(1e9 / rate_hz))
     try:
-        scenes = len(bag.scene_infos()) if SCENE_INFO in bag.topics else 0
+        infos = bag.scene_infos() if ticks == "scored" or SCENE_INFO in bag.topics else []
     except BagError:
         if ticks == "scored":
             raise
-        scenes = 0  # every-tick replay does not need the scene info
-    stats = ReplayStats(scenes=scenes)
-    times = list(_tick_times(bag, ticks, period_ns))
+        infos = []  # every-tick replay does not need the scene info
+    stats = ReplayStats(scenes=len(infos))
+    times = list(_tick_times(bag, ticks, period_ns, infos))
     bar = tqdm(total=len(times), desc="replay", unit="tick", disable=not progress)
     frame = core.cfg.frame_id
     pending = iter(times)
