@@ -171,12 +171,13 @@ def read_av2_map(path: Path) -> list[Centerline]:
     """Lane centerlines of an AV2 ``log_map_archive_<id>.json``, in file order.
 
     Each ``lane_segments[*]`` becomes one :class:`Centerline` with ``lane_id`` the
-    segment id as a string and ``xy`` [n, 2] float64 from its ``centerline`` x, y (z is
-    dropped).
+    segment id as a string, ``xy`` [n, 2] float64 from its ``centerline`` x, y (z is
+    dropped) and ``successors`` its ``successors`` ids as strings (None if not listed).
 
     Raises:
         DataError: missing file, invalid JSON, no ``lane_segments``, a centerline with
-            fewer than 2 points or non-numeric / non-finite coordinates.
+            fewer than 2 points or non-numeric / non-finite coordinates, or
+            ``successors`` that is not a list of ids.
     """
     path = Path(path)
     document = read_json(path, "map file")
@@ -195,8 +196,20 @@ def read_av2_map(path: Path) -> list[Centerline]:
             raise DataError(path, f"lane {lane_id}: centerline points need numeric 'x' and 'y'") from None
         if not np.isfinite(xy).all():
             raise DataError(path, f"lane {lane_id}: non-finite centerline coordinates")
-        lanes.append(Centerline(lane_id=lane_id, xy=xy))
+        lanes.append(Centerline(lane_id=lane_id, xy=xy, successors=_successors(path, lane_id, segment)))
     return lanes
+
+
+def _successors(path: Path, lane_id: str, segment: Mapping) -> tuple[str, ...] | None:
+    """A segment's ``successors`` ids as strings; None when the key is absent or null."""
+    successors = segment.get("successors")
+    if successors is None:
+        return None
+    if not isinstance(successors, list) or not all(
+        isinstance(s, (int, str)) and not isinstance(s, bool) for s in successors
+    ):
+        raise DataError(path, f"lane {lane_id}: 'successors' must be a list of lane ids")
+    return tuple(str(s) for s in successors)
 
 
 def _scenario_file(path: Path) -> Path:

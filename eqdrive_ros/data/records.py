@@ -18,6 +18,11 @@ class Centerline:
 
     lane_id: str
     xy: np.ndarray  # [n, 2] float64, city frame, n >= 2
+    # Lane ids this lane continues into, when the map says so (AV1 vector-map XML, AV2
+    # maps). None: no topology given -- the lane graph derives successors from
+    # coincident endpoints (a lane whose first point lies within a few cm of this
+    # lane's last point), as for GeoJSON centerlines, the navmap and ROS strips.
+    successors: tuple[str, ...] | None = None
 
 
 @dataclass
