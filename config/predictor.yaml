@@ -11,7 +11,7 @@
     track_timeout_s: 2.0         # forget tracks unseen this long [0.1, 60]
     max_tracks: 512              # bounded memory: more ids evict the least recently seen
     max_agents: 128              # agents predicted per cycle (most recently seen first)
-    lane_search_radius_m: 50.0   # centerlines farther than this from an agent are ignored
+    lane_search_radius_m: 20.0   # lanes farther than this from an agent are never its candidates
     input_settle_ms: 20.0        # predict the previous step while the newest burst may still arrive
     torch_threads: 2             # 0 = torch's default
     use_sim_time: false          # true when replaying bags that publish /clock

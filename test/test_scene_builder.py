@@ -81,17 +81,18 @@ def test_centred_float32_with_masks() -> None:
     assert b.future_mask[0, 3].sum() == 20
 
 
-def test_lanes_nearest_clipped_resampled() -> None:
+def test_lane_candidates_centred_resampled() -> None:
     cfg = SceneConfig()
     b = SceneBuilder(cfg).build(_window(), [0], _lanes())
     assert b.lanes.shape == (1, cfg.num_lanes, cfg.lane_points, 2)
-    assert b.lane_mask[0].tolist() == [True, True] + [False] * 8
+    # the focal agent drives +x along "road"; "side" crosses it at 90 degrees: not a candidate
+    assert b.lane_mask[0].tolist() == [True] + [False] * 9
     road = b.lanes[0, 0]
     np.testing.assert_allclose(road[0], [-cfg.lane_behind_m, 0.0], atol=1e-4)
+    np.testing.assert_allclose(road[cfg.lane_origin_index], [0.0, 0.0], atol=1e-4)
     np.testing.assert_allclose(road[-1], [cfg.lane_ahead_m, 0.0], atol=1e-4)
-    side = b.lanes[0, 1]
-    np.testing.assert_allclose(side[:, 0], 0.0, atol=1e-4)  # x = 19 in the city frame
-    assert np.all(b.lanes[0, 2:] == 0.0)
+    np.testing.assert_allclose(np.diff(road[:, 0]), cfg.lane_spacing_m, atol=1e-4)
+    assert np.all(b.lanes[0, 1:] == 0.0)
 
 
 def test_no_lane_map_and_empty_focal() -> None:

@@ -19,6 +19,7 @@ from eqdrive_ros.data.records import Centerline
 from eqdrive_ros.geometry import arc_lengths, densify_many
 
 DEFAULT_MAX_SPACING_M = 2.0
+DEFAULT_SUCCESSOR_TOLERANCE_M = 0.05  # a lane starting this close to a lane's end continues it
 MIN_LANE_POINTS = 2
 PRUNE_SLACK_M = 1e-6  # rounding margin of the exact candidate pruning in nearest_many
 
@@ -65,20 +66,26 @@ class LaneMap:
     agents and windows of many lanes are single vectorised passes.
     """
 
-    def __init__(self, centerlines: Sequence[Centerline], max_spacing: float = DEFAULT_MAX_SPACING_M):
+    def __init__(self, centerlines: Sequence[Centerline], max_spacing: float = DEFAULT_MAX_SPACING_M,
+                 successor_tolerance: float = DEFAULT_SUCCESSOR_TOLERANCE_M):
         self.lane_ids: list[str] = []
         self.lanes: list[np.ndarray] = []  # each [m, 2] float64, densified
         self.arcs: list[np.ndarray] = []  # each [m] cumulative arc length
         cleaned = []
+        given: list[tuple[str, ...] | None] = []
         for cl in centerlines:
             xy = clean_polyline(cl.xy)
             if xy is not None:
                 self.lane_ids.append(cl.lane_id)
                 cleaned.append(xy)
+                given.append(cl.successors)
         self.lanes = densify_many(cleaned, max_spacing)  # one vectorised pass over all lanes
         self.arcs = [arc_lengths(xy) for xy in self.lanes]
         self.max_spacing = max_spacing
+        self.successor_tolerance = successor_tolerance
         self._tree = None
+        # lane graph: successors[i] / predecessors[i] are int64 lane indices (ascending)
+        self.successors, self.predecessors = lane_graph(self.lanes, self.lane_ids, given, successor_tolerance)
         if not self.lanes:
             return
         sizes = np.array([len(x) for x in self.lanes])  # [nL]
@@ -185,6 +192,35 @@ class LaneMap:
         return [LaneHit(int(li), float(d), float(s))
                 for li, d, s in zip(hits.lane[0], hits.distance[0], hits.arc[0]) if li >= 0]
 
+    def lane_lengths(self) -> np.ndarray:
+        """[nL] float64 arc length of every lane."""
+        return self._lane_length if self.lanes else np.zeros(0)
+
+    def end_directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unit directions of every lane's first and last segment: ([nL, 2], [nL, 2])."""
+        if not self.lanes:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        first = self._points[self._lane_start + 1] - self._points[self._lane_start]
+        last = self._points[self._lane_end] - self._points[self._lane_end - 1]
+        unit = [d / np.maximum(np.sqrt((d * d).sum(-1, keepdims=True)), 1e-12) for d in (first, last)]
+        return unit[0], unit[1]
+
+    def sample(self, lane: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Points at arc lengths ``s`` along lanes ``lane`` (same shape [...]; clamped to each
+        lane's ends) -> [..., 2] float64, in one vectorised pass over all lanes."""
+        lane = np.asarray(lane, dtype=np.int64)
+        s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self._lane_length[lane])
+        # Segment j of the lane with arc[j] <= s < arc[j + 1] (the last segment at its end).
+        j = np.searchsorted(self._arc_global, s + self._lane_shift[lane], side="right") - 1
+        j = np.clip(j, self._lane_start[lane], self._lane_end[lane] - 1)
+        s0 = self._arc[j]
+        t = (s - s0) / (self._arc[j + 1] - s0)  # position within the segment
+        out = np.empty(s.shape + (2,))
+        for axis, coord in enumerate((self._x, self._y)):  # 1-D gathers are much faster than 2-D
+            c0 = coord[j]
+            out[..., axis] = c0 + t * (coord[j + 1] - c0)
+        return out
+
     def windows(self, lane: np.ndarray, arc_from: np.ndarray, arc_to: np.ndarray, num_points: int) -> np.ndarray:
         """Resample lanes between arc lengths (clipped to each lane): [N] each -> [N, num_points, 2].
 
@@ -199,17 +235,44 @@ class LaneMap:
         frac = np.linspace(0.0, 1.0, num_points)  # [K]
         length = self._lane_length[lane][:, None]  # [N, 1]
         s = np.clip(lo[:, None] + (hi - lo)[:, None] * frac, 0.0, length)  # [N, K] arc along the lane
-        # Segment j of the lane with arc[j] <= s < arc[j + 1] (the last segment at its end).
-        j = np.searchsorted(self._arc_global, s + self._lane_shift[lane][:, None], side="right") - 1
-        j = np.clip(j, self._lane_start[lane][:, None], self._lane_end[lane][:, None] - 1)  # [N, K]
-        s0 = self._arc[j]
-        t = (s - s0) / (self._arc[j + 1] - s0)  # [N, K] position within the segment
-        out = np.empty(s.shape + (2,))  # [N, K, 2]
-        for axis, coord in enumerate((self._x, self._y)):  # 1-D gathers are much faster than 2-D
-            c0 = coord[j]
-            out[..., axis] = c0 + t * (coord[j + 1] - c0)
-        return out
+        return self.sample(np.broadcast_to(lane[:, None], s.shape), s)  # [N, K, 2]
 
     def window(self, lane: int, arc_from: float, arc_to: float, num_points: int) -> np.ndarray:
         """Resample one lane between two arc lengths (clipped to the lane) to [num_points, 2]."""
         return self.windows(np.array([lane]), np.array([arc_from]), np.array([arc_to]), num_points)[0]
+
+
+def lane_graph(lanes: Sequence[np.ndarray], lane_ids: Sequence[str], given: Sequence[tuple[str, ...] | None],
+               tolerance: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Successor and predecessor lane indices of every lane: ([nL] arrays, [nL] arrays).
+
+    A lane's successors are the ones its map lists (``given[i]``, lane ids; ids not in
+    the map are ignored) or, where the map gives none (``None``: GeoJSON centerlines, the
+    navmap, ROS line strips), every other lane whose FIRST point lies within
+    ``tolerance`` m of its LAST point (98 % of Argoverse 1 lane ends coincide exactly).
+    """
+    n = len(lanes)
+    succ: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * n
+    if n == 0:
+        return succ, []
+    firsts = np.array([xy[0] for xy in lanes])  # [nL, 2]
+    lasts = np.array([xy[-1] for xy in lanes])  # [nL, 2]
+    derive = [i for i in range(n) if given[i] is None]
+    if derive:
+        near = cKDTree(firsts).query_ball_point(lasts[derive], r=tolerance)
+        for i, hits in zip(derive, near):
+            succ[i] = np.array(sorted(j for j in hits if j != i), dtype=np.int64)
+    if len(derive) < n:
+        index: dict[str, int] = {}
+        for i, lane_id in enumerate(lane_ids):
+            index.setdefault(lane_id, i)
+        for i in range(n):
+            ids = given[i]
+            if ids is not None:
+                succ[i] = np.array(sorted({index[x] for x in ids if x in index} - {i}), dtype=np.int64)
+    pred_lists: list[list[int]] = [[] for _ in range(n)]
+    for i in range(n):
+        for j in succ[i]:
+            pred_lists[int(j)].append(i)
+    pred = [np.array(p, dtype=np.int64) for p in pred_lists]
+    return succ, pred

@@ -35,7 +35,7 @@ PARAMS = (
     Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
     Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 2, 100_000),
     Param("max_agents", 128, "agents predicted per cycle at most (the most recently seen first)", 1, 4096),
-    Param("lane_search_radius_m", 50.0, "centerlines farther than this from an agent are ignored", 1.0, 1000.0),
+    Param("lane_search_radius_m", 20.0, "lanes farther than this from an agent are never its candidates", 1.0, 1000.0),
     Param("input_settle_ms", 20.0, "a step whose first observation arrived less than this ago is not predicted "
           "yet, the previous one is (its burst may still be arriving); 0 = always the newest", 0.0, 1000.0),
     Param("torch_threads", 2, "torch CPU threads (0 = torch default)", 0, 256),

@@ -33,7 +33,7 @@ class CoreConfig:
     track_timeout_s: float = 2.0
     max_tracks: int = 512
     max_agents: int = 128  # predicted per cycle (the most recently seen first)
-    lane_search_radius_m: float = 50.0
+    lane_search_radius_m: float = 20.0
 
 
 @dataclass

@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from eqdrive_ros.core.lane_candidates import CandidateConfig, lane_candidates, travel_headings
 from eqdrive_ros.core.lane_map import LaneMap
 from eqdrive_ros.data.records import Scene
 
@@ -29,10 +30,38 @@ class SceneConfig:
     num_agents: int = 4  # A: focal + 3 neighbours
     num_lanes: int = 10  # L
     lane_points: int = 100  # K
-    lane_radius_m: float = 50.0  # lanes farther than this from the agent are ignored
-    lane_behind_m: float = 30.0  # clip window along the lane behind the closest point
-    lane_ahead_m: float = 90.0  # ... and ahead of it (3 s at 30 m/s)
+    lane_radius_m: float = 20.0  # lanes farther than this from the agent are never candidates
+    # Every lane candidate is a path sampled uniformly in arc length from lane_behind_m
+    # behind the agent's projection onto it to lane_ahead_m ahead (through predecessors /
+    # successors): with K = 100 points over 99 m the spacing is 1 m and the projection is
+    # point ``lane_origin_index`` = 20 of every candidate.
+    lane_behind_m: float = 20.0
+    lane_ahead_m: float = 79.0  # ~80 m: 3 s at 26 m/s
     min_valid_steps: int = 2  # a focal agent needs at least this many observed steps
+    # candidate start lanes (core/lane_candidates.py): the nearest lanes within
+    # lane_start_radius_m whose direction is within lane_max_heading_deg of the agent's
+    # travel over its last heading_window steps (any direction below heading_moving_m)
+    lane_start_lanes: int = 2
+    lane_start_radius_m: float = 4.0
+    lane_max_heading_deg: float = 60.0
+    heading_window: int = 10
+    heading_moving_m: float = 1.0
+
+    def candidate_config(self) -> CandidateConfig:
+        return CandidateConfig(count=self.num_lanes, num_points=self.lane_points, behind_m=self.lane_behind_m,
+                               ahead_m=self.lane_ahead_m, start_lanes=self.lane_start_lanes,
+                               start_radius_m=self.lane_start_radius_m, fallback_radius_m=self.lane_radius_m,
+                               max_heading_deg=self.lane_max_heading_deg)
+
+    @property
+    def lane_spacing_m(self) -> float:
+        """Arc length between consecutive candidate points."""
+        return (self.lane_behind_m + self.lane_ahead_m) / max(self.lane_points - 1, 1)
+
+    @property
+    def lane_origin_index(self) -> int:
+        """Index of the candidate point at the agent's projection (arc length lane_behind_m)."""
+        return int(round(self.lane_behind_m / self.lane_spacing_m))
 
 
 @dataclass
@@ -142,22 +171,17 @@ class SceneBuilder:
             order = np.pad(order, ((0, 0), (0, cfg.num_agents - count)), constant_values=-1)
         return order.astype(np.int64)
 
-    def lanes_for(self, lane_map: LaneMap | None, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The L nearest lane windows around each of ``points`` [B, 2], all in one pass,
-        centred on their point: ([B, L, K, 2] float32, 0 where masked; [B, L] mask)."""
-        cfg = self.cfg
+    def lanes_for(self, lane_map: LaneMap | None, points: np.ndarray,
+                  headings: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The L lane candidate paths of agents at ``points`` [B, 2] travelling along
+        ``headings`` [B, 2] (unit; zero rows or None: direction unknown), centred on their
+        point: ([B, L, K, 2] float32, 0 where masked; [B, L] mask)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        lanes = np.zeros((len(points), cfg.num_lanes, cfg.lane_points, 2), dtype=np.float32)
-        if lane_map is None or len(lane_map) == 0:
-            return lanes, np.zeros((len(points), cfg.num_lanes), dtype=bool)
-        hits = lane_map.nearest_many(points, cfg.num_lanes, cfg.lane_radius_m)  # [B, L]
-        mask = hits.mask
-        rows = np.nonzero(mask)[0]  # [N] the point of each found lane
-        arc = hits.arc[mask]  # [N]
-        windows = lane_map.windows(hits.lane[mask], arc - cfg.lane_behind_m, arc + cfg.lane_ahead_m,
-                                   cfg.lane_points)  # [N, K, 2] float64, map frame
-        windows -= points[rows][:, None, :]  # centred while still float64
-        lanes[mask] = windows
+        if headings is None:
+            headings = np.zeros_like(points)
+        paths, mask = lane_candidates(lane_map, points, headings, self.cfg.candidate_config())  # float64
+        paths -= points[:, None, None, :]  # centred while still float64
+        lanes = np.where(mask[:, :, None, None], paths, 0.0).astype(np.float32)
         return lanes, mask
 
     def build(
@@ -176,7 +200,9 @@ class SceneBuilder:
         centred = window.xy[safe] - origin[:, None, None, :]  # [B, A, T_in, 2] float64
         agents = np.where(mask[..., None], centred, 0.0).astype(np.float32)
 
-        lanes, lane_mask = self.lanes_for(lane_map, origin)  # [B, L, K, 2] float32 centred, [B, L]
+        headings = travel_headings(window.xy[focal], window.valid[focal], self.cfg.heading_window,
+                                   self.cfg.heading_moving_m)  # [B, 2]
+        lanes, lane_mask = self.lanes_for(lane_map, origin, headings)  # [B, L, K, 2] float32 centred, [B, L]
 
         future = future_mask = None
         if window.future is not None and window.future_valid is not None:

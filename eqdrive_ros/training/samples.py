@@ -26,12 +26,13 @@ from eqdrive_ros.core.lane_map import LaneMap
 from eqdrive_ros.core.scene_builder import SceneBatch, SceneBuilder, SceneConfig, window_from_scene
 from eqdrive_ros.data.directory import SkippedFile, list_scene_sources, read_scene
 from eqdrive_ros.data.errors import DataError
-from eqdrive_ros.data.navmap import NavMapStore
+from eqdrive_ros.data.map_store import MapStore
 from eqdrive_ros.data.records import Scene
+from eqdrive_ros.training.split import is_validation_scene, validation_scenes  # noqa: F401 (re-export)
 
 LOG = logging.getLogger(__name__)
 
-CACHE_FORMAT = 1  # bump when the stored arrays or the builder's semantics change
+CACHE_FORMAT = 3  # bump when the stored arrays or the builder's semantics change
 SCENES_PER_TASK = 32
 
 
@@ -45,23 +46,36 @@ class Samples:
     scene_ids: list[str]  # [N_scenes]
     sources: list[str]  # [N_scenes] file or folder each scene came from
     skipped: list[SkippedFile]
+    cities: list[str]  # [N_scenes] city of each scene (place split)
 
     def __len__(self) -> int:
         return len(self.batch)
+
+    def focal_origins(self) -> np.ndarray:
+        """[N_scenes, 2] float64: each scene's focal agent at t0 in the city frame."""
+        out = np.full((len(self.scene_ids), 2), np.nan)
+        rows = np.flatnonzero(self.is_focal)
+        out[self.scene_of[rows]] = self.batch.origin[rows]
+        return out
+
+    def validation_scenes(self, split: str, val_fraction: float) -> np.ndarray:
+        """[N_scenes] bool: the scenes held out by ``split`` ("place" or "scene")."""
+        return validation_scenes(split, self.scene_ids, self.cities, self.focal_origins(), val_fraction)
 
     def subset(self, rows: np.ndarray) -> "Samples":
         """Keep sample rows ``rows`` (scene tables are shared, not renumbered)."""
         return Samples(
             self.batch.select(rows), self.scene_of[rows], self.is_focal[rows],
-            self.scene_ids, self.sources, self.skipped,
+            self.scene_ids, self.sources, self.skipped, self.cities,
         )
 
 
 class LaneMaps:
-    """Lane maps for scenes: the scene's own lanes (AV2) or the city's navmap (AV1)."""
+    """Lane maps for scenes: the scene's own lanes (AV2) or the city's map (AV1: HD map
+    lane centerlines or the navmap, whichever ``map_dir`` holds; see :class:`MapStore`)."""
 
-    def __init__(self, navmap_dir: Path | None):
-        self._store = NavMapStore(navmap_dir) if navmap_dir is not None else None
+    def __init__(self, map_dir: Path | None):
+        self._store = MapStore(map_dir) if map_dir is not None else None
         self._cities: dict[str, LaneMap] = {}
 
     def for_scene(self, scene: Scene) -> LaneMap | None:
@@ -93,6 +107,7 @@ class _ChunkResult:
     scene_ids: list[str]
     sources: list[str]
     skipped: list[tuple[str, str]]
+    cities: list[str]
 
 
 class _ChunkBuilder:
@@ -103,7 +118,7 @@ class _ChunkBuilder:
         self.lanes = LaneMaps(Path(navmap_dir) if navmap_dir else None)
 
     def __call__(self, paths: list[str]) -> _ChunkResult:
-        out = _ChunkResult([], [], [], [], [])
+        out = _ChunkResult([], [], [], [], [], [])
         for p in paths:
             try:
                 scene = read_scene(Path(p))
@@ -118,6 +133,7 @@ class _ChunkBuilder:
             out.is_focal.append(built[1])
             out.scene_ids.append(scene.scene_id)
             out.sources.append(p)
+            out.cities.append(scene.city)
         return out
 
 
@@ -141,13 +157,13 @@ def _chunks(items: Sequence[str], size: int) -> Iterator[list[str]]:
         yield list(items[i : i + size])
 
 
-def cache_key(sources: Sequence[Path], navmap_dir: Path | None, cfg: SceneConfig) -> str:
+def cache_key(sources: Sequence[Path], map_dir: Path | None, cfg: SceneConfig) -> str:
     """Hash of everything the samples depend on: files (path, size, mtime), map, config."""
     h = hashlib.sha1()
     h.update(json.dumps({"format": CACHE_FORMAT, "cfg": asdict(cfg)}, sort_keys=True).encode())
     files = list(sources)
-    if navmap_dir is not None:
-        files += sorted(Path(navmap_dir).glob("*.json"))
+    if map_dir is not None:
+        files += MapStore(map_dir).files()
     for p in files:
         st = p.stat()
         h.update(f"{p.resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
@@ -179,8 +195,9 @@ def build_samples(
                 results.append(result)
                 bar.update(len(t))
     bar.close()
-    batches, is_focal, scene_of, scene_ids, srcs, skipped = [], [], [], [], [], []
+    batches, is_focal, scene_of, scene_ids, srcs, skipped, cities = [], [], [], [], [], [], []
     for r in results:
+        cities += r.cities
         for b, f, sid, src in zip(r.batches, r.is_focal, r.scene_ids, r.sources):
             scene_of.append(np.full(len(b), len(scene_ids), dtype=np.int64))
             batches.append(b)
@@ -194,7 +211,7 @@ def build_samples(
         raise DataError(Path(os.path.commonpath(paths)) if paths else Path("."), "no usable scenes")
     return Samples(
         SceneBatch.concat(batches), np.concatenate(scene_of), np.concatenate(is_focal),
-        scene_ids, srcs, skipped,
+        scene_ids, srcs, skipped, cities,
     )
 
 
@@ -206,6 +223,7 @@ def save_samples(samples: Samples, path: Path) -> None:
         is_focal=samples.is_focal,
         scene_ids=np.asarray(samples.scene_ids, dtype=str),
         sources=np.asarray(samples.sources, dtype=str),
+        cities=np.asarray(samples.cities, dtype=str),
         skipped=np.asarray([[str(s.path), s.reason] for s in samples.skipped], dtype=str).reshape(-1, 2),
     )
     tmp = path.with_name(path.name + ".tmp.npz")
@@ -223,6 +241,7 @@ def load_samples(path: Path) -> Samples:
         return Samples(
             SceneBatch(**batch), z["scene_of"], z["is_focal"], z["scene_ids"].tolist(),
             z["sources"].tolist(), [SkippedFile(Path(p), r) for p, r in z["skipped"].tolist()],
+            z["cities"].tolist(),
         )
 
 
@@ -255,9 +274,3 @@ def cached_samples(
         save_samples(samples, path)
         LOG.info("cached %d samples of %d scenes in %s", len(samples), len(samples.scene_ids), path)
     return samples
-
-
-def is_validation_scene(scene_id: str, val_fraction: float, salt: str = "eqdrive-split-v1") -> bool:
-    """Deterministic split by scene id (stable across machines, runs and file order)."""
-    digest = hashlib.sha1(f"{salt}:{scene_id}".encode()).digest()
-    return int.from_bytes(digest[:8], "big") / 2**64 < val_fraction
