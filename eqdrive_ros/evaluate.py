@@ -2,9 +2,9 @@
 
 Examples::
 
-    eqdrive-eval --data ../shared/data/argoverse1/forecasting --map ../shared/data/argoverse1/navmap
+    eqdrive-eval --data ../shared/data/argoverse1/forecasting --map ../shared/data/argoverse1/hd_map
     eqdrive-eval --data ../shared/data/argoverse2/forecasting --json out.json   # lanes from each scenario
-    eqdrive-eval --data DIR --map NAVMAP --split val --model runs/av1/best.pt --limit 500
+    eqdrive-eval --data DIR --map MAP_DIR --split val --model runs/av1/best.pt --limit 500
 
 Prints a markdown table; ``--json OUT`` writes {"scenes": N, "model": {...},
 "constant_velocity": {...}, "lane_following": {...}} (metres), and ``--csv OUT`` (default:
@@ -28,9 +28,10 @@ from eqdrive_ros.errors import UsageError
 from eqdrive_ros.evaluation.evaluator import default_methods, evaluate
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
-from eqdrive_ros.baselines.mlp import load_mlp
-from eqdrive_ros.resources import default_mlp_path, default_model_path
-from eqdrive_ros.training.samples import cached_samples, is_validation_scene
+from eqdrive_ros.baselines.mlp import MlpModel, load_mlp
+from eqdrive_ros.resources import default_mlp_lanes_path, default_mlp_path, default_model_path
+from eqdrive_ros.training.samples import cached_samples
+from eqdrive_ros.training.split import SPLITS
 from eqdrive_ros.training.trainer import TrainConfig
 
 LOG = logging.getLogger("eqdrive_ros.evaluate")
@@ -45,16 +46,24 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=__doc__.split("Examples::", 1)[1] if __doc__ else None,
     )
     p.add_argument("--data", type=Path, required=True, help="directory of AV1 CSVs (.csv/.csv.gz) or AV2 scenario folders")
-    p.add_argument("--map", type=Path, help="Argoverse 1 navmap folder (lanes for AV1 scenes; AV2 brings its own)")
+    p.add_argument("--map", type=Path,
+                   help="map folder: Argoverse 1 HD map (lane centerlines GeoJSON or vector-map XML) or the "
+                   "road-level navmap (<CITY>.json), detected from the files "
+                   "(lanes for AV1 scenes; AV2 brings its own)")
     p.add_argument("--model", type=Path, help="checkpoint (default: the shipped models/eqdrive_av1.pt)")
     p.add_argument("--no-model", action="store_true", help="score the baselines only")
     p.add_argument("--mlp", type=Path, help="MLP baseline checkpoint to score as a third baseline "
                    "(default: the shipped models/mlp_baseline_av1.pt when present)")
+    p.add_argument("--mlp-lanes", type=Path, help="MLP-with-lanes baseline checkpoint, scored as 'mlp_lanes' "
+                   "(default: the shipped models/mlp_lanes_av1.pt when present)")
     p.add_argument("--json", type=Path, help="write the summary as JSON here")
     p.add_argument("--csv", type=Path, help="write per-scene metrics here (default: <json>.scenes.csv)")
     p.add_argument("--limit", type=int, help="score only the first N scenes")
     p.add_argument("--split", choices=("all", "train", "val"), default="all",
-                   help="score all scenes, or only those of the training run's train/val split by scene id")
+                   help="score all scenes, or only those of the training run's train/val split")
+    p.add_argument("--split-by", choices=SPLITS, default=TrainConfig.split,
+                   help="how --split holds scenes out: 'place' (the trainer's default: the focal agent's "
+                        "500 m grid cell) or 'scene' (by scene id)")
     p.add_argument("--val-fraction", type=float, default=TrainConfig.val_fraction,
                    help="validation share used by --split (default: the trainer's)")
     p.add_argument("--workers", type=int, help="processes that read the scenes (default: CPU count)")
@@ -74,6 +83,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def _load_mlp_baseline(path: Path | None, default: Path, variant: str) -> MlpModel | None:
+    """The MLP checkpoint of ``variant`` at ``path``, else the shipped one when present."""
+    if path is None and not default.exists():
+        return None
+    path = path or default
+    try:
+        return load_mlp(path, variant)
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise UsageError(f"cannot load the MLP baseline {path}: {exc}") from None
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise UsageError("--limit must be a positive number of scenes")
@@ -88,13 +108,8 @@ def _run(args: argparse.Namespace) -> int:
         scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
                                 num_lanes=mc.num_lanes, lane_points=mc.lane_points)
         LOG.info("model %s", path)
-    mlp = None
-    mlp_path = args.mlp or default_mlp_path()
-    if args.mlp is not None or mlp_path.exists():
-        try:
-            mlp = load_mlp(mlp_path)
-        except (OSError, ValueError, RuntimeError) as exc:
-            raise UsageError(f"cannot load the MLP baseline {mlp_path}: {exc}") from None
+    mlp = _load_mlp_baseline(args.mlp, default_mlp_path(), "past")
+    mlp_lanes = _load_mlp_baseline(args.mlp_lanes, default_mlp_lanes_path(), "lanes")
     if args.map is None:
         LOG.warning("no --map: Argoverse 1 scenes are scored without lanes")
     t0 = time.perf_counter()
@@ -102,15 +117,16 @@ def _run(args: argparse.Namespace) -> int:
                              workers=args.workers, progress=not args.no_progress)
     rows = np.flatnonzero(samples.is_focal)
     if args.split != "all":
-        is_val = np.array([is_validation_scene(s, args.val_fraction) for s in samples.scene_ids])
+        is_val = samples.validation_scenes(args.split_by, args.val_fraction)
         keep = is_val[samples.scene_of[rows]]
         rows = rows[keep if args.split == "val" else ~keep]
     if len(rows) == 0:
         raise UsageError(f"no scenes left to score in {args.data} (split {args.split})")
     agent = samples.subset(rows)
     scene_index = agent.scene_of
+    methods = default_methods(forecaster, scene_cfg.t_out, mlp, mlp_lanes)
     report = evaluate(agent.batch, [samples.scene_ids[i] for i in scene_index],
-                      [samples.sources[i] for i in scene_index], default_methods(forecaster, scene_cfg.t_out, mlp))
+                      [samples.sources[i] for i in scene_index], methods)
     LOG.info("scored %d scenes in %.1f s (%d skipped)", len(rows), time.perf_counter() - t0, len(samples.skipped))
     print(report.markdown())
     if args.json:

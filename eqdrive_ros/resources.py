@@ -13,6 +13,7 @@ from pathlib import Path
 PACKAGE = "eqdrive_ros"
 DEFAULT_MODEL_NAME = "eqdrive_av1.pt"
 DEFAULT_MLP_NAME = "mlp_baseline_av1.pt"
+DEFAULT_MLP_LANES_NAME = "mlp_lanes_av1.pt"
 DEFAULT_PARAMS_NAME = "predictor.yaml"
 
 
@@ -51,6 +52,12 @@ def default_model_path() -> Path:
 def default_mlp_path() -> Path:
     """The shipped MLP baseline (``models/mlp_baseline_av1.pt``), scored by eqdrive-eval."""
     return share_dir() / "models" / DEFAULT_MLP_NAME
+
+
+def default_mlp_lanes_path() -> Path:
+    """The shipped MLP-with-lanes baseline (``models/mlp_lanes_av1.pt``), scored by eqdrive-eval
+    when present."""
+    return share_dir() / "models" / DEFAULT_MLP_LANES_NAME
 
 
 def default_params_path() -> Path:

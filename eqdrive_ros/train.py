@@ -4,7 +4,7 @@ Examples::
 
     eqdrive-train --summary                                 # parameter table, paper config
     eqdrive-train --data ../shared/data/argoverse1/forecasting \\
-                  --map ../shared/data/argoverse1/navmap --out runs/av1
+                  --map ../shared/data/argoverse1/hd_map --out runs/av1
     eqdrive-train --config config/train_av1.yaml            # the shipped model's recipe
     torchrun --nproc-per-node 2 -m eqdrive_ros.train --config config/train_av1.yaml
 """
@@ -31,7 +31,8 @@ from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.summary import parameter_summary
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
-from eqdrive_ros.training.samples import cached_samples, is_validation_scene
+from eqdrive_ros.training.samples import cached_samples
+from eqdrive_ros.training.split import SPLITS
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
 LOG = logging.getLogger("eqdrive_ros.train")
@@ -64,7 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", type=Path, help="YAML file with run and TrainConfig settings")
     p.add_argument("--data", type=Path, action="append", help="scene directory (repeatable)")
-    p.add_argument("--map", type=Path, help="Argoverse 1 navmap folder (MIA.json, PIT.json) for AV1 scenes")
+    p.add_argument("--map", type=Path,
+                   help="map folder: Argoverse 1 HD map (lane centerlines GeoJSON or vector-map XML) or the "
+                   "road-level navmap (<CITY>.json), detected from the files (for AV1 scenes)")
     p.add_argument("--out", type=Path, help="run directory: checkpoints, logs (default runs/eqdrive)")
     p.add_argument("--cache-dir", type=Path, help="feature cache directory (default <out>/../cache)")
     p.add_argument("--workers", type=int, help="processes that build the samples (default: CPU count)")
@@ -74,16 +77,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float)
     p.add_argument("--weight-decay", type=float)
     p.add_argument("--seed", type=int)
-    p.add_argument("--val-fraction", type=float, help="share of scenes (by id) held out for validation")
+    p.add_argument("--val-fraction", type=float, help="share of scenes held out for validation")
+    p.add_argument("--split", choices=SPLITS,
+                   help="how scenes are held out: 'place' (default; by the focal agent's 500 m grid cell, "
+                        "so validation streets are unseen) or 'scene' (by scene id: leaks places)")
     p.add_argument("--patience", type=int, help="early stopping patience in epochs (0 = off)")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="model config override, e.g. --set hidden=32 --set use_map=false (repeatable)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--summary", action="store_true", help="print the model's parameter table and exit")
-    p.add_argument("--mlp-baseline", action="store_true",
-                   help="train the MLP baseline (focal past only) on the same split instead of EqDrive; "
-                        "writes <out>/mlp_baseline.pt")
+    p.add_argument("--mlp-baseline", nargs="?", const="past", choices=("past", "lanes"), metavar="{past,lanes}",
+                   help="train an MLP baseline on the same split instead of EqDrive: 'past' (the default; focal "
+                        "past only, writes <out>/mlp_baseline.pt) or 'lanes' (also the lane candidates, writes "
+                        "<out>/mlp_lanes.pt)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -100,7 +107,8 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
     settings: dict[str, Any] = load_yaml(args.config) if args.config else {}
     run = {k: settings.pop(k) for k in RUN_KEYS if k in settings}
     flag_map = {"epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "weight_decay": "weight_decay",
-                "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads"}
+                "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads",
+                "split": "split"}
     for attr, key in flag_map.items():
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)
@@ -144,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: bool = False) -> int:
+def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: str | None = None) -> int:
     ctx = init_distributed()
     try:
         model_cfg = cfg.model_config()
@@ -158,7 +166,7 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
                                  workers=run.get("workers"), progress=progress and ctx.is_main)
         if ctx.is_main:
             barrier(ctx)  # a no-op for a world of one
-        is_val_scene = np.array([is_validation_scene(s, cfg.val_fraction) for s in samples.scene_ids])
+        is_val_scene = samples.validation_scenes(cfg.split, cfg.val_fraction)
         val_rows = np.flatnonzero(is_val_scene[samples.scene_of] & samples.is_focal)  # AGENT only
         train_rows = np.flatnonzero(~is_val_scene[samples.scene_of])  # every full-length track
         if len(val_rows) == 0 or len(train_rows) == 0:
@@ -167,7 +175,7 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         LOG.info("%d scenes -> %d train samples, %d val scenes (AGENT only); data ready in %.1f s",
                  len(samples.scene_ids), len(train_rows), len(val_rows), time.perf_counter() - t0)
         if mlp_only:
-            return _train_mlp(run, cfg, samples, train_rows, val_rows, t0)
+            return _train_mlp(run, cfg, samples, train_rows, val_rows, t0, variant=mlp_only)
         trainer = Trainer(cfg, samples.subset(train_rows), samples.subset(val_rows), run["out"], ctx)
         if resume:
             if trainer.resume():
@@ -189,11 +197,16 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         shutdown_distributed(ctx)
 
 
-def _train_mlp(run: dict[str, Any], cfg: TrainConfig, samples, train_rows, val_rows, t0: float) -> int:
-    from eqdrive_ros.baselines.mlp import MlpConfig, predict_mlp, save_mlp, train_mlp_baseline
+def _train_mlp(run: dict[str, Any], cfg: TrainConfig, samples, train_rows, val_rows, t0: float,
+               variant: str = "past") -> int:
+    from eqdrive_ros.baselines.mlp import mlp_config, predict_mlp, save_mlp, train_mlp_baseline
     from eqdrive_ros.metrics import forecast_errors, summarize
 
-    mcfg = MlpConfig(epochs=cfg.epochs)
+    checkpoint = {"past": "mlp_baseline.pt", "lanes": "mlp_lanes.pt"}[variant]  # in <out>
+    mc = cfg.model_config()  # the samples were built with this model's scene geometry (see _train)
+    scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
+                            num_lanes=mc.num_lanes, lane_points=mc.lane_points)
+    mcfg = mlp_config(variant, scene_cfg, epochs=cfg.epochs)
     start = time.perf_counter()
     model = train_mlp_baseline(samples.batch.select(train_rows), mcfg, seed=cfg.seed)
     seconds = time.perf_counter() - start
@@ -201,10 +214,10 @@ def _train_mlp(run: dict[str, Any], cfg: TrainConfig, samples, train_rows, val_r
     traj, probs = predict_mlp(model, val)
     metrics = summarize(forecast_errors(traj, probs, val.future[:, 0]))
     run["out"].mkdir(parents=True, exist_ok=True)
-    save_mlp(run["out"] / "mlp_baseline.pt", model, {"val": metrics, "train_seconds": seconds,
-                                                     "train_samples": int(len(train_rows))})
-    LOG.info("MLP baseline: %d epochs in %.0f s; val minADE %.3f minFDE %.3f MR %.3f", mcfg.epochs, seconds,
-             metrics["minADE"], metrics["minFDE"], metrics["MR"])
+    save_mlp(run["out"] / checkpoint, model, {"val": metrics, "train_seconds": seconds,
+                                              "train_samples": int(len(train_rows))})
+    LOG.info("MLP baseline (%s): %d epochs in %.0f s; val minADE %.3f minFDE %.3f MR %.3f", variant, mcfg.epochs,
+             seconds, metrics["minADE"], metrics["minFDE"], metrics["MR"])
     print(json.dumps({"val_minFDE": metrics["minFDE"], "val_minADE": metrics["minADE"], "val_MR": metrics["MR"],
                       "train_seconds": seconds}))
     return 0

@@ -70,7 +70,7 @@ def test_eval_errors_are_clear(synthetic: Path, tmp_path: Path, capsys: pytest.C
 
 def test_plot_writes_png(synthetic: Path, tiny_model: Path, tmp_path: Path) -> None:
     png = tmp_path / "fig.png"
-    assert plot_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"),
+    assert plot_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"),
                           "--model", str(tiny_model), "--limit", "4", "-o", str(png)]) == 0
     data = png.read_bytes()
     assert data[:8] == PNG_MAGIC and len(data) > 20_000
@@ -82,7 +82,7 @@ def test_shipped_model_beats_baselines_on_real_scenes(shared_data: Path, tmp_pat
         pytest.skip(f"no shipped model at {model}")
     out = tmp_path / "real.json"
     code = eval_cli.main(["--data", str(shared_data / "argoverse1" / "forecasting"),
-                          "--map", str(shared_data / "argoverse1" / "navmap"),
+                          "--map", str(shared_data / "argoverse1" / "hd_map"),
                           "--split", "val", "--limit", "400", "--json", str(out), "--no-progress"])
     assert code == 0
     r = json.loads(out.read_text())

@@ -37,7 +37,8 @@ def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _train(args: list[str]) -> int:
-    return train_cli.main(args + TINY + ["--no-progress", "--workers", "1", "--threads", "1"])
+    # the generated scenes are all one junction (one place): split them by scene id
+    return train_cli.main(args + TINY + ["--no-progress", "--workers", "1", "--threads", "1", "--split", "scene"])
 
 
 def test_summary_paper_config_within_budget(capsys: pytest.CaptureFixture[str]) -> None:
@@ -49,7 +50,7 @@ def test_summary_paper_config_within_budget(capsys: pytest.CaptureFixture[str]) 
 
 def test_train_resume_and_logs(synthetic: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    common = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--out", str(out),
+    common = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
               "--cache-dir", str(tmp_path / "cache"), "--batch-size", "16", "--val-fraction", "0.3"]
     assert _train(common + ["--epochs", "2"]) == 0
     assert (out / "latest.pt").exists() and (out / "best.pt").exists()
@@ -69,7 +70,7 @@ def test_training_is_deterministic(synthetic: Path, tmp_path: Path) -> None:
     losses = []
     for name in ("a", "b"):
         out = tmp_path / name
-        assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--out", str(out),
+        assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
                        "--epochs", "1", "--batch-size", "16", "--seed", "7"]) == 0
         losses.append(json.loads((out / "log.jsonl").read_text().splitlines()[0]))
     assert losses[0]["train_loss"] == losses[1]["train_loss"]
@@ -99,9 +100,9 @@ def test_torchrun_two_processes(synthetic: Path, tmp_path: Path) -> None:
     out = tmp_path / "ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "eqdrive_ros.train", "--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"),
+           "-m", "eqdrive_ros.train", "--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"),
            "--out", str(out), "--epochs", "2", "--batch-size", "8", "--workers", "1", "--threads", "1",
-           "--no-progress"] + TINY
+           "--no-progress", "--split", "scene"] + TINY
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True)
     try:
@@ -119,7 +120,7 @@ def test_torchrun_two_processes(synthetic: Path, tmp_path: Path) -> None:
 def test_overfits_8_real_scenes(shared_data: Path, tmp_path: Path) -> None:
     """The paper-config model drives its loss down on 8 real AV1 scenes."""
     sources = list_scene_sources(shared_data / "argoverse1" / "forecasting", limit=8)
-    samples = build_samples(sources, shared_data / "argoverse1" / "navmap", SceneConfig(), workers=1, progress=False)
+    samples = build_samples(sources, shared_data / "argoverse1" / "hd_map", SceneConfig(), workers=1, progress=False)
     torch.manual_seed(0)
     cfg = EqDriveConfig(dropout=0.0)
     model = EqDrive(cfg)
@@ -140,12 +141,12 @@ def test_mlp_baseline_trains_and_is_scored(synthetic: Path, tmp_path: Path) -> N
     from eqdrive_ros import evaluate as eval_cli
 
     out = tmp_path / "mlp"
-    assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--out", str(out),
+    assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
                    "--epochs", "3", "--mlp-baseline"]) == 0
     ckpt = out / "mlp_baseline.pt"
     assert ckpt.exists()
     report = tmp_path / "r.json"
-    assert eval_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "navmap"), "--no-model",
+    assert eval_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--no-model",
                           "--mlp", str(ckpt), "--json", str(report), "--workers", "1", "--no-progress"]) == 0
     r = json.loads(report.read_text())
     assert set(r) >= {"scenes", "constant_velocity", "lane_following", "mlp"}

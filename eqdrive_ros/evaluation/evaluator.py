@@ -16,7 +16,7 @@ import numpy as np
 
 from eqdrive_ros.baselines.constant_velocity import predict_constant_velocity
 from eqdrive_ros.baselines.lane_following import predict_lane_following
-from eqdrive_ros.baselines.mlp import MlpBaseline, predict_mlp
+from eqdrive_ros.baselines.mlp import MlpModel, predict_mlp
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.metrics import forecast_errors, summarize
@@ -62,7 +62,7 @@ class EvalReport:
             w = csv.writer(f)
             w.writerow(["scene_id", "source"] + [f"{m}.{k}" for m in methods for k in metrics])
             for i, sid in enumerate(self.scene_ids):
-                w.writerow([sid, self.sources[i]] + [f"{self.per_scene[m][k][i]:.4f}" for m in methods for k in metrics])
+                w.writerow([sid, self.sources[i]] + [f"{self.per_scene[m][k][i]:.6f}" for m in methods for k in metrics])
 
 
 def model_method(forecaster: Forecaster) -> Method:
@@ -73,7 +73,10 @@ def model_method(forecaster: Forecaster) -> Method:
     return run
 
 
-def default_methods(forecaster: Forecaster | None, t_out: int, mlp: MlpBaseline | None = None) -> dict[str, Method]:
+def default_methods(forecaster: Forecaster | None, t_out: int, mlp: MlpModel | None = None,
+                    mlp_lanes: MlpModel | None = None) -> dict[str, Method]:
+    """model (if any), the two geometric baselines, then "mlp" (past only) and "mlp_lanes"
+    (MLP with lane candidates) when given."""
     methods: dict[str, Method] = {}
     if forecaster is not None:
         methods["model"] = model_method(forecaster)
@@ -81,6 +84,8 @@ def default_methods(forecaster: Forecaster | None, t_out: int, mlp: MlpBaseline 
     methods["lane_following"] = lambda b: predict_lane_following(b, t_out)
     if mlp is not None:
         methods["mlp"] = lambda b: predict_mlp(mlp, b)
+    if mlp_lanes is not None:
+        methods["mlp_lanes"] = lambda b: predict_mlp(mlp_lanes, b)
     return methods
 
 

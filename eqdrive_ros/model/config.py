@@ -66,6 +66,9 @@ class EqDriveConfig:
     cv_residual: bool = True  # decode a residual on top of constant-velocity extrapolation
     use_map: bool = True  # ablation: False ignores the lanes entirely (no map encoder, no lane heading)
     use_neighbours: bool = True  # ablation: False treats slots 1.. as masked
+    # choice (measured, see the model card): decode the focal agent along its lane
+    # candidates in frame F (lane_decoder.py); False: the equivariant decoder alone
+    lane_decoder: bool = True
     prob_context: bool = False  # choice (off = DESIGN): also feed the detached focal pattern h to the probability MLP
 
     # --- feature rules -----------------------------------------------------------
@@ -76,6 +79,13 @@ class EqDriveConfig:
     lane_tangent_temperature_m: float = 1.0  # soft nearest-lane-point weighting exp(-d / T)
     stationary_speed_m: float = 0.05  # metres per step; below it the turning angle is defined as 0
     decoder_out_gain: float = 0.1  # init gain of the last decoder map (residual starts near CV)
+    # lane candidates as the scene builder samples them (SceneConfig): point
+    # lane_origin_index is the agent's projection, points lane_spacing_m apart
+    lane_origin_index: int = 20
+    lane_spacing_m: float = 1.0
+    lane_decoder_hidden: int = 128  # hidden width of the lane decoder's mode MLP
+    lane_progress_beta: float = 10.0  # sharpness of the progress softplus (1 / model units)
+    lane_min_speed: float = 0.01  # metres per step: floor of the speed the progress starts from
 
     # --- numerical constants -----------------------------------------------------
     eps_norm: float = 1e-8  # clamp of squared norms before sqrt (model units^2)

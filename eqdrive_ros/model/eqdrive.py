@@ -37,9 +37,11 @@ from .config import EqDriveConfig
 from .decoder import ModeDecoder
 from .feature_layer import FeatureLayer, LayerContext, pair_distances
 from .features import constant_velocity, dct_matrix, fill_tracks, speeds, turning_angles, velocities
-from .frame import focal_heading
+from .frame import focal_heading, to_frame
 from .interaction import InteractionReasoning
-from .layers import GroupMLP, masked_mean_vectors
+from .layers import GroupMLP, masked_mean_vectors, safe_norm
+from .lane_attention import AgentLaneAttention
+from .lane_decoder import FocalLaneDecoder
 from .map_encoder import MapEncoder
 from .probability import ProbabilityHead
 
@@ -59,9 +61,12 @@ class EqDrive(nn.Module):
         D, C, T, H = cfg.hidden, cfg.channels, cfg.t_in, cfg.num_modes
         self.register_buffer("dct_in", dct_matrix(T), persistent=False)  # [T(k), T(t)]
         self.map_encoder = MapEncoder(cfg) if cfg.use_map else None
-        # h0 = MLP([speeds; angles; m; step mask; is-focal]). EqMotion's separate linear
-        # speed / angle embeddings are absorbed into the first layer (linear o linear).
-        n_fuse = 3 * T + (D if cfg.use_map else 0) + 1
+        self.lane_attention = AgentLaneAttention(cfg) if cfg.use_map else None
+        self.lane_decoder = FocalLaneDecoder(cfg) if (cfg.use_map and cfg.lane_decoder) else None
+        # h0 = MLP([speeds; angles; step mask; is-focal]), then the agent's own lane
+        # context (lane_attention.py). EqMotion's separate linear speed / angle
+        # embeddings are absorbed into the first layer (linear o linear).
+        n_fuse = 3 * T + 1
         self.fuse = GroupMLP(1, (n_fuse, cfg.pattern_hidden, D), dropout=cfg.dropout, act=cfg.activation)
         # equivariant geometry: bias-free maps over the DCT axis
         self.coord_embed = nn.Linear(T, C, bias=False)
@@ -116,23 +121,26 @@ class EqDrive(nn.Module):
             speed = speeds(vel, cfg.eps_norm)  # [B, A, T]
             angle = turning_angles(vel, speed, cfg.stationary_speed_m / s, cfg.eps_cos, cfg.cos_clamp)  # [B, A, T]
 
-        with self._section("map"):  # 3. frame F (heading) and map vector m
+        with self._section("map"):  # 3. frame F (heading) and lane tokens (invariant)
             disp = tracks.displacement(cfg.heading_window)[0][:, :, 0].t() * s  # [B, 2] focal, metres
+            tokens = lanes_f = None
             if self.map_encoder is not None:
                 # lanes in metres relative to the origin; garbage of invalid lanes -> 0
                 lanes_m = torch.where(lane_mask[:, :, None, None], lanes - origin[:, None, None], 0.0).to(dtype)
                 heading = focal_heading(disp, lanes_m, lane_mask, cfg)  # [B, 2]
-                m = self.map_encoder(lanes_m, lane_mask, heading, 1.0 / s)  # [B, D], lanes in frame F
+                lanes_f = to_frame(lanes_m, heading, 1.0 / s)  # [B, L, K, 2] frame F, model units
+                tokens, token_valid = self.map_encoder(lanes_f, lane_mask)  # [B, 1 + L, D], [B, 1 + L]
             else:
                 heading = focal_heading(disp, None, None, cfg)
-                m = None
 
-        with self._section("pattern"):  # 4a. invariant pattern h0 [B, A, D]
-            parts = [speed * s, angle]  # m per step, rad
-            if m is not None:
-                parts.append(m.unsqueeze(1).expand(B, A, -1))
-            parts += [agent_mask.to(dtype), is_focal.to(dtype).view(1, A, 1).expand(B, A, 1)]
+        with self._section("pattern"):  # 4a. invariant pattern h0 [B, A, D], lanes per agent
+            parts = [speed * s, angle, agent_mask.to(dtype), is_focal.to(dtype).view(1, A, 1).expand(B, A, 1)]
             h0 = self.fuse(torch.cat(parts, dim=-1))  # [B, A, D]
+            m = None
+            if self.lane_attention is not None:
+                last = torch.stack([xf[..., T - 1], vel[..., T - 1]], dim=0)  # [2 (pos, vel), 2, B, A]
+                kin = to_frame(last.permute(2, 3, 0, 1), heading)  # [B, A, 2, 2] in F
+                h0, m = self.lane_attention(h0, kin.reshape(B, A, 4), tokens, token_valid)  # [B, A, D] each
 
         with self._section("geometry"):  # 4b. centred, DCT, G0 / V0 [2, B, A, C]
             step_w = (agent_mask & agent_valid.unsqueeze(-1)).to(dtype)  # [B, A, T]
@@ -161,7 +169,20 @@ class EqDrive(nn.Module):
 
         with self._section("decode"):  # 7. per-mode decoders -> model units relative to the origin
             pred = self.decoder(G, agent_weight)  # [H, 2, B, A, T_out]
-            if cfg.cv_residual:
+            if self.lane_decoder is not None:  # the focal agent along its lanes, in frame F
+                c, sn = heading.t()[:, None, :, None]  # [1, B, 1] each
+                gx, gy = G[:, 0, :, 0], G[:, 1, :, 0]  # [H, B, C] focal geometry
+                g = torch.cat([c * gx + sn * gy, c * gy - sn * gx], dim=-1)  # [H, B, 2C] in F (invariant)
+                cv = constant_velocity(tracks, cfg.t_out, cfg.cv_window)  # [2, B, A, T_out]
+                v0 = safe_norm(cv[:, :, 0, 0] - xf[:, :, 0, T - 1], cfg.eps_norm, dim=0)  # [B] per step
+                focal_f = self.lane_decoder(g, focal_h, m[:, 0], tokens, token_valid, lanes_f, v0)  # [H, B, T_out, 2]
+                fx, fy = focal_f.unbind(-1)  # [H, B, T_out]
+                focal = torch.stack([c * fx - sn * fy, sn * fx + c * fy], dim=1)  # [H, 2, B, T_out] model frame
+                rest = pred[:, :, :, 1:] + cv[:, :, 1:] if cfg.cv_residual else pred[:, :, :, 1:] + centre[..., None, None]
+                if cfg.cv_residual:  # the equivariant decoder's residual refines the focal agent too
+                    focal = focal + pred[:, :, :, 0]
+                pred = torch.cat([focal.unsqueeze(3), rest], dim=3)
+            elif cfg.cv_residual:
                 pred = pred + constant_velocity(tracks, cfg.t_out, cfg.cv_window)  # + CV [2, B, A, T_out]
             else:
                 pred = pred + centre[..., None, None]

@@ -1,4 +1,4 @@
-"""Map encoder: centerlines in the focal frame F -> one invariant map vector m.
+"""Map encoder: lane candidates in the focal frame F -> invariant lane tokens.
 
 Each lane (every ``lane_token_stride``-th of its K points -- centerlines are smooth --
 in F, model units; invariant because F rotates with the scene) is flattened and embedded
@@ -6,8 +6,9 @@ by an MLP into a token. A learned "no map" token is always prepended and always 
 so the attention never sees an all-masked row (no NaN) and a scene without lanes still
 yields a well-defined m. 1-2 pre-norm self-attention layers (optional feed-forward,
 ``map_ffn``) over the tokens with a key-padding mask and NO positional encoding over
-lane index (lanes are a set); m = LayerNorm, masked mean over the valid tokens (learned
-token included). Permuting lanes permutes tokens and leaves m unchanged.
+lane index (lanes are a set); LayerNorm. The tokens (learned token first) go to the
+agent-conditioned lane attention (lane_attention.py) and the lane decoder
+(lane_decoder.py); permuting lanes permutes tokens and nothing else.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import EqDriveConfig
-from .frame import to_frame
 from .layers import GroupMLP, maybe_dropout
 
 
@@ -65,20 +65,18 @@ class MapEncoder(nn.Module):
         self.layers = nn.ModuleList(LaneSelfAttention(cfg) for _ in range(cfg.map_layers))
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, lanes: Tensor, lane_mask: Tensor, heading: Tensor, scale: float) -> Tensor:
-        """lanes: [B, L, K, 2] relative to the frame origin (invalid lanes zeroed);
-        lane_mask: [B, L] bool; heading [B, 2] (frame F); scale: 1 / model unit.
-        Returns m [B, D] (invariant: the lanes enter in frame F)."""
-        B, L, K, _ = lanes.shape
+    def forward(self, lanes_f: Tensor, lane_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """lanes_f: [B, L, K, 2] in frame F, model units (invalid lanes zeroed); lane_mask:
+        [B, L] bool. Returns tokens [B, 1 + L, D] (token 0 = the learned "no lane" token)
+        and their validity [B, 1 + L] (token 0 always valid)."""
+        B, L, K, _ = lanes_f.shape
         if K != self.lane_points:
             raise ValueError(f"lanes have {K} points, the model was built for lane_points={self.lane_points}")
-        pts = lanes[:, :, ::self.stride] if self.stride > 1 else lanes  # every stride-th point
-        tokens = self.embed(to_frame(pts, heading, scale, xy_major=True))  # [B, L, D], [x'_1.., y'_1..]
+        pts = lanes_f[:, :, ::self.stride] if self.stride > 1 else lanes_f  # every stride-th point
+        tokens = self.embed(pts.transpose(-1, -2).reshape(B, L, 2 * pts.shape[2]))  # [B, L, D], [x'_1.., y'_1..]
         x = torch.cat([self.no_map.expand(B, 1, -1), tokens], dim=1)  # [B, 1 + L, D]
         valid = F.pad(lane_mask, (1, 0), value=True)  # [B, 1 + L], the learned token always valid
         key_bias = torch.where(valid, 0.0, float("-inf")).to(x.dtype)[:, None, None, :]  # [B, 1, 1, 1 + L]
         for layer in self.layers:
             x = layer(x, key_bias)
-        w = valid.to(x.dtype)
-        w = (w / w.sum(1, keepdim=True)).unsqueeze(1)  # [B, 1, 1 + L]
-        return torch.bmm(w, torch.where(valid.unsqueeze(-1), self.norm(x), 0.0)).squeeze(1)  # [B, D]
+        return torch.where(valid.unsqueeze(-1), self.norm(x), 0.0), valid

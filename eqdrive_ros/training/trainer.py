@@ -52,6 +52,7 @@ class TrainConfig:
     grad_clip: float = 5.0
     seed: int = 0
     val_fraction: float = 0.15
+    split: str = "place"  # "place": hash of the focal agent's 500 m cell at t0 (training/split.py); "scene": by id
     patience: int = 15  # epochs without a better val minFDE before stopping (0 = never)
     eval_batch_size: int = 512
     threads: int = 0  # torch threads per process; 0 = cores / world size
