@@ -59,14 +59,14 @@ demo: install
 	@echo '+ eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png --limit 9' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png --limit 9 --no-progress
 	@echo "== the same scenes scored directly (eqdrive-eval on the CSVs the bag was made from):"
 	@$(ROS_ENV) $(VENV)/bin/eqdrive synth $(DEMO_DIR)/data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED) > /dev/null
-	@echo '+ eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/navmap --no-progress
+	@echo '+ eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/hd_map --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/hd_map --no-progress
 
 # Rebuild bags/sample exactly as it was made (test_sample_bag checks the committed one).
 sample-bag: install
 	@rm -rf $(SAMPLE_BAG) build/sample-data
 	@echo '+ eqdrive synth build/sample-data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED)' && $(ROS_ENV) $(VENV)/bin/eqdrive synth build/sample-data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED)
-	@echo '+ eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/navmap --concat' && \
-		$(ROS_ENV) $(VENV)/bin/eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/navmap --concat --no-progress
+	@echo '+ eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/hd_map --concat' && \
+		$(ROS_ENV) $(VENV)/bin/eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/hd_map --concat --no-progress
 
 bench: install
 	@for b in bench/*.py; do echo "== $$b"; $(ROS_ENV) $(PY) $$b || exit 1; done

@@ -33,25 +33,55 @@ NS = 1_000_000_000
 T0 = 1_700_000_000 * NS
 
 
-def make_core(model: Path | None, agents: int, rng: np.random.Generator) -> PredictorCore:
+REAL_MAP = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "argoverse1" / "hd_map"
+REAL_CENTRE = np.array([2550.0, 1200.0])  # a busy part of Pittsburgh (city frame)
+MAP_RADIUS_M = 250.0
+
+
+def bench_lanes() -> tuple[str, list[np.ndarray]]:
+    """Lanes for the benchmark: the real Argoverse 1 HD lanes of a 500 m square of
+    Pittsburgh (short lanes, junctions: the candidate search does real work) when
+    ../shared is present, else a generated grid of 20 m lane pieces, both directions,
+    chained straight on (successors by coincident endpoints)."""
+    if REAL_MAP.is_dir():
+        from eqdrive_ros.data.map_store import MapStore
+
+        lanes = [c.xy for c in MapStore(REAL_MAP).centerlines("PIT")
+                 if np.abs(c.xy - REAL_CENTRE).max() < MAP_RADIUS_M]
+        return "real Argoverse 1 HD lanes (PIT, 500 m square)", lanes
+    lanes = []
+    for k in range(-5, 6):  # roads every 40 m along x and y, one lane per direction 1.8 m right
+        for a in np.arange(-200.0, 200.0, 20.0):
+            for sign in (1.0, -1.0):
+                xs = np.array([a, a + 20.0]) if sign > 0 else np.array([a + 20.0, a])
+                lanes.append(np.stack([xs, np.full(2, 40.0 * k - 1.8 * sign)], -1) + REAL_CENTRE)
+                lanes.append(np.stack([np.full(2, 40.0 * k + 1.8 * sign), xs], -1) + REAL_CENTRE)
+    return "generated lane grid (no ../shared)", lanes
+
+
+def make_core(model: Path | None, agents: int, rng: np.random.Generator) -> tuple[PredictorCore, int]:
     if model is not None and model.exists():
         fc = Forecaster.from_checkpoint(model)
     else:
         torch.manual_seed(0)
         fc = Forecaster(EqDrive(EqDriveConfig()))
     core = PredictorCore(fc, CoreConfig(max_agents=1024))
-    # A grid of roads every 20 m and agents driving along them.
-    for i in range(12):
-        core.set_lane("grid", i, np.array([[-200.0, 20.0 * i - 120], [200.0, 20.0 * i - 120]]) + 3000.0, "map")
-        core.set_lane("grid", 100 + i, np.array([[20.0 * i - 120, -200.0], [20.0 * i - 120, 200.0]]) + 3000.0, "map")
-    start = rng.uniform(-100, 100, (agents, 2)) + 3000.0
-    vel = rng.normal(0, 6, (agents, 2))
-    for k in range(20):
-        t = T0 + k * NS // 10
-        for a in range(agents):
-            x, y = start[a] + vel[a] * 0.1 * k
+    _, lanes = bench_lanes()
+    for i, xy in enumerate(lanes):
+        core.set_lane("lanes", i, xy, "map")
+    # agents driving along random lanes at 3-15 m/s
+    pick = rng.integers(0, len(lanes), agents)
+    for a, li in enumerate(pick):
+        xy = lanes[li]
+        d = xy[-1] - xy[0]
+        heading = d / max(float(np.hypot(*d)), 1e-6)
+        end = xy[0] + d * rng.uniform(0.2, 0.9) + rng.normal(0, 0.3, 2)
+        speed = rng.uniform(3.0, 15.0)
+        for k in range(20):
+            t = T0 + k * NS // 10
+            x, y = end - heading * speed * 0.1 * (19 - k)
             core.on_track(f"agent-{a:04d}", t, float(x), float(y), "map")
-    return core
+    return core, len(lanes)
 
 
 def pct(values: list[float], q: float) -> float:
@@ -78,6 +108,7 @@ def main() -> None:
     executor.add_node(sink)
     model_name = args.model if args.model.exists() else "random paper-config model (no shipped weights found)"
     print(f"model: {model_name}; torch threads {args.threads}; {args.cycles} cycles per size")
+    print(f"lanes: {bench_lanes()[0]}")
     print()
     print("ms, p50 / p99:")
     print()
@@ -85,7 +116,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     encoder_rows = []
     for agents in (16, 64, 128):
-        core = make_core(args.model, agents, rng)
+        core, _ = make_core(args.model, agents, rng)
         t0 = T0 + 19 * NS // 10
         rows: dict[str, list[float]] = {k: [] for k in ("cycle", "scene", "model", "serialize", "publish")}
         for c in range(args.cycles + 3):

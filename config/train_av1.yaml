@@ -2,10 +2,10 @@
 # Paths are relative to the repository root; ../shared/data is the real Argoverse data.
 data:
   - ../shared/data/argoverse1/forecasting
-map: ../shared/data/argoverse1/navmap
+map: ../shared/data/argoverse1/hd_map
 out: runs/eqdrive_av1
 cache_dir: runs/cache
-epochs: 60
+epochs: 30
 batch_size: 128
 lr: 0.001
 weight_decay: 0.01
@@ -13,5 +13,6 @@ warmup_epochs: 1.0
 grad_clip: 5.0
 seed: 0
 val_fraction: 0.15
-patience: 15
+split: place
+patience: 8
 model: {}

@@ -43,7 +43,7 @@ def _synth(args: argparse.Namespace) -> int:
         print("eqdrive synth: error: --scenes must be >= 1", file=sys.stderr)
         return 2
     paths = write_dataset(args.out, args.scenes, seed=args.seed, compress=args.gzip)
-    print(f"wrote {len(paths)} scenes to {args.out / 'scenes'} and the junction map to {args.out / 'navmap'}")
+    print(f"wrote {len(paths)} scenes to {args.out / 'scenes'} and the junction map to {args.out / 'hd_map'} (lane centerlines) and {args.out / 'navmap'} (road graph)")
     return 0
 
 
@@ -62,11 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser(
         "synth",
         help="generate Argoverse-format scenes at a synthetic junction (for demos and tests)",
-        description="Write N scenes in the Argoverse 1 forecasting CSV format plus a navmap "
-        "JSON of the junction they drive through. Usable wherever real AV1 data is: "
-        "eqdrive-eval --data OUT/scenes --map OUT/navmap.",
+        description="Write N scenes in the Argoverse 1 forecasting CSV format plus the lane map "
+        "of the junction they drive through (hd_map/ GeoJSON and navmap/ JSON). Usable wherever real AV1 data is: "
+        "eqdrive-eval --data OUT/scenes --map OUT/hd_map.",
     )
-    synth.add_argument("out", type=Path, help="output folder (gets scenes/ and navmap/)")
+    synth.add_argument("out", type=Path, help="output folder (gets scenes/, hd_map/ and navmap/)")
     synth.add_argument("--scenes", type=int, default=12, help="number of scenes (default 12)")
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     synth.add_argument("--gzip", action="store_true", help="write .csv.gz instead of .csv")

@@ -3,7 +3,7 @@
 Examples::
 
     eqdrive-plot --data ../shared/data/argoverse1/forecasting/1.csv.gz \\
-                 --map ../shared/data/argoverse1/navmap -o scene1.png
+                 --map ../shared/data/argoverse1/hd_map -o scene1.png
     eqdrive-plot --data ../shared/data/argoverse2/forecasting --limit 6 -o av2.png
 """
 
@@ -39,7 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=__doc__.split("Examples::", 1)[1] if __doc__ else None,
     )
     p.add_argument("--data", type=Path, required=True, help="a scene file/folder or a directory of scenes")
-    p.add_argument("--map", type=Path, help="Argoverse 1 navmap folder (lanes for AV1 scenes)")
+    p.add_argument("--map", type=Path,
+                   help="map folder: Argoverse 1 HD map (lane centerlines GeoJSON or vector-map XML) or the "
+                   "road-level navmap (<CITY>.json), detected from the files (lanes for AV1 scenes)")
     p.add_argument("--model", type=Path, help="checkpoint (default: the shipped model)")
     p.add_argument("--method", default="model", choices=("model", "constant_velocity", "lane_following"))
     p.add_argument("--limit", type=int, default=6, help=f"scenes to draw (at most {MAX_PANELS})")

@@ -77,7 +77,7 @@ def test_replay_into_a_running_predictor(tmp_path: Path) -> None:
 
     write_dataset(tmp_path / "syn", 2, seed=5)
     bag = tmp_path / "two"
-    bag_tool("convert", tmp_path / "syn" / "scenes", "-o", bag, "--map", tmp_path / "syn" / "navmap", "--concat",
+    bag_tool("convert", tmp_path / "syn" / "scenes", "-o", bag, "--map", tmp_path / "syn" / "hd_map", "--concat",
              "--no-progress")
     node = NodeProcess("-p", "use_sim_time:=true", log=tmp_path / "node.log")
     try:

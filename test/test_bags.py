@@ -53,7 +53,7 @@ def synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_convert_one_bag_per_scene_read_back_with_mcap(synth: Path, tmp_path: Path) -> None:
-    run("eqdrive-bag", "convert", synth / "scenes", "-o", tmp_path / "bags", "--map", synth / "navmap", "--no-progress")
+    run("eqdrive-bag", "convert", synth / "scenes", "-o", tmp_path / "bags", "--map", synth / "hd_map", "--no-progress")
     bags = sorted(p for p in (tmp_path / "bags").iterdir())
     assert [b.name for b in bags] == ["1", "2", "3", "4", "5"]
     assert not list((tmp_path / "bags").glob(".*")), "no partial folders left behind"
@@ -107,7 +107,7 @@ def test_convert_one_bag_per_scene_read_back_with_mcap(synth: Path, tmp_path: Pa
 
 def test_concat_bag_holds_every_scene_on_one_clock(synth: Path, tmp_path: Path) -> None:
     out = tmp_path / "all"
-    run("eqdrive-bag", "convert", synth / "scenes", "-o", out, "--map", synth / "navmap", "--concat", "--no-progress")
+    run("eqdrive-bag", "convert", synth / "scenes", "-o", out, "--map", synth / "hd_map", "--concat", "--no-progress")
     msgs = mcap_messages(out)
     stamps = [t for _, t, _, _ in msgs]
     assert stamps == sorted(stamps)
@@ -124,7 +124,7 @@ def test_bad_input_is_named_and_nothing_half_written(synth: Path, tmp_path: Path
     scenes.mkdir()
     (scenes / "1.csv").write_text((synth / "scenes" / "1.csv").read_text())
     (scenes / "2.csv").write_text("TIMESTAMP,TRACK_ID\n1,2\n")  # wrong columns
-    proc = run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "out", "--map", synth / "navmap",
+    proc = run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "out", "--map", synth / "hd_map",
                "--no-progress", check=False)
     assert proc.returncode == 1
     assert "2.csv" in proc.stderr and "Traceback" not in proc.stderr
@@ -142,8 +142,8 @@ def test_bad_input_is_named_and_nothing_half_written(synth: Path, tmp_path: Path
     assert proc.returncode == 2 and "nowhere" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def _eval_per_scene(scenes: Path, navmap: Path, tmp: Path) -> dict[str, dict[str, float]]:
-    run("eqdrive-eval", "--data", scenes, "--map", navmap, "--csv", tmp / "eval.csv", "--no-progress")
+def _eval_per_scene(scenes: Path, map_dir: Path, tmp: Path) -> dict[str, dict[str, float]]:
+    run("eqdrive-eval", "--data", scenes, "--map", map_dir, "--csv", tmp / "eval.csv", "--no-progress")
     with open(tmp / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     return {r["scene_id"]: {k.split(".", 1)[1]: float(v) for k, v in r.items() if k.startswith("model.")} for r in rows}
@@ -162,15 +162,15 @@ def _assert_same_scores(a: dict, b: dict) -> None:
     assert sorted(a) == sorted(b)
     for sid in a:
         for metric in ("minADE", "minFDE", "MR", "brier_minFDE", "minFDE_1s"):
-            assert a[sid][metric] == pytest.approx(b[sid][metric], abs=2e-4), (sid, metric)  # CSVs hold 4 decimals
+            assert a[sid][metric] == pytest.approx(b[sid][metric], abs=1e-5), (sid, metric)  # CSVs hold 6 decimals
 
 
 def test_offline_replay_scores_equal_eqdrive_eval(synth: Path, tmp_path: Path) -> None:
     """The node path (bag -> buffers -> PredictorCore -> MarkerArray -> scorer) and the
     direct path (CSV -> SceneBuilder -> model -> metrics) give the same numbers."""
     bag = tmp_path / "all"
-    run("eqdrive-bag", "convert", synth / "scenes", "-o", bag, "--map", synth / "navmap", "--concat", "--no-progress")
-    direct = _eval_per_scene(synth / "scenes", synth / "navmap", tmp_path)
+    run("eqdrive-bag", "convert", synth / "scenes", "-o", bag, "--map", synth / "hd_map", "--concat", "--no-progress")
+    direct = _eval_per_scene(synth / "scenes", synth / "hd_map", tmp_path)
     every_tick = _replay_per_scene(bag, tmp_path)
     _assert_same_scores(every_tick, direct)
     scored_only = _replay_per_scene(bag, tmp_path, "--ticks", "scored")
@@ -184,10 +184,10 @@ def test_offline_replay_equals_eval_on_real_av1(shared_data: Path, tmp_path: Pat
     scenes.mkdir()
     for src in list_scene_sources(shared_data / "argoverse1" / "forecasting", limit=25):
         (scenes / src.name).write_bytes(src.read_bytes())
-    navmap = shared_data / "argoverse1" / "navmap"
+    map_dir = shared_data / "argoverse1" / "hd_map"
     bag = tmp_path / "av1.bag"
-    run("eqdrive-bag", "convert", scenes, "-o", bag, "--map", navmap, "--concat", "--no-progress")
-    _assert_same_scores(_replay_per_scene(bag, tmp_path, "--ticks", "scored"), _eval_per_scene(scenes, navmap, tmp_path))
+    run("eqdrive-bag", "convert", scenes, "-o", bag, "--map", map_dir, "--concat", "--no-progress")
+    _assert_same_scores(_replay_per_scene(bag, tmp_path, "--ticks", "scored"), _eval_per_scene(scenes, map_dir, tmp_path))
 
 
 def test_argoverse2_scenarios_convert_with_their_own_map(shared_data: Path, tmp_path: Path) -> None:
@@ -212,7 +212,7 @@ def test_sample_bag_is_what_its_recipe_makes(tmp_path: Path) -> None:
     seed = int(makefile.split("SAMPLE_SEED := ")[1].split()[0])
     count = int(makefile.split("SAMPLE_SCENES := ")[1].split()[0])
     write_dataset(tmp_path / "build" / "sample-data", count, seed=seed)
-    run("eqdrive-bag", "convert", "build/sample-data/scenes", "-o", "sample", "--map", "build/sample-data/navmap",
+    run("eqdrive-bag", "convert", "build/sample-data/scenes", "-o", "sample", "--map", "build/sample-data/hd_map",
         "--concat", "--no-progress", cwd=tmp_path)  # the paths of `make sample-bag` (they are in the scene info)
     fresh = [(t, s, raw) for t, s, _, raw in mcap_messages(tmp_path / "sample")]
     shipped = [(t, s, raw) for t, s, _, raw in mcap_messages(REPO / "bags" / "sample")]
@@ -286,7 +286,7 @@ def test_duplicate_scene_ids_are_skipped_not_merged(synth: Path, tmp_path: Path)
     copy = tmp_path / "again"
     copy.mkdir()
     (copy / "1.csv").write_bytes(one.read_bytes())
-    proc = run("eqdrive-bag", "convert", one, copy, "-o", tmp_path / "cat", "--concat", "--map", synth / "navmap",
+    proc = run("eqdrive-bag", "convert", one, copy, "-o", tmp_path / "cat", "--concat", "--map", synth / "hd_map",
                "--no-progress", check=False)
     assert proc.returncode == 1 and "duplicate scene id '1'" in proc.stderr
     infos = [json.loads(d.data) for topic, _, d, _ in mcap_messages(tmp_path / "cat") if topic == SCENE_INFO]
@@ -301,7 +301,7 @@ def test_scenes_without_future_are_reported_not_scored(synth: Path, tmp_path: Pa
     scenes = tmp_path / "test_split"
     scenes.mkdir()
     (scenes / "1.csv").write_text("\n".join(keep) + "\n")
-    run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "bag", "--concat", "--map", synth / "navmap", "--no-progress")
+    run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "bag", "--concat", "--map", synth / "hd_map", "--no-progress")
     run("eqdrive-bag", "replay", tmp_path / "bag", "--offline", "--record", tmp_path / "rec", "--no-progress")
     proc = run("eqdrive-bag", "score", tmp_path / "rec", "--input", tmp_path / "bag", check=False)
     assert proc.returncode == 2 and "0 future steps in the bag, 30 needed" in proc.stderr

@@ -108,6 +108,7 @@ def test_cli_synth_writes_readable_scenes(tmp_path: Path, capsys: pytest.Capture
     scenes, skipped = read_scenes(tmp_path / "d" / "scenes")
     assert len(scenes) == 3 and not skipped
     assert (tmp_path / "d" / "navmap" / "PIT.json").is_file()
+    assert (tmp_path / "d" / "hd_map" / "PIT_lane_centerlines.geojson").is_file()
     assert cli.main(["synth", str(tmp_path / "e"), "--scenes", "0"]) == 2
 
 

@@ -21,7 +21,7 @@ LOG = logging.getLogger("eqdrive-bag")
 
 EPILOG = """\
 examples:
-  eqdrive-bag convert ../shared/data/argoverse1/forecasting -o bags/av1 --map ../shared/data/argoverse1/navmap
+  eqdrive-bag convert ../shared/data/argoverse1/forecasting -o bags/av1 --map ../shared/data/argoverse1/hd_map
   eqdrive-bag convert scenes/ -o all.bag --map navmap/ --concat
   eqdrive-bag replay all.bag --offline --record all.predictions        # deterministic, fast
   eqdrive-bag replay all.bag --spawn --record live.predictions          # over DDS, real node, real time
@@ -137,13 +137,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     c = sub.add_parser("convert", help="Argoverse scenes -> rosbag2 MCAP bags",
-                       description="Convert Argoverse 1 CSV scenes (with --map: centerlines from the navmap) and "
+                       description="Convert Argoverse 1 CSV scenes (with --map: centerlines from the map) and "
                        "Argoverse 2 scenario folders (their own map) into rosbag2 MCAP bags: /clock, the tracks "
                        "(nav_msgs/Odometry), the centerlines (latched MarkerArray) and a scene-info topic. One bag "
                        "per scene under OUT, or one bag OUT with --concat.")
     c.add_argument("inputs", nargs="+", type=Path, metavar="INPUT", help="scene files, scenario folders, or folders of them")
     c.add_argument("-o", "--output", type=Path, required=True, metavar="OUT", help="output folder (or bag with --concat)")
-    c.add_argument("--map", type=Path, metavar="NAVMAP_DIR", help="Argoverse 1 navmap folder (<CITY>.json)")
+    c.add_argument("--map", type=Path, metavar="MAP_DIR",
+                   help="map folder: Argoverse 1 HD map (lane centerlines GeoJSON or vector-map XML) or the "
+                   "road-level navmap (<CITY>.json), detected from the files")
     c.add_argument("--concat", action="store_true", help="all scenes back to back in one bag")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(run=_convert)

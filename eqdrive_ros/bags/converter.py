@@ -1,7 +1,8 @@
 """Argoverse scenes -> rosbag2 MCAP bags (the library behind ``eqdrive-bag convert``).
 
-Argoverse 1 scenes take their centerlines from the navmap of their city (only the lanes
-near the scene's agents, in the navmap's order); Argoverse 2 scenes carry their own map.
+Argoverse 1 scenes take their centerlines from the map of their city -- HD map lane
+centerlines or the road-level navmap, detected from the map folder (only the lanes near
+the scene's agents, in the map's order); Argoverse 2 scenes carry their own map.
 One bag per scene, or all scenes back to back in one bag (``concat``): scenes follow each
 other on one clock with a gap, and their track ids are prefixed with ``<scene id>/`` so
 that agents of different scenes never share a buffer.
@@ -23,7 +24,7 @@ from eqdrive_ros.bags.writer import BagWriter
 from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
 from eqdrive_ros.data.directory import SkippedFile, list_scene_sources, read_scene
 from eqdrive_ros.data.errors import DataError
-from eqdrive_ros.data.navmap import NavMapStore
+from eqdrive_ros.data.map_store import MapStore
 from eqdrive_ros.data.records import Centerline, Scene
 
 LOG = logging.getLogger(__name__)
@@ -56,10 +57,10 @@ def clean_centerlines(centerlines: Sequence[Centerline]) -> list[Centerline]:
 
 
 class SceneLanes:
-    """The centerlines to publish with a scene."""
+    """The centerlines to publish with a scene (``map_dir``: see :class:`MapStore`)."""
 
-    def __init__(self, navmap: Path | None, cfg: ConvertConfig):
-        self.store = NavMapStore(navmap) if navmap is not None else None
+    def __init__(self, map_dir: Path | None, cfg: ConvertConfig):
+        self.store = MapStore(map_dir) if map_dir is not None else None
         self.cfg = cfg
         self._cities: dict[str, tuple[list[Centerline], LaneMap]] = {}
         self.warned_no_map = False
@@ -119,9 +120,11 @@ def convert(inputs: Sequence[Path], out: Path, navmap: Path | None = None, conca
             cfg: ConvertConfig | None = None, progress: bool = True) -> ConvertResult:
     """Convert every scene under ``inputs`` into bags under ``out`` (or into the single bag
     ``out`` with ``concat``). Unreadable scene files are skipped, logged and listed.
+    ``navmap`` is the map folder (or file) for Argoverse 1 scenes: an HD map or a navmap,
+    detected from its files (see :class:`MapStore`).
 
     Raises:
-        DataError: an input does not exist or holds no scenes; a navmap problem.
+        DataError: an input does not exist or holds no scenes; a map problem.
         BagError: an output bag exists already; nothing could be converted.
     """
     cfg = cfg or ConvertConfig()

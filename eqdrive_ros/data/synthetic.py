@@ -2,8 +2,9 @@
 
 A four-way intersection: two-way roads along x and y through a centre placed at city
 coordinates like Argoverse's (kilometres from the origin, so float64 handling matters),
-written as an Argoverse 1 navmap JSON (``PIT.json``, networkx node-link, road-level
-edges), and scenes in the Argoverse 1 forecasting CSV format: 50 steps at ~10 Hz
+written as lane centerlines (``hd_map/PIT_lane_centerlines.geojson``, one lane per direction
+1.8 m right of the road axis, successors by coincident endpoints) and as an Argoverse 1
+navmap JSON (``navmap/PIT.json``, the same lanes as a node-link graph), and scenes in the Argoverse 1 forecasting CSV format: 50 steps at ~10 Hz
 (slightly uneven stamps), an AGENT, the AV and a few OTHERS (some partial) that drive
 through the intersection straight, left or right at their own speed, with jitter.
 Nothing here comes from the real datasets.
@@ -94,6 +95,27 @@ def navmap_json() -> dict:
     }
 
 
+def hd_map_json() -> dict:
+    """The junction's lanes as an HD-map GeoJSON document (the format of
+    ../shared/data/argoverse1/hd_map): every directed lane from one junction node to the
+    next, right of the road axis, successors by coincident endpoints."""
+    from eqdrive_ros.data.navmap import chain_edges  # the navmap's own chaining: one geometry
+
+    doc = navmap_json()
+    xy = np.array([(n["x"], n["y"]) for n in doc["nodes"]])
+    chains = chain_edges([[a["id"] for a in adj] for adj in doc["adjacency"]])
+    features = [{"type": "Feature", "properties": {"lane_id": 1000 + i},
+                 "geometry": {"type": "LineString", "coordinates": xy[c].tolist()}} for i, c in enumerate(chains)]
+    return {"type": "FeatureCollection", "city": CITY, "features": features}
+
+
+def write_hd_map(folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{CITY}_lane_centerlines.geojson"
+    path.write_text(json.dumps(hd_map_json()))
+    return path
+
+
 def write_navmap(folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{CITY}.json"
@@ -150,11 +172,13 @@ def scene_csv(tracks: list[SyntheticTrack], rng: np.random.Generator) -> str:
 
 
 def write_dataset(folder: Path, num_scenes: int, seed: int = 0, compress: bool = False) -> list[Path]:
-    """``num_scenes`` AV1-format CSVs in ``folder/scenes`` and the map in ``folder/navmap``."""
+    """``num_scenes`` AV1-format CSVs in ``folder/scenes`` and the map, as lane centerlines
+    in ``folder/hd_map`` (GeoJSON) and as a road graph in ``folder/navmap``."""
     rng = np.random.default_rng(seed)
     scenes = folder / "scenes"
     scenes.mkdir(parents=True, exist_ok=True)
     write_navmap(folder / "navmap")
+    write_hd_map(folder / "hd_map")
     paths = []
     for i in range(num_scenes):
         text = scene_csv(make_scene(rng, num_others=int(rng.integers(1, 5))), rng)
