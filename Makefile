@@ -1,6 +1,6 @@
 # Two commands do everything on a fresh machine:
 #   make test   create .venv if needed, install, run the whole test suite
-#   make demo   create .venv if needed, install, run the demo on the bundled sample
+#   make demo   create .venv if needed, install, run the demo on the bundled real-traffic bag
 # Installing is skipped when nothing it depends on changed (stamp file in .venv).
 
 SHELL := /bin/bash
@@ -21,11 +21,13 @@ ROS_ENV = ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
 	VIRTUAL_ENV=$(ABS_VENV) \
 	PATH=$(ABS_VENV)/bin:$$PATH
 
-.PHONY: install test demo sample-bag bench clean help
+.PHONY: install test demo demo-sample replay-demo sample-bag demo-bag bench clean help
 
 help:
 	@echo "make test   - install into $(VENV) if needed and run the test suite"
-	@echo "make demo   - install into $(VENV) if needed and run the demo"
+	@echo "make demo   - install into $(VENV) if needed and run the demo (real Argoverse scenes)"
+	@echo "make demo-sample - the same demo on the generated junction bag"
+	@echo "make demo-bag - rebuild bags/argoverse_demo from ../shared"
 	@echo "make bench  - run the benchmark scripts under bench/ (prints figures)"
 	@echo "make sample-bag - rebuild bags/sample from generated scenes"
 	@echo "make clean  - remove $(VENV) and build artefacts"
@@ -33,6 +35,7 @@ help:
 $(PY):
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "eqdrive_ros needs Python >= 3.11 (found " + sys.version.split()[0] + "); set PYTHON=python3.11")'
 	$(PYTHON) -m venv $(VENV)
+	touch $(VENV)/COLCON_IGNORE  # colcon/rosdep must not crawl the venv (its share/*/package.xml)
 
 $(STAMP): $(PY) requirements.txt requirements-test.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt -r requirements-test.txt
@@ -45,21 +48,28 @@ install: $(STAMP)
 test: install
 	$(ROS_ENV) $(PY) -m pytest -q -rs
 
-# The demo replays the bundled sample bag (bags/sample: generated junction scenes, no
-# real data) through the predictor's logic offline, scores it, draws it, and scores the
-# same scenes directly with eqdrive-eval: the two tables agree (no train/serve skew).
+# The demo replays the bundled real-traffic bag (bags/argoverse_demo: 18 Argoverse 1
+# scenes with their HD lanes, CC BY-NC-SA 4.0) through the predictor's logic offline,
+# scores it, draws it, and scores the same scenes with eqdrive-eval and the baselines,
+# reading the scenes from the bag itself: the two model rows agree (no train/serve skew).
+# `make demo-sample` does the same on the generated junction bag (bags/sample).
 DEMO_DIR ?= out/demo
 SAMPLE_BAG := bags/sample
 SAMPLE_SEED := 1
 SAMPLE_SCENES := 9
 demo: install
+	@$(MAKE) --no-print-directory replay-demo BAG=bags/argoverse_demo PANELS=12
+
+demo-sample: install
+	@$(MAKE) --no-print-directory replay-demo BAG=$(SAMPLE_BAG) PANELS=9
+
+replay-demo:
 	@rm -rf $(DEMO_DIR) && mkdir -p $(DEMO_DIR)
-	@echo '+ eqdrive-bag replay $(SAMPLE_BAG) --offline --record $(DEMO_DIR)/sample.predictions --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag replay $(SAMPLE_BAG) --offline --record $(DEMO_DIR)/sample.predictions --no-progress
-	@echo '+ eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag score $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) --json $(DEMO_DIR)/score.json --no-progress
-	@echo '+ eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png --limit 9' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/sample.predictions --input $(SAMPLE_BAG) -o $(DEMO_DIR)/scenes.png --limit 9 --no-progress
-	@echo "== the same scenes scored directly (eqdrive-eval on the CSVs the bag was made from):"
-	@$(ROS_ENV) $(VENV)/bin/eqdrive synth $(DEMO_DIR)/data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED) > /dev/null
-	@echo '+ eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/hd_map --no-progress' && $(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(DEMO_DIR)/data/scenes --map $(DEMO_DIR)/data/hd_map --no-progress
+	@echo '+ eqdrive-bag replay $(BAG) --offline --record $(DEMO_DIR)/replay.predictions' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag replay $(BAG) --offline --record $(DEMO_DIR)/replay.predictions --no-progress
+	@echo '+ eqdrive-bag score $(DEMO_DIR)/replay.predictions --input $(BAG) --json $(DEMO_DIR)/score.json' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag score $(DEMO_DIR)/replay.predictions --input $(BAG) --json $(DEMO_DIR)/score.json --no-progress
+	@echo '+ eqdrive-bag plot $(DEMO_DIR)/replay.predictions --input $(BAG) -o $(DEMO_DIR)/scenes.png --limit $(PANELS)' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/replay.predictions --input $(BAG) -o $(DEMO_DIR)/scenes.png --limit $(PANELS) --no-progress
+	@echo "== the same scenes scored by eqdrive-eval, with the baselines (scenes and lanes read from the bag):"
+	@echo '+ eqdrive-eval --data $(BAG)' && $(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(BAG) --no-progress
 
 # Rebuild bags/sample exactly as it was made (test_sample_bag checks the committed one).
 sample-bag: install
@@ -67,6 +77,22 @@ sample-bag: install
 	@echo '+ eqdrive synth build/sample-data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED)' && $(ROS_ENV) $(VENV)/bin/eqdrive synth build/sample-data --scenes $(SAMPLE_SCENES) --seed $(SAMPLE_SEED)
 	@echo '+ eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/hd_map --concat' && \
 		$(ROS_ENV) $(VENV)/bin/eqdrive-bag convert build/sample-data/scenes -o $(SAMPLE_BAG) --map build/sample-data/hd_map --concat --no-progress
+
+# Rebuild bags/argoverse_demo from ../shared (real Argoverse 1 scenes + their HD lanes;
+# CC BY-NC-SA 4.0, see bags/argoverse_demo/LICENSE.md). The official sample scenes are
+# renamed sample-<id> (their ids collide with other scenes of the shared set).
+SHARED_AV1 ?= ../shared/data/argoverse1
+DEMO_BAG := bags/argoverse_demo
+demo-bag: install
+	@test -d $(SHARED_AV1)/forecasting || { echo "make demo-bag needs the real data in $(SHARED_AV1)"; exit 1; }
+	@rm -rf build/demo-data && mkdir -p build/demo-data/scenes
+	@grep -v '^#' bags/argoverse_demo.scenes | while read -r f; do \
+		case $$f in forecasting_sample/*) name=sample-$$(basename $$f);; *) name=$$(basename $$f);; esac; \
+		cp $(SHARED_AV1)/$$f build/demo-data/scenes/$$name || exit 1; done
+	@rm -rf build/argoverse_demo
+	@echo '+ eqdrive-bag convert build/demo-data/scenes -o build/argoverse_demo --map $(SHARED_AV1)/hd_map --concat' && \
+		$(ROS_ENV) $(VENV)/bin/eqdrive-bag convert build/demo-data/scenes -o build/argoverse_demo --map $(SHARED_AV1)/hd_map --concat --no-progress
+	@mkdir -p $(DEMO_BAG) && rm -f $(DEMO_BAG)/*.mcap $(DEMO_BAG)/metadata.yaml && cp build/argoverse_demo/* $(DEMO_BAG)/  # LICENSE.md stays
 
 bench: install
 	@for b in bench/*.py; do echo "== $$b"; $(ROS_ENV) $(PY) $$b || exit 1; done

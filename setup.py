@@ -106,7 +106,6 @@ setup(
     zip_safe=True,
     maintainer="eqdrive_ros maintainers",
     maintainer_email="maintainers@eqdrive-ros.invalid",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [f"{name} = {target}" for name, target in CONSOLE_SCRIPTS.items()],
     },

@@ -61,6 +61,7 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 16, 64, 128])
     ap.add_argument("--train-batch", type=int, default=64)
     ap.add_argument("--profile", action="store_true", help="print a torch.profiler table (B=64 inference)")
+    ap.add_argument("--members", type=int, default=3, help="also time an ensemble of this many models (1: no)")
     ap.add_argument("--tune-malloc", action="store_true",
                     help="eqdrive_ros.model.runtime.tune_malloc() first (keeps freed memory mapped)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -92,6 +93,26 @@ def main() -> None:
             ts = timed(lambda: model(*batch[:4]), args.repeats, warmup=5)
         p50 = statistics.median(ts)
         print(f"{B:>5} {p50:>9.2f} {pct(ts, 0.9):>9.2f} {B / p50 * 1e3:>10.0f}")
+
+    if args.members > 1:  # an ensemble: members one after another + the pooled mode selection
+        import numpy as np
+
+        from eqdrive_ros.ensemble import select_modes
+
+        members = [model] + [EqDrive(cfg).eval() for _ in range(args.members - 1)]
+        batch = synthetic_batch(cfg, 64)
+
+        def ensemble() -> None:
+            outs = [m(*batch[:4]) for m in members]
+            traj = np.concatenate([o.traj[:, 0].numpy() for o in outs], axis=1)
+            probs = np.concatenate([o.probs.numpy() for o in outs], axis=1) / len(outs)
+            select_modes(traj, probs, cfg.num_modes)
+
+        with torch.inference_mode():
+            ts = timed(ensemble, args.repeats, warmup=3)
+        print(f"
+ensemble of {args.members} at B=64 (forwards + pooled mode selection): p50 "
+              f"{statistics.median(ts):.2f} ms, p90 {pct(ts, 0.9):.2f} ms")
 
     model.train()
     B = args.train_batch

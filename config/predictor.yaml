@@ -1,5 +1,5 @@
 # Parameters of the eqdrive_predictor node:
-#   ros2 run eqdrive_ros predictor --ros-args --params-file config/predictor.yaml
+#   ros2 run eqdrive_ros predictor --ros-args --params-file $(ros2 pkg prefix eqdrive_ros)/share/eqdrive_ros/config/predictor.yaml
 # "/**/eqdrive_predictor" matches the node in any namespace. All parameters are read-only
 # (restart the node to change them); out-of-range values stop the node with a message.
 /**/eqdrive_predictor:

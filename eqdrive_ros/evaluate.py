@@ -5,6 +5,7 @@ Examples::
     eqdrive-eval --data ../shared/data/argoverse1/forecasting --map ../shared/data/argoverse1/hd_map
     eqdrive-eval --data ../shared/data/argoverse2/forecasting --json out.json   # lanes from each scenario
     eqdrive-eval --data DIR --map MAP_DIR --split val --model runs/av1/best.pt --limit 500
+    eqdrive-eval --data bags/argoverse_demo      # the scenes of a scene bag, with the lanes it carries
 
 Prints a markdown table; ``--json OUT`` writes {"scenes": N, "model": {...},
 "constant_velocity": {...}, "lane_following": {...}} (metres), and ``--csv OUT`` (default:
@@ -26,7 +27,8 @@ from eqdrive_ros.core.scene_builder import SceneConfig
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.evaluation.evaluator import default_methods, evaluate
-from eqdrive_ros.inference import Forecaster
+from eqdrive_ros.ensemble import DEFAULT_RADIUS_M, SELECTIONS, EnsembleForecaster
+from eqdrive_ros.inference import Forecaster, scene_config_for
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.baselines.mlp import MlpModel, load_mlp
 from eqdrive_ros.resources import default_mlp_lanes_path, default_mlp_path, default_model_path
@@ -45,12 +47,20 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("Examples::", 1)[1] if __doc__ else None,
     )
-    p.add_argument("--data", type=Path, required=True, help="directory of AV1 CSVs (.csv/.csv.gz) or AV2 scenario folders")
+    p.add_argument("--data", type=Path, required=True, help="directory of AV1 CSVs (.csv/.csv.gz) or AV2 scenario folders, or a scene bag "
+                        "made by eqdrive-bag convert (its lanes; --map is then not needed)")
     p.add_argument("--map", type=Path,
                    help="map folder: Argoverse 1 HD map (lane centerlines GeoJSON or vector-map XML) or the "
                    "road-level navmap (<CITY>.json), detected from the files "
                    "(lanes for AV1 scenes; AV2 brings its own)")
-    p.add_argument("--model", type=Path, help="checkpoint (default: the shipped models/eqdrive_av1.pt)")
+    p.add_argument("--model", type=Path, action="append",
+                   help="checkpoint (default: the shipped models/eqdrive_av1.pt); repeat it to score an "
+                        "ensemble whose modes are chosen from the pooled modes of every member")
+    p.add_argument("--ensemble-select", choices=SELECTIONS, default="merge",
+                   help="how an ensemble's pooled modes are reduced to H (default merge: greedy by "
+                        "probability, absorbing modes whose endpoints are within --ensemble-radius)")
+    p.add_argument("--ensemble-radius", type=float, default=DEFAULT_RADIUS_M, metavar="M",
+                   help=f"endpoint radius of the ensemble mode selection (default {DEFAULT_RADIUS_M} m)")
     p.add_argument("--no-model", action="store_true", help="score the baselines only")
     p.add_argument("--mlp", type=Path, help="MLP baseline checkpoint to score as a third baseline "
                    "(default: the shipped models/mlp_baseline_av1.pt when present)")
@@ -102,15 +112,23 @@ def _run(args: argparse.Namespace) -> int:
     forecaster = None
     scene_cfg = SceneConfig()
     if not args.no_model:
-        path = args.model or default_model_path()
-        forecaster = Forecaster.from_checkpoint(path)
+        paths = args.model or [default_model_path()]
+        if len(paths) == 1:
+            forecaster = Forecaster.from_checkpoint(paths[0])
+        else:
+            forecaster = EnsembleForecaster.from_checkpoints(paths, args.ensemble_radius, args.ensemble_select)
+            if len({(m.model.cfg.num_lanes, m.model.cfg.lane_points, m.model.cfg.num_agents)
+                    for m in forecaster.members}) > 1:
+                raise UsageError("ensemble members must share num_agents, num_lanes and lane_points")
+        path = ", ".join(str(p) for p in paths)
         mc = forecaster.model.cfg
-        scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
-                                num_lanes=mc.num_lanes, lane_points=mc.lane_points)
+        scene_cfg = scene_config_for(mc)
         LOG.info("model %s", path)
     mlp = _load_mlp_baseline(args.mlp, default_mlp_path(), "past")
     mlp_lanes = _load_mlp_baseline(args.mlp_lanes, default_mlp_lanes_path(), "lanes")
-    if args.map is None:
+    from eqdrive_ros.bags.scenes import is_bag
+
+    if args.map is None and not is_bag(args.data):
         LOG.warning("no --map: Argoverse 1 scenes are scored without lanes")
     t0 = time.perf_counter()
     samples = cached_samples([args.data], args.map, scene_cfg, args.cache_dir, limit=args.limit,

@@ -8,9 +8,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from eqdrive_ros.core.scene_builder import SceneBatch
+from eqdrive_ros.core.scene_builder import SceneBatch, SceneConfig
 from eqdrive_ros.model.checkpoint import load_checkpoint
+from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive, EqDriveOutput
+
+
+def scene_config_for(cfg: EqDriveConfig, **overrides: float) -> SceneConfig:
+    """The scene geometry a model was built for: the ONE place that ties the model's sizes
+    (agents, lanes, lane points, candidate sampling) to the SceneBuilder, so training,
+    evaluation and the node build identical inputs."""
+    behind = cfg.lane_origin_index * cfg.lane_spacing_m
+    ahead = (cfg.lane_points - 1 - cfg.lane_origin_index) * cfg.lane_spacing_m
+    return SceneConfig(t_in=cfg.t_in, t_out=cfg.t_out, num_agents=cfg.num_agents, num_lanes=cfg.num_lanes,
+                       lane_points=cfg.lane_points, lane_behind_m=behind, lane_ahead_m=ahead, **overrides)
 
 
 @dataclass

@@ -20,7 +20,7 @@ from eqdrive_ros.core.scene_builder import SceneConfig
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.evaluation.evaluator import default_methods
-from eqdrive_ros.inference import Forecaster
+from eqdrive_ros.inference import Forecaster, scene_config_for
 from eqdrive_ros.metrics import forecast_errors
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.resources import default_model_path
@@ -58,10 +58,11 @@ def main(argv: list[str] | None = None) -> int:
         forecaster = None
         if args.method == "model":
             forecaster = Forecaster.from_checkpoint(args.model or default_model_path())
-        samples = cached_samples([args.data], args.map, SceneConfig(), None, limit=args.limit, workers=1,
+        scene_cfg = scene_config_for(forecaster.model.cfg) if forecaster is not None else SceneConfig()
+        samples = cached_samples([args.data], args.map, scene_cfg, None, limit=args.limit, workers=1,
                                  progress=False)
         agent = samples.subset(np.flatnonzero(samples.is_focal))
-        traj, probs = default_methods(forecaster, SceneConfig().t_out)[args.method](agent.batch)
+        traj, probs = default_methods(forecaster, scene_cfg.t_out)[args.method](agent.batch)
         errors = forecast_errors(traj, probs, agent.batch.future[:, 0])
         figures = []
         for i in range(len(agent)):

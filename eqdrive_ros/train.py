@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from eqdrive_ros.core.scene_builder import SceneConfig
+from eqdrive_ros.inference import scene_config_for
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.model.checkpoint import CheckpointError
@@ -156,8 +156,7 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
     ctx = init_distributed()
     try:
         model_cfg = cfg.model_config()
-        scene_cfg = SceneConfig(t_in=model_cfg.t_in, t_out=model_cfg.t_out, num_agents=model_cfg.num_agents,
-                                num_lanes=model_cfg.num_lanes, lane_points=model_cfg.lane_points)
+        scene_cfg = scene_config_for(model_cfg)
         t0 = time.perf_counter()
         # Rank 0 builds the cache first; the others then load it.
         if not ctx.is_main:
@@ -203,9 +202,7 @@ def _train_mlp(run: dict[str, Any], cfg: TrainConfig, samples, train_rows, val_r
     from eqdrive_ros.metrics import forecast_errors, summarize
 
     checkpoint = {"past": "mlp_baseline.pt", "lanes": "mlp_lanes.pt"}[variant]  # in <out>
-    mc = cfg.model_config()  # the samples were built with this model's scene geometry (see _train)
-    scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
-                            num_lanes=mc.num_lanes, lane_points=mc.lane_points)
+    scene_cfg = scene_config_for(cfg.model_config())  # the samples were built with it (see _train)
     mcfg = mlp_config(variant, scene_cfg, epochs=cfg.epochs)
     start = time.perf_counter()
     model = train_mlp_baseline(samples.batch.select(train_rows), mcfg, seed=cfg.seed)

@@ -54,7 +54,7 @@ def test_dds_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -
     assert live_summary["scenes"] == 9 and live_summary["not_scored"] == []
     same = [sid for sid in scores["offline"] if scores["live"][sid] == scores["offline"][sid]]
     assert len(same) >= 8, f"only scenes {same} scored identically over DDS"
-    method = "eqdrive (bag replay)"
+    method = "model"  # the key eqdrive-eval --json uses too
     offline_summary = json.loads((tmp_path / "offline.json").read_text())
     assert live_summary[method]["minADE"] == pytest.approx(offline_summary[method]["minADE"], abs=0.1)
 

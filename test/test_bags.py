@@ -22,6 +22,7 @@ from mcap_ros2.decoder import DecoderFactory
 from eqdrive_ros.bags.topics import CENTERLINES, CLOCK, SCENE_INFO, TRACKS
 from eqdrive_ros.data.directory import list_scene_sources, read_scene
 from eqdrive_ros.data.synthetic import write_dataset
+from message_compare import messages_differ
 
 BIN = Path(sys.prefix) / "bin"
 REPO = Path(__file__).resolve().parents[1]
@@ -177,6 +178,19 @@ def test_offline_replay_scores_equal_eqdrive_eval(synth: Path, tmp_path: Path) -
     _assert_same_scores(scored_only, every_tick)
     summary = json.loads((tmp_path / "score.json").read_text())
     assert summary["scenes"] == 5 and summary["not_scored"] == []
+    # one JSON shape for every scoring command: {"scenes": N, "model": {...}, ...}
+    run("eqdrive-eval", "--data", synth / "scenes", "--map", synth / "hd_map", "--json", tmp_path / "eval.json",
+        "--no-progress")
+    direct_summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["scenes"] == direct_summary["scenes"]
+    assert summary["model"]["minFDE"] == pytest.approx(direct_summary["model"]["minFDE"], abs=1e-5)
+    # eqdrive-eval reads the bag itself too (scenes + the lanes it carries): every method equal
+    run("eqdrive-eval", "--data", bag, "--json", tmp_path / "from_bag.json", "--no-progress")
+    from_bag = json.loads((tmp_path / "from_bag.json").read_text())
+    assert sorted(from_bag) == sorted(direct_summary)
+    for method in ("model", "constant_velocity", "lane_following"):
+        for metric in ("minADE", "minFDE", "MR", "brier_minFDE"):
+            assert from_bag[method][metric] == pytest.approx(direct_summary[method][metric], abs=1e-5), (method, metric)
 
 
 def test_offline_replay_equals_eval_on_real_av1(shared_data: Path, tmp_path: Path) -> None:
@@ -206,17 +220,49 @@ def test_argoverse2_scenarios_convert_with_their_own_map(shared_data: Path, tmp_
     assert "Scenes: 1" in report
 
 
-def test_sample_bag_is_what_its_recipe_makes(tmp_path: Path) -> None:
-    """bags/README.md says how bags/sample was made; remake it and compare every message."""
+def _remake_sample_bag(out: Path, env: dict[str, str] | None = None) -> list[tuple[str, int, object, bytes]]:
+    """Remake bags/sample by its recipe (the Makefile's seed and scene count) under ``out``."""
     makefile = (REPO / "Makefile").read_text()
     seed = int(makefile.split("SAMPLE_SEED := ")[1].split()[0])
     count = int(makefile.split("SAMPLE_SCENES := ")[1].split()[0])
-    write_dataset(tmp_path / "build" / "sample-data", count, seed=seed)
-    run("eqdrive-bag", "convert", "build/sample-data/scenes", "-o", "sample", "--map", "build/sample-data/hd_map",
-        "--concat", "--no-progress", cwd=tmp_path)  # the paths of `make sample-bag` (they are in the scene info)
-    fresh = [(t, s, raw) for t, s, _, raw in mcap_messages(tmp_path / "sample")]
-    shipped = [(t, s, raw) for t, s, _, raw in mcap_messages(REPO / "bags" / "sample")]
-    assert len(shipped) > 1000 and fresh == shipped
+    script = (f"from eqdrive_ros.data.synthetic import write_dataset; from pathlib import Path; "
+              f"write_dataset(Path('build/sample-data'), {count}, seed={seed})")
+    out.mkdir(parents=True, exist_ok=True)
+    subprocess.run([sys.executable, "-c", script], cwd=out, env=env, check=True, timeout=300)
+    proc = subprocess.run([str(BIN / "eqdrive-bag"), "convert", "build/sample-data/scenes", "-o", "sample", "--map",
+                           "build/sample-data/hd_map", "--concat", "--no-progress"],  # the paths of `make sample-bag`
+                          cwd=out, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return mcap_messages(out / "sample")
+
+
+def _assert_same_bag(fresh: list, shipped: list) -> None:
+    assert len(shipped) > 1000 and len(fresh) == len(shipped)
+    for (t1, s1, d1, _), (t2, s2, d2, _) in zip(fresh, shipped):
+        assert (t1, s1) == (t2, s2)
+        diff = messages_differ(d1, d2, t1)
+        assert diff is None, diff
+
+
+def test_sample_bag_is_what_its_recipe_makes(tmp_path: Path) -> None:
+    """bags/README.md says how bags/sample was made; remake it and compare every message,
+    decoded (floats to 1e-9: sin/cos/arctan2 differ in the last bits between CPUs)."""
+    _assert_same_bag(_remake_sample_bag(tmp_path), mcap_messages(REPO / "bags" / "sample"))
+
+
+def test_sample_bag_recipe_holds_on_another_simd_level(tmp_path: Path) -> None:
+    """What another CPU would compute: numpy limited to a lower SIMD dispatch level
+    (``NPY_DISABLE_CPU_FEATURES``) gives other last bits for arctan2 on AVX-512 machines;
+    the remade bag must still match the committed one within tolerance."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    top = [f for f in ("X86_V4", "AVX512_SKX", "ASIMDHP") if f in __cpu_dispatch__ and __cpu_features__.get(f)]
+    if not top:
+        pytest.skip("this CPU dispatches no SIMD level that can be switched off (needs AVX-512 or ASIMDHP)")
+    import os
+
+    env = dict(os.environ, NPY_DISABLE_CPU_FEATURES=top[0])
+    _assert_same_bag(_remake_sample_bag(tmp_path, env), mcap_messages(REPO / "bags" / "sample"))
 
 
 def test_offline_replay_is_deterministic_and_plots(tmp_path: Path) -> None:
@@ -322,3 +368,41 @@ def test_malformed_scene_info_is_a_clear_error(tmp_path: Path) -> None:
                    tmp_path / rec, "--no-progress", check=False)
         assert proc.returncode == 2 and "malformed scene info" in proc.stderr and "Traceback" not in proc.stderr
         assert not (tmp_path / rec).exists()
+
+
+DEMO_BAG = REPO / "bags" / "argoverse_demo"
+
+
+def test_demo_bag_is_small_real_and_licensed() -> None:
+    """The committed real-traffic bag: at most 20 scenes, each with HD lanes, and its license."""
+    license_text = (DEMO_BAG / "LICENSE.md").read_text()
+    assert "CC BY-NC-SA 4.0" in license_text and "Argo AI" in license_text
+    msgs = mcap_messages(DEMO_BAG)
+    infos = [json.loads(d.data) for topic, _, d, _ in msgs if topic == SCENE_INFO]
+    assert 1 <= len(infos) <= 20 and all(i["dataset"] == "argoverse1" for i in infos)
+    lane_sets = [d for topic, _, d, _ in msgs if topic == CENTERLINES]
+    assert len(lane_sets) == len(infos) and all(len(d.markers) > 20 for d in lane_sets)  # DELETEALL + lanes
+
+
+def test_demo_bag_is_what_its_recipe_makes(shared_data: Path, tmp_path: Path) -> None:
+    """`make demo-bag` remade here from ../shared: every message equal (floats within 1e-9)."""
+    scenes = tmp_path / "demo-data" / "scenes"
+    scenes.mkdir(parents=True)
+    for line in (REPO / "bags" / "argoverse_demo.scenes").read_text().splitlines():
+        if line and not line.startswith("#"):
+            src = shared_data / "argoverse1" / line
+            name = f"sample-{src.name}" if line.startswith("forecasting_sample/") else src.name
+            (scenes / name).write_bytes(src.read_bytes())
+    run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "argoverse_demo", "--map",
+        shared_data / "argoverse1" / "hd_map", "--concat", "--no-progress")
+    fresh, shipped = mcap_messages(tmp_path / "argoverse_demo"), mcap_messages(DEMO_BAG)
+    assert len(fresh) == len(shipped)
+    for (t1, s1, d1, _), (t2, s2, d2, _) in zip(fresh, shipped):
+        assert (t1, s1) == (t2, s2)
+        if t1 == SCENE_INFO:  # the source path differs (a temp folder here)
+            a, b = json.loads(d1.data), json.loads(d2.data)
+            a.pop("source"), b.pop("source")
+            assert a == b
+            continue
+        diff = messages_differ(d1, d2, t1)
+        assert diff is None, diff

@@ -98,3 +98,25 @@ def test_travel_headings() -> None:
     valid = np.ones((2, 20), dtype=bool)
     h = travel_headings(xy, valid, 10, 1.0)
     np.testing.assert_allclose(h, [[1.0, 0.0], [0.0, 0.0]])
+
+
+def test_a_lane_turning_back_is_no_successor() -> None:
+    ids_xy = [("in", [[0.0, 0.0], [50.0, 0.0]]), ("back", [[50.0, 0.0], [0.0, 0.5]]), ("on", [[50.0, 0.0], [90.0, 5.0]])]
+    lm = LaneMap([Centerline(i, np.array(xy) + OFFSET) for i, xy in ids_xy])
+    assert [lm.lane_ids[j] for j in lm.successors[0]] == ["on"]  # "back" starts there but points back
+
+
+def test_a_projection_pinned_to_a_lane_end_belongs_to_the_neighbour_lane() -> None:
+    lm = _junction()
+    # 1 m before A's end: B and C (starting at A's end, 1.02 m away) are not start lanes of their own
+    paths, mask = lane_candidates(lm, (OFFSET + [49.0, 0.2])[None], EAST, CFG)
+    assert mask[0].sum() == 2
+    np.testing.assert_allclose(paths[0, :2, 20], [OFFSET + [49.0, 0.0]] * 2, atol=1e-9)
+
+
+def test_waiting_agent_keeps_the_direction_it_came_from() -> None:
+    t = np.arange(20, dtype=np.float64)
+    creep = np.where(t < 8, t * 0.8, 5.6 + 0.01 * (t - 8))  # drove east, then waited 1.2 s
+    xy = np.stack([creep, 0 * t], -1)[None]
+    h = travel_headings(xy, np.ones((1, 20), dtype=bool), 10, 1.0)
+    np.testing.assert_allclose(h, [[1.0, 0.0]])

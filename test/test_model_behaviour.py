@@ -165,6 +165,27 @@ def test_loss_winner_takes_all_and_masking() -> None:
     parts.total.backward()
 
 
+def test_loss_neighbour_weight_and_endpoint_winner() -> None:
+    B, A, H, T = 1, 2, 2, 30
+    t = torch.arange(1, T + 1, dtype=torch.float32)
+    future = torch.zeros(B, A, T, 2)
+    future[..., 0] = t
+    future[:, 1, :, 1] = 5.0  # the neighbour is 5 m beside both modes
+    traj = future[:, 0].clone()[:, None, None].repeat(1, A, H, 1, 1)  # [B, A, H, T, 2]
+    traj[:, :, 0, -1, 1] += 3.0  # mode 0: exact but its endpoint 3 m off (ADE 0.1, FDE 3)
+    traj[:, :, 1, :, 1] += 0.5  # mode 1: 0.5 m off everywhere (ADE 0.5, FDE 0.5)
+    fmask = torch.ones(B, A, T, dtype=torch.bool)
+    out = EqDriveOutput(traj=traj, logits=torch.zeros(B, H), probs=torch.full((B, H), 0.5))
+    full = eqdrive_loss(out, future, fmask, beta=1.0)
+    focal_only = eqdrive_loss(out, future, fmask, beta=1.0, neighbour_weight=0.0)
+    assert focal_only.reg.item() == pytest.approx(0.1, rel=1e-5)  # the far neighbour no longer counts
+    assert full.reg.item() > 1.0
+    assert full.best_mode[0, 0].item() == 0  # by ADE
+    assert eqdrive_loss(out, future, fmask, beta=1.0, winner="ade+fde").best_mode[0, 0].item() == 1
+    with pytest.raises(ValueError, match="winner"):
+        eqdrive_loss(out, future, fmask, beta=1.0, winner="fde-only")
+
+
 def synthetic_batch(n: int = 8, seed: int = 0):
     """Scenes whose futures are learnable functions of the past (curving, braking)."""
     g = torch.Generator().manual_seed(seed)

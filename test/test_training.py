@@ -20,7 +20,8 @@ from eqdrive_ros.inference import model_inputs
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.loss import eqdrive_loss
-from eqdrive_ros.training.samples import build_samples, is_validation_scene
+from eqdrive_ros.training.samples import build_samples
+from eqdrive_ros.training.split import is_validation_scene
 from eqdrive_ros.data.directory import list_scene_sources
 
 # A small model so the CLI tests take seconds on 2 cores.

@@ -24,7 +24,7 @@ from eqdrive_ros.evaluation.evaluator import EvalReport
 from eqdrive_ros.metrics import forecast_errors, summarize
 from eqdrive_ros.ros.decoders import DecodeError, marker_array_stamp
 
-METHOD = "eqdrive (bag replay)"
+METHOD = "model"  # the same key as eqdrive-eval --json: one JSON shape for every scoring command
 
 
 @dataclass

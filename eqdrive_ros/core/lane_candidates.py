@@ -34,6 +34,7 @@ import numpy as np
 from eqdrive_ros.core.lane_map import LaneMap
 
 TANGENT_STEP_M = 0.5  # half-width of the finite difference giving a lane's direction
+END_SLACK_M = 1e-6  # a projection this close to a lane end is "at" the end
 DUPLICATE_PROBE_STRIDE = 9  # duplicates are judged on every 9th point (12 of 100, both ends)
 
 
@@ -107,6 +108,12 @@ def start_lanes(lane_map: LaneMap, points: np.ndarray, headings: np.ndarray,
     cos = (tangent * headings[:, None, :]).sum(-1) / np.maximum(norm, 1e-9)  # [F, Q]
     moving = (headings * headings).sum(-1) > 0.5  # [F] a unit heading is known
     compat = mask & (~moving[:, None] | (cos >= math.cos(math.radians(cfg.max_heading_deg))))
+    # a projection pinned to a lane's start (end) while the lane has a predecessor
+    # (successor) belongs to that neighbour lane: the same path, found from there
+    pinned = ((hits.arc <= END_SLACK_M) & (lane_map.num_predecessors[lane] > 0)) | \
+             ((hits.arc >= lane_map.lane_lengths()[lane] - END_SLACK_M) & (lane_map.num_successors[lane] > 0))
+    mask = mask & ~pinned
+    compat &= ~pinned
     close = compat & (hits.distance <= cfg.start_radius_m)
     lanes_out: list[list[int]] = []
     arcs_out: list[list[float]] = []
@@ -213,7 +220,16 @@ def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.n
 
 def travel_headings(xy: np.ndarray, valid: np.ndarray, window: int, moving_m: float) -> np.ndarray:
     """Unit direction of travel [F, 2] from each track's displacement over its last
-    ``window`` steps (xy [F, T, 2], valid [F, T]); zero where it moved less than ``moving_m``."""
+    ``window`` steps (xy [F, T, 2], valid [F, T]) or, where that is shorter than
+    ``moving_m`` (stopping, waiting at a light), over its whole history; zero where even
+    that is shorter (parked: any direction)."""
+    recent = _displacement_heading(xy, valid, window, moving_m)
+    whole = _displacement_heading(xy, valid, valid.shape[1], moving_m)
+    known = (recent * recent).sum(-1) > 0.5
+    return np.where(known[:, None], recent, whole)
+
+
+def _displacement_heading(xy: np.ndarray, valid: np.ndarray, window: int, moving_m: float) -> np.ndarray:
     n, T = valid.shape
     steps = np.arange(T)
     last = np.where(valid, steps, -1).max(1)  # [F]

@@ -20,6 +20,7 @@ from eqdrive_ros.geometry import arc_lengths, densify_many
 
 DEFAULT_MAX_SPACING_M = 2.0
 DEFAULT_SUCCESSOR_TOLERANCE_M = 0.05  # a lane starting this close to a lane's end continues it
+MIN_SUCCESSOR_COS = -0.5  # ... unless it turns back by more than 120 degrees (derived topology only)
 MIN_LANE_POINTS = 2
 PRUNE_SLACK_M = 1e-6  # rounding margin of the exact candidate pruning in nearest_many
 
@@ -86,6 +87,8 @@ class LaneMap:
         self._tree = None
         # lane graph: successors[i] / predecessors[i] are int64 lane indices (ascending)
         self.successors, self.predecessors = lane_graph(self.lanes, self.lane_ids, given, successor_tolerance)
+        self.num_successors = np.array([len(x) for x in self.successors], dtype=np.int64)  # [nL]
+        self.num_predecessors = np.array([len(x) for x in self.predecessors], dtype=np.int64)  # [nL]
         if not self.lanes:
             return
         sizes = np.array([len(x) for x in self.lanes])  # [nL]
@@ -242,6 +245,10 @@ class LaneMap:
         return self.windows(np.array([lane]), np.array([arc_from]), np.array([arc_to]), num_points)[0]
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.sqrt(v @ v)), 1e-12)
+
+
 def lane_graph(lanes: Sequence[np.ndarray], lane_ids: Sequence[str], given: Sequence[tuple[str, ...] | None],
                tolerance: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Successor and predecessor lane indices of every lane: ([nL] arrays, [nL] arrays).
@@ -249,7 +256,9 @@ def lane_graph(lanes: Sequence[np.ndarray], lane_ids: Sequence[str], given: Sequ
     A lane's successors are the ones its map lists (``given[i]``, lane ids; ids not in
     the map are ignored) or, where the map gives none (``None``: GeoJSON centerlines, the
     navmap, ROS line strips), every other lane whose FIRST point lies within
-    ``tolerance`` m of its LAST point (98 % of Argoverse 1 lane ends coincide exactly).
+    ``tolerance`` m of its LAST point (98 % of Argoverse 1 lane ends coincide exactly)
+    and whose first segment does not turn back by more than 120 degrees from its last one
+    (coincident ends of opposite lanes at a road's end are U-turns, not continuations).
     """
     n = len(lanes)
     succ: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * n
@@ -260,8 +269,13 @@ def lane_graph(lanes: Sequence[np.ndarray], lane_ids: Sequence[str], given: Sequ
     derive = [i for i in range(n) if given[i] is None]
     if derive:
         near = cKDTree(firsts).query_ball_point(lasts[derive], r=tolerance)
+        first_dir = np.array([_unit(xy[1] - xy[0]) for xy in lanes])  # [nL, 2]
+        last_dir = np.array([_unit(xy[-1] - xy[-2]) for xy in lanes])
         for i, hits in zip(derive, near):
-            succ[i] = np.array(sorted(j for j in hits if j != i), dtype=np.int64)
+            # a lane starting where this one ends but pointing back (the other direction of
+            # a road's end, a U-turn) is no continuation
+            succ[i] = np.array(sorted(j for j in hits if j != i and last_dir[i] @ first_dir[j] >= MIN_SUCCESSOR_COS),
+                               dtype=np.int64)
     if len(derive) < n:
         index: dict[str, int] = {}
         for i, lane_id in enumerate(lane_ids):

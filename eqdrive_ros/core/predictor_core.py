@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
-from eqdrive_ros.core.scene_builder import SceneBuilder, SceneConfig
+from eqdrive_ros.core.scene_builder import SceneBuilder
 from eqdrive_ros.core.track_buffer import BufferConfig, TrackBuffer
 from eqdrive_ros.data.records import Centerline
-from eqdrive_ros.inference import Forecaster
+from eqdrive_ros.inference import Forecaster, scene_config_for
 
 LOG = logging.getLogger(__name__)
 
@@ -52,9 +52,7 @@ class PredictorCore:
         self.cfg = cfg or CoreConfig()
         self.forecaster = forecaster
         mc = forecaster.model.cfg
-        self.scene_cfg = SceneConfig(t_in=mc.t_in, t_out=mc.t_out, num_agents=mc.num_agents,
-                                     num_lanes=mc.num_lanes, lane_points=mc.lane_points,
-                                     lane_radius_m=self.cfg.lane_search_radius_m)
+        self.scene_cfg = scene_config_for(mc, lane_radius_m=self.cfg.lane_search_radius_m)
         self.builder = SceneBuilder(self.scene_cfg)
         self.buffer = TrackBuffer(BufferConfig(step_s=self.cfg.step_s, history_steps=mc.t_in,
                                                timeout_s=self.cfg.track_timeout_s, max_tracks=self.cfg.max_tracks))

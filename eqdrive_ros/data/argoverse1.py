@@ -14,14 +14,13 @@ typical scene) so that thousands of scenes can be cached quickly.
 from __future__ import annotations
 
 import csv
-import gzip
 import io
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 from eqdrive_ros.data.errors import DataError
+from eqdrive_ros.data.files import read_bytes
 from eqdrive_ros.data.records import Scene
 
 COL_TIMESTAMP = "TIMESTAMP"
@@ -38,7 +37,6 @@ AV1_CITIES: tuple[str, ...] = ("MIA", "PIT")
 AV1_FOCAL_TYPE = "AGENT"
 AV1_SUFFIXES: tuple[str, ...] = (".csv.gz", ".csv")  # longest first: strip ".csv.gz" whole
 
-GZIP_MAGIC = b"\x1f\x8b"
 _MAX_SHOWN = 5  # how many offending names/values an error message lists
 
 
@@ -135,17 +133,7 @@ def read_av1_csv(path: Path) -> Scene:
 
 def _read_rows(path: Path) -> list[list[str]]:
     """All CSV rows of a plain or gzipped file, header first; DataError if empty."""
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except OSError as error:
-        raise DataError(path, f"cannot read file: {error.strerror or error}") from None
-    if raw.startswith(GZIP_MAGIC):
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError, zlib.error) as error:
-            raise DataError(path, f"corrupt gzip data: {error}") from None
+    raw = read_bytes(path, "file")
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as error:

@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from eqdrive_ros.data.errors import DataError
-from eqdrive_ros.data.json_file import read_json
+from eqdrive_ros.data.files import read_json
 from eqdrive_ros.data.records import Centerline, Scene
 
 AV2_NUM_OBSERVED = 50  # 5 s at 10 Hz

@@ -16,13 +16,10 @@ direction of travel:
 
 from __future__ import annotations
 
-import gzip
-import json
 import logging
 import math
 import re
 import xml.etree.ElementTree as ET
-import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from eqdrive_ros.data.errors import DataError
+from eqdrive_ros.data.files import read_json
 from eqdrive_ros.data.records import Centerline
 
 logger = logging.getLogger(__name__)
@@ -37,7 +35,6 @@ logger = logging.getLogger(__name__)
 GEOJSON_SUFFIXES: tuple[str, ...] = (".geojson", ".geojson.gz")
 VECTOR_MAP_GLOB = "*vector_map*.xml"
 MIN_POLYLINE_POINTS = 2
-_GZIP_MAGIC = b"\x1f\x8b"
 _CITY = re.compile(r"^[A-Za-z0-9-]+$")  # a city name is a plain word ("MIA", "palo-alto")
 # pruned_argoverse_MIA_10316_vector_map.xml (the prefixes and the id are optional)
 _VECTOR_MAP_NAME = re.compile(r"^(?:pruned_)?(?:argoverse_)?(?P<city>[A-Za-z0-9-]+?)_(?:\d+_)?vector_map\.xml$")
@@ -197,23 +194,7 @@ def vector_map_city(path: Path) -> str:
 
 def _read_geojson_document(path: Path) -> object:
     """The parsed JSON of a plain or gzip-compressed file."""
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(path, "GeoJSON file not found") from None
-    except OSError as error:
-        raise DataError(path, f"cannot read GeoJSON file: {error.strerror or error}") from None
-    if raw.startswith(_GZIP_MAGIC):
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError, zlib.error) as error:
-            raise DataError(path, f"corrupt gzip data: {error}") from None
-    elif path.suffix.lower() == ".gz":
-        raise DataError(path, "not a gzip file")
-    try:
-        return json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise DataError(path, f"invalid JSON: {error}") from None
+    return read_json(path, "GeoJSON file", gzip_suffix_required=True)
 
 
 def _geojson_city(path: Path, declared: object) -> str:

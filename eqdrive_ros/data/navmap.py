@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from eqdrive_ros.data.errors import DataError
-from eqdrive_ros.data.json_file import read_json
+from eqdrive_ros.data.files import read_json
 from eqdrive_ros.data.records import Centerline
 from eqdrive_ros.geometry import densify_many
 

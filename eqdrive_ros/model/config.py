@@ -84,6 +84,8 @@ class EqDriveConfig:
     lane_origin_index: int = 20
     lane_spacing_m: float = 1.0
     lane_decoder_hidden: int = 128  # hidden width of the lane decoder's mode MLP
+    lane_pairing: bool = True  # choice (measured): pair each candidate with the focal state, max-pool
+    lane_pair_stride: int = 4  # the pairing sees every 4th candidate point from the projection on
     lane_progress_beta: float = 10.0  # sharpness of the progress softplus (1 / model units)
     lane_min_speed: float = 0.01  # metres per step: floor of the speed the progress starts from
 

@@ -164,6 +164,7 @@ class EqDrive(nn.Module):
                 h, G = layer(h, G, ctx, pairs)
                 pairs = None
             focal_h = h[0, :, 0]  # [B, D] (probability context)
+            g_shared = G[0, :, :, 0]  # [2, B, C] focal geometry after the shared layers
             for layer in self.heads:
                 h, G = layer(h, G, ctx)  # [H, B, A, D], [H, 2, B, A, C]
 
@@ -173,9 +174,12 @@ class EqDrive(nn.Module):
                 c, sn = heading.t()[:, None, :, None]  # [1, B, 1] each
                 gx, gy = G[:, 0, :, 0], G[:, 1, :, 0]  # [H, B, C] focal geometry
                 g = torch.cat([c * gx + sn * gy, c * gy - sn * gx], dim=-1)  # [H, B, 2C] in F (invariant)
+                sx, sy = g_shared[0], g_shared[1]  # [B, C]
+                c1, s1 = c[0], sn[0]  # [B, 1]
+                gs = torch.cat([c1 * sx + s1 * sy, c1 * sy - s1 * sx], dim=-1)  # [B, 2C] in F
                 cv = constant_velocity(tracks, cfg.t_out, cfg.cv_window)  # [2, B, A, T_out]
                 v0 = safe_norm(cv[:, :, 0, 0] - xf[:, :, 0, T - 1], cfg.eps_norm, dim=0)  # [B] per step
-                focal_f = self.lane_decoder(g, focal_h, m[:, 0], tokens, token_valid, lanes_f, v0)  # [H, B, T_out, 2]
+                focal_f = self.lane_decoder(g, gs, focal_h, m[:, 0], tokens, token_valid, lanes_f, v0)  # [H, B, T_out, 2]
                 fx, fy = focal_f.unbind(-1)  # [H, B, T_out]
                 focal = torch.stack([c * fx - sn * fy, sn * fx + c * fy], dim=1)  # [H, 2, B, T_out] model frame
                 rest = pred[:, :, :, 1:] + cv[:, :, 1:] if cfg.cv_residual else pred[:, :, :, 1:] + centre[..., None, None]

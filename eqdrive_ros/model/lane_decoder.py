@@ -7,9 +7,14 @@ map frame).
 
 Per mode h (shapes: H modes, B scenes, N = 1 + L lane tokens, T = T_out steps):
 
-1. mode feature z_h = MLP([G_h of the focal agent in F (2C); focal pattern h (D);
-   its lane context m (D)]) + a learned embedding of mode h  -> [H, B, D];
-2. lane choice w_h = softmax over the valid tokens of q(z_h) . k(token_n) -> [H, B, N]
+1. (``lane_pairing``) every candidate's points from the projection on, in F, paired with
+   the focal agent's own state (its shared-layer G in F and pattern h) by an MLP, then
+   max-pooled over the valid candidates (a learned vector when there is none): what an
+   MLP given the same lanes does best (DESIGN §3);
+   mode feature z_h = MLP([G_h of the focal agent in F (2C); focal pattern h (D);
+   its lane context m (D); the pooled pairs (D)]) + a learned embedding of mode h  -> [H, B, D];
+2. lane choice w_h = softmax over the valid tokens of q(z_h) . k(key_n) -> [H, B, N], the
+   keys being the paired candidates (the learned "no lane" token for n = 0)
    (token 0, "no lane", stands for straight ahead along F's x axis);
 3. progress along the path s_h(t) = cumsum softplus_beta(isp(v0) + dv_h(t)) -> [H, B, T]
    (v0 = the focal agent's constant-velocity speed: at initialisation every mode keeps
@@ -44,7 +49,15 @@ class FocalLaneDecoder(nn.Module):
         self.beta = cfg.lane_progress_beta
         self.eps_speed = cfg.lane_min_speed / cfg.scale
         self.mode_embed = nn.Parameter(torch.randn(H, 1, D) * (D ** -0.5))
-        self.body = GroupMLP(1, (2 * C + 2 * D, cfg.lane_decoder_hidden, D), dropout=cfg.dropout,
+        self.pairing = cfg.lane_pairing
+        n_body = 2 * C + 2 * D
+        if self.pairing:  # every candidate paired with the agent's own state, then max-pooled
+            self.pair_index = list(range(cfg.lane_origin_index, cfg.lane_points, cfg.lane_pair_stride))
+            self.pair = GroupMLP(1, (2 * C + D + 2 * len(self.pair_index), cfg.lane_decoder_hidden, D),
+                                 dropout=cfg.dropout, final_act=True, act=cfg.activation)
+            self.no_pair = nn.Parameter(torch.randn(D) * (D ** -0.5))
+            n_body += D
+        self.body = GroupMLP(1, (n_body, cfg.lane_decoder_hidden, D), dropout=cfg.dropout,
                              final_act=True, act=cfg.activation)
         self.q = nn.Linear(D, D)
         self.k = nn.Linear(D, D)
@@ -57,33 +70,48 @@ class FocalLaneDecoder(nn.Module):
                 lin.bias.zero_()
         self.register_buffer("fade", 1.0 - torch.arange(1, T + 1, dtype=torch.float32) / T, persistent=False)
 
-    def forward(self, g_focal: Tensor, h_focal: Tensor, m_focal: Tensor, tokens: Tensor, valid: Tensor,
-                lanes_f: Tensor, speed: Tensor) -> Tensor:
-        """g_focal: [H, B, 2C] focal G in F; h_focal, m_focal: [B, D]; tokens: [B, N, D],
-        valid: [B, N] (N = 1 + L); lanes_f: [B, L, K, 2] candidates in F, model units
-        (invalid ones zeroed); speed: [B] focal CV speed, model units per step.
+    def forward(self, g_focal: Tensor, g_shared: Tensor, h_focal: Tensor, m_focal: Tensor, tokens: Tensor,
+                valid: Tensor, lanes_f: Tensor, speed: Tensor) -> Tensor:
+        """g_focal: [H, B, 2C] focal G of each mode in F; g_shared: [B, 2C] focal G after the
+        shared layers in F; h_focal, m_focal: [B, D]; tokens: [B, N, D], valid: [B, N]
+        (N = 1 + L); lanes_f: [B, L, K, 2] candidates in F, model units (invalid ones
+        zeroed); speed: [B] focal CV speed, model units per step.
         Returns the focal futures [H, B, T, 2] in F, model units."""
         H, T = self.H, self.T
         B, L, K, _ = lanes_f.shape
-        ctx = torch.cat([h_focal, m_focal], dim=-1).unsqueeze(0).expand(H, B, -1)  # [H, B, 2D]
+        parts = [h_focal, m_focal]
+        keys = tokens
+        if self.pairing:
+            # 1a. each candidate (from the projection on) with the agent's state -> max-pool
+            pts = lanes_f[:, :, self.pair_index]  # [B, L, P, 2]
+            state = torch.cat([g_shared, h_focal], dim=-1)  # [B, 2C + D]
+            pair_in = torch.cat([state.unsqueeze(1).expand(B, L, -1), pts.transpose(-1, -2).reshape(B, L, 2 * len(self.pair_index))], -1)
+            cand = self.pair(pair_in)  # [B, L, D] (>= 0: final activation)
+            lane_valid = valid[:, 1:]  # [B, L]
+            pooled = torch.where(lane_valid.unsqueeze(-1), cand, float("-inf")).amax(1) if L else \
+                cand.new_full((B, cand.shape[-1]), float("-inf"))
+            pooled = torch.where(lane_valid.any(-1, keepdim=True), pooled, self.no_pair.expand(B, -1))  # [B, D]
+            parts.append(pooled)
+            keys = torch.cat([tokens[:, :1], torch.where(lane_valid.unsqueeze(-1), cand, 0.0)], dim=1)  # [B, N, D]
+        ctx = torch.cat(parts, dim=-1).unsqueeze(0).expand(H, B, -1)  # [H, B, 2D (+ D)]
         z = self.body(torch.cat([g_focal, ctx], dim=-1)) + self.mode_embed  # [H, B, D]
         # 2. lane choice per mode
-        logits = torch.einsum("hbd,bnd->hbn", self.q(z), self.k(tokens)) * self.att_scale
+        logits = torch.einsum("hbd,bnd->hbn", self.q(z), self.k(keys)) * self.att_scale
         logits = logits.masked_fill(~valid.unsqueeze(0), float("-inf"))
         w = torch.softmax(logits, dim=-1)  # [H, B, N]
         # 3. progress along the path (model units), monotone
         b = self.beta
         v0 = speed.clamp_min(self.eps_speed)  # [B]
-        base = torch.log(torch.expm1(b * v0)) / b  # inverse softplus_beta
+        base = v0 + torch.log(-torch.expm1(-b * v0)) / b  # inverse softplus_beta, overflow-free
         step = F.softplus(base[None, :, None] + self.progress(z), beta=b)  # [H, B, T]
         s = torch.cumsum(step, dim=-1)  # [H, B, T]
         straight = torch.stack([s, torch.zeros_like(s)], dim=-1)  # [H, B, T, 2] token 0: straight on
         if L == 0:
             return straight + self.residual(z).view(H, B, 2, T).transpose(-1, -2)
         # 4. anchors: every candidate sampled at s (linear interpolation over its K points)
-        u = (self.origin_index + s / self.spacing).clamp(0.0, K - 1.0)  # [H, B, T] fractional index
+        u = (self.origin_index + s / self.spacing).clamp_min(0.0)  # [H, B, T] fractional index
         i0 = u.detach().floor().clamp_(max=K - 2).long()
-        frac = (u - i0).unsqueeze(2).unsqueeze(-1)  # [H, B, 1, T, 1]
+        frac = (u - i0).unsqueeze(2).unsqueeze(-1)  # [H, B, 1, T, 1]; > 1 past the end: straight on
         flat = lanes_f.reshape(B * L * K, 2)
         base_idx = (torch.arange(B * L, device=lanes_f.device) * K).view(1, B, L, 1)
         idx = base_idx + i0.unsqueeze(2)  # [H, B, L, T]

@@ -20,6 +20,9 @@ from .eqdrive import EqDriveOutput
 from .layers import safe_norm
 
 
+WINNER_RULES = ("ade", "ade+fde")
+
+
 @dataclass
 class LossParts:
     total: Tensor  # scalar: reg + cls
@@ -30,10 +33,15 @@ class LossParts:
 
 
 def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: float,
-                 eps_sq: float = 1e-12) -> LossParts:
+                 eps_sq: float = 1e-12, neighbour_weight: float = 1.0, winner: str = "ade") -> LossParts:
     """out.traj [B, A, H, T_out, 2], out.logits [B, H]; future [B, A, T_out, 2] metres in the
     input frame; future_mask [B, A, T_out] bool; ``eps_sq`` (m^2) clamps the squared
-    displacement before the sqrt (finite gradient at a perfect prediction)."""
+    displacement before the sqrt (finite gradient at a perfect prediction);
+    ``neighbour_weight`` weighs slots 1.. against the focal slot in the regression mean;
+    ``winner`` picks h* by ``"ade"`` (EqMotion / the paper) or ``"ade+fde"`` (the endpoint
+    counts twice: closer to what minFDE and the miss rate score)."""
+    if winner not in WINNER_RULES:
+        raise ValueError(f"unknown winner rule {winner!r}; choose one of {', '.join(WINNER_RULES)}")
     traj = out.traj
     if future.shape[:2] != traj.shape[:2] or future.shape[2] != traj.shape[3]:
         raise ValueError(f"future {tuple(future.shape)} does not match traj {tuple(traj.shape)}")
@@ -44,11 +52,14 @@ def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: 
     fut = torch.where(supervised[..., None, None], future.to(traj.dtype), 0.0)
     err = safe_norm(traj - fut[:, :, None], eps_sq, dim=-1)  # [B, A, H, T_out]
     ade = err.mean(-1)  # [B, A, H]
-    best = ade.detach().argmin(-1)  # [B, A]
+    score = ade if winner == "ade" else ade + err[..., -1]
+    best = score.detach().argmin(-1)  # [B, A]
     ade_best = ade.gather(-1, best[..., None]).squeeze(-1)  # [B, A]
     w = supervised.to(traj.dtype)
-    reg = beta * (ade_best * w).sum() / w.sum().clamp_min(1.0)  # ade_best finite everywhere
     focal_w = w[:, 0]  # [B]
+    if neighbour_weight != 1.0:
+        w = torch.cat([w[:, :1], w[:, 1:] * neighbour_weight], dim=1)
+    reg = beta * (ade_best * w).sum() / w.sum().clamp_min(1.0)  # ade_best finite everywhere
     ce = F.cross_entropy(out.logits, best[:, 0], reduction="none")  # [B]
     cls = (1.0 - beta) * (ce * focal_w).sum() / focal_w.sum().clamp_min(1.0)
     return LossParts(total=reg + cls, reg=reg, cls=cls, best_mode=best, supervised=supervised)

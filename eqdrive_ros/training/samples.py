@@ -28,11 +28,11 @@ from eqdrive_ros.data.directory import SkippedFile, list_scene_sources, read_sce
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.data.map_store import MapStore
 from eqdrive_ros.data.records import Scene
-from eqdrive_ros.training.split import is_validation_scene, validation_scenes  # noqa: F401 (re-export)
+from eqdrive_ros.training.split import validation_scenes
 
 LOG = logging.getLogger(__name__)
 
-CACHE_FORMAT = 3  # bump when the stored arrays or the builder's semantics change
+CACHE_FORMAT = 4  # bump when the stored arrays or the builder's semantics change
 SCENES_PER_TASK = 32
 
 
@@ -195,6 +195,11 @@ def build_samples(
                 results.append(result)
                 bar.update(len(t))
     bar.close()
+    return _assemble(results, paths)
+
+
+def _assemble(results: Sequence[_ChunkResult], paths: Sequence[str]) -> Samples:
+    """One :class:`Samples` from the chunks' batches, in chunk order."""
     batches, is_focal, scene_of, scene_ids, srcs, skipped, cities = [], [], [], [], [], [], []
     for r in results:
         cities += r.cities
@@ -205,14 +210,41 @@ def build_samples(
             scene_ids.append(sid)
             srcs.append(src)
         skipped += [SkippedFile(Path(p), why) for p, why in r.skipped]
-    for s in skipped:
-        LOG.warning("skipped %s: %s", s.path, s.reason)
+    for skip in skipped:
+        LOG.warning("skipped %s: %s", skip.path, skip.reason)
     if not batches:
         raise DataError(Path(os.path.commonpath(paths)) if paths else Path("."), "no usable scenes")
     return Samples(
         SceneBatch.concat(batches), np.concatenate(scene_of), np.concatenate(is_focal),
         scene_ids, srcs, skipped, cities,
     )
+
+
+def bag_samples(bags: Sequence[Path], cfg: SceneConfig, limit: int | None = None) -> Samples:
+    """Samples of the scenes stored in eqdrive scene bags (each scene with the lanes the bag
+    carries), built in-process by the same :func:`scene_samples` (no cache: bags are small)."""
+    from eqdrive_ros.bags.errors import BagError
+    from eqdrive_ros.bags.scenes import read_bag_scenes
+
+    builder = SceneBuilder(cfg)
+    out = _ChunkResult([], [], [], [], [], [])
+    scenes: list[Scene] = []
+    for bag in bags:
+        try:
+            scenes += read_bag_scenes(Path(bag))
+        except BagError as exc:
+            raise DataError(exc.path, exc.problem) from None
+    for scene in scenes[:limit]:
+        built = scene_samples(scene, builder, LaneMap(scene.lanes or []))
+        if built is None:
+            out.skipped.append((f"{scene.source}#{scene.scene_id}", "no future steps (test split): cannot be scored"))
+            continue
+        out.batches.append(built[0])
+        out.is_focal.append(built[1])
+        out.scene_ids.append(scene.scene_id)
+        out.sources.append(str(scene.extra.get("bag_source") or scene.source))
+        out.cities.append(scene.city)
+    return _assemble([out], [str(b) for b in bags])
 
 
 def save_samples(samples: Samples, path: Path) -> None:
@@ -254,7 +286,15 @@ def cached_samples(
     workers: int | None = None,
     progress: bool = True,
 ) -> Samples:
-    """Samples of all scenes under ``data_dirs``, from the cache when it is up to date."""
+    """Samples of all scenes under ``data_dirs``, from the cache when it is up to date.
+    ``data_dirs`` may instead be eqdrive scene bags (:func:`bag_samples`)."""
+    from eqdrive_ros.bags.scenes import is_bag
+
+    bags = [Path(d) for d in data_dirs if is_bag(Path(d))]
+    if bags:
+        if len(bags) != len(data_dirs):
+            raise DataError(Path(data_dirs[0]), "pass either scene bags or scene folders, not both")
+        return bag_samples(bags, cfg, limit)
     sources: list[Path] = []
     for d in data_dirs:
         sources += list_scene_sources(Path(d), limit=None)

@@ -56,6 +56,8 @@ class TrainConfig:
     patience: int = 15  # epochs without a better val minFDE before stopping (0 = never)
     eval_batch_size: int = 512
     threads: int = 0  # torch threads per process; 0 = cores / world size
+    neighbour_loss_weight: float = 1.0  # weight of the neighbour slots' regression against the focal slot
+    winner: str = "ade"  # winner-takes-all mode: "ade" (paper) or "ade+fde" (model/loss.py)
     model: dict[str, Any] = field(default_factory=dict)  # EqDriveConfig overrides
 
     def model_config(self) -> EqDriveConfig:
@@ -187,7 +189,8 @@ class Trainer:
                 x.future_mask = x.future_mask.clone()
                 x.future_mask[:, 1:] = False
             out = self.net(x.agents, x.agent_mask, x.lanes, x.lane_mask)
-            parts = eqdrive_loss(out, x.future, x.future_mask, self.model.cfg.beta)
+            parts = eqdrive_loss(out, x.future, x.future_mask, self.model.cfg.beta,
+                                 neighbour_weight=self.cfg.neighbour_loss_weight, winner=self.cfg.winner)
             self.opt.zero_grad(set_to_none=True)
             parts.total.backward()
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
