@@ -110,8 +110,7 @@ def main() -> None:
 
         with torch.inference_mode():
             ts = timed(ensemble, args.repeats, warmup=3)
-        print(f"
-ensemble of {args.members} at B=64 (forwards + pooled mode selection): p50 "
+        print(f"\nensemble of {args.members} at B=64 (forwards + pooled mode selection): p50 "
               f"{statistics.median(ts):.2f} ms, p90 {pct(ts, 0.9):.2f} ms")
 
     model.train()

@@ -5,7 +5,7 @@ data:
 map: ../shared/data/argoverse1/hd_map
 out: runs/eqdrive_av1
 cache_dir: runs/cache
-epochs: 30
+epochs: 80
 batch_size: 128
 lr: 0.001
 weight_decay: 0.01
@@ -14,5 +14,5 @@ grad_clip: 5.0
 seed: 0
 val_fraction: 0.15
 split: place
-patience: 8
+patience: 15
 model: {}

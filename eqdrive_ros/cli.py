@@ -47,6 +47,23 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _curve(args: argparse.Namespace) -> int:
+    """Draw a training run's curves (its log.csv) as a PNG."""
+    from eqdrive_ros.visualization.training_curve import plot_training_log
+
+    log = args.run / "log.csv" if args.run.is_dir() else args.run
+    if not log.is_file():
+        print(f"eqdrive curve: error: {log}: no training log (pass a run directory of eqdrive-train)", file=sys.stderr)
+        return 2
+    try:
+        out = plot_training_log(log, args.output, title=args.title or "")
+    except ValueError as exc:
+        print(f"eqdrive curve: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="eqdrive",
@@ -71,6 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     synth.add_argument("--gzip", action="store_true", help="write .csv.gz instead of .csv")
     synth.set_defaults(func=_synth)
+    curve = sub.add_parser("curve", help="draw a training run's loss / val minFDE / MR curves as a PNG",
+                           description="Plot the log.csv of an eqdrive-train run: training loss, validation "
+                           "minFDE and miss rate per epoch, the best epoch marked.")
+    curve.add_argument("run", type=Path, help="run directory (holding log.csv) or a log.csv")
+    curve.add_argument("-o", "--output", type=Path, default=Path("training.png"), help="PNG to write")
+    curve.add_argument("--title", help="figure title")
+    curve.set_defaults(func=_curve)
     return parser
 
 

@@ -116,3 +116,18 @@ def test_concat_and_select_roundtrip() -> None:
     sel = both.select(np.array([2]))
     np.testing.assert_array_equal(sel.agents, c.agents)
     np.testing.assert_array_equal(sel.lanes, c.lanes)
+
+
+def test_scene_geometry_follows_the_model_config() -> None:
+    """The one link between model sizes and the builder: defaults agree, and a model
+    built for other candidate sampling gets a builder that samples that way."""
+    from eqdrive_ros.inference import scene_config_for
+    from eqdrive_ros.model.config import EqDriveConfig
+
+    cfg = scene_config_for(EqDriveConfig())
+    assert cfg == SceneConfig()
+    assert cfg.lane_origin_index == EqDriveConfig().lane_origin_index
+    assert cfg.lane_spacing_m == pytest.approx(EqDriveConfig().lane_spacing_m)
+    other = scene_config_for(EqDriveConfig(lane_points=50, lane_origin_index=10, lane_spacing_m=2.0), lane_radius_m=9.0)
+    assert (other.lane_points, other.lane_origin_index, other.lane_radius_m) == (50, 10, 9.0)
+    assert other.lane_spacing_m == pytest.approx(2.0)

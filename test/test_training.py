@@ -65,6 +65,16 @@ def test_train_resume_and_logs(synthetic: Path, tmp_path: Path) -> None:
     rows = [json.loads(r) for r in (out / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [1, 2, 3]
     assert len(list((tmp_path / "cache").glob("samples-*.npz"))) == 1  # built once, reused
+    # the run's curves as a picture (eqdrive curve)
+    from eqdrive_ros import cli
+
+    assert cli.main(["curve", str(out), "-o", str(tmp_path / "curve.png")]) == 0
+    import matplotlib.image
+
+    img = matplotlib.image.imread(tmp_path / "curve.png")
+    assert img.shape[1] > 800 and img[..., :3].std() > 0.05
+    (tmp_path / "empty.csv").write_text("epoch,train_loss\n")
+    assert cli.main(["curve", str(tmp_path / "empty.csv"), "-o", str(tmp_path / "x.png")]) == 2
 
 
 def test_training_is_deterministic(synthetic: Path, tmp_path: Path) -> None:
@@ -130,12 +140,15 @@ def test_overfits_8_real_scenes(shared_data: Path, tmp_path: Path) -> None:
     losses = []
     for _ in range(120):
         out = model(x.agents, x.agent_mask, x.lanes, x.lane_mask)
-        loss = eqdrive_loss(out, x.future, x.future_mask, cfg.beta).total
+        parts = eqdrive_loss(out, x.future, x.future_mask, cfg.beta)
         opt.zero_grad()
-        loss.backward()
+        parts.total.backward()
         opt.step()
-        losses.append(float(loss.detach()))
-    assert losses[-1] < 0.35 * losses[0], (losses[0], losses[-1])
+        losses.append((float(parts.total.detach()), float(parts.reg.detach())))
+    # the lane decoder starts as lane following, so the first loss is already low: the
+    # trajectory term must still drop to a third, the total (with the CE) to a half
+    assert losses[-1][1] < 0.35 * losses[0][1], losses[::30]
+    assert losses[-1][0] < 0.5 * losses[0][0], losses[::30]
 
 
 def test_mlp_baseline_trains_and_is_scored(synthetic: Path, tmp_path: Path) -> None:

@@ -86,8 +86,7 @@ class EqDriveConfig:
     lane_decoder_hidden: int = 128  # hidden width of the lane decoder's mode MLP
     lane_pairing: bool = True  # choice (measured): pair each candidate with the focal state, max-pool
     lane_pair_stride: int = 4  # the pairing sees every 4th candidate point from the projection on
-    lane_progress_beta: float = 10.0  # sharpness of the progress softplus (1 / model units)
-    lane_min_speed: float = 0.01  # metres per step: floor of the speed the progress starts from
+    lane_progress_beta: float = 100.0  # sharpness of the progress softplus (1 / model units)
 
     # --- numerical constants -----------------------------------------------------
     eps_norm: float = 1e-8  # clamp of squared norms before sqrt (model units^2)
@@ -132,6 +131,10 @@ class EqDriveConfig:
         from .layers import ACTIVATIONS
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"EqDriveConfig.activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if not 0 <= self.lane_origin_index < self.lane_points or not self.lane_spacing_m > 0:
+            raise ValueError("EqDriveConfig needs 0 <= lane_origin_index < lane_points and lane_spacing_m > 0")
+        if self.lane_pair_stride < 1 or self.lane_progress_beta <= 0:
+            raise ValueError("EqDriveConfig needs lane_pair_stride >= 1 and lane_progress_beta > 0")
         if self.stationary_speed_m < 0:
             raise ValueError("EqDriveConfig.stationary_speed_m must be >= 0")
         if not 0.0 < self.cos_clamp < 1.0:

@@ -16,9 +16,12 @@ Per mode h (shapes: H modes, B scenes, N = 1 + L lane tokens, T = T_out steps):
 2. lane choice w_h = softmax over the valid tokens of q(z_h) . k(key_n) -> [H, B, N], the
    keys being the paired candidates (the learned "no lane" token for n = 0)
    (token 0, "no lane", stands for straight ahead along F's x axis);
-3. progress along the path s_h(t) = cumsum softplus_beta(isp(v0) + dv_h(t)) -> [H, B, T]
+3. progress along the path s_h(t) = cumsum softplus_beta(v0 + dv_h(t)) -> [H, B, T]
    (v0 = the focal agent's constant-velocity speed: at initialisation every mode keeps
-   its speed; softplus keeps the progress monotone);
+   its speed; softplus keeps the progress monotone; a sharp softplus (beta = 100 per
+   model unit) is ~identity for moving agents yet keeps a gradient of 1/2 at a
+   standstill -- the inverse-softplus form tried first left starting cars at 5.8 m
+   minFDE against the MLP's 4.2 m);
 4. anchor_h(t) = sum_n w_hn P_n(s_h(t)): P_n is candidate n sampled at arc length
    s_h(t) past the agent's projection (linear interpolation of its K points, so the
    gradient reaches s), minus the agent's lateral offset from it fading out over the
@@ -47,7 +50,6 @@ class FocalLaneDecoder(nn.Module):
         self.origin_index = cfg.lane_origin_index
         self.spacing = cfg.lane_spacing_m / cfg.scale  # model units between candidate points
         self.beta = cfg.lane_progress_beta
-        self.eps_speed = cfg.lane_min_speed / cfg.scale
         self.mode_embed = nn.Parameter(torch.randn(H, 1, D) * (D ** -0.5))
         self.pairing = cfg.lane_pairing
         n_body = 2 * C + 2 * D
@@ -99,11 +101,10 @@ class FocalLaneDecoder(nn.Module):
         logits = torch.einsum("hbd,bnd->hbn", self.q(z), self.k(keys)) * self.att_scale
         logits = logits.masked_fill(~valid.unsqueeze(0), float("-inf"))
         w = torch.softmax(logits, dim=-1)  # [H, B, N]
-        # 3. progress along the path (model units), monotone
-        b = self.beta
-        v0 = speed.clamp_min(self.eps_speed)  # [B]
-        base = v0 + torch.log(-torch.expm1(-b * v0)) / b  # inverse softplus_beta, overflow-free
-        step = F.softplus(base[None, :, None] + self.progress(z), beta=b)  # [H, B, T]
+        # 3. progress along the path (model units), monotone: per-step speed softplus_beta(v0 + dv)
+        # (beta large: ~v0 + dv while positive, a gradient of 1/2 at a standstill, so a
+        # waiting car can learn to start; never overflows)
+        step = F.softplus(speed[None, :, None] + self.progress(z), beta=self.beta)  # [H, B, T]
         s = torch.cumsum(step, dim=-1)  # [H, B, T]
         straight = torch.stack([s, torch.zeros_like(s)], dim=-1)  # [H, B, T, 2] token 0: straight on
         if L == 0:
