@@ -57,17 +57,18 @@ DEMO_DIR ?= out/demo
 SAMPLE_BAG := bags/sample
 SAMPLE_SEED := 1
 SAMPLE_SCENES := 9
+DEMO_SCENES := sample-170 sample-2645 sample-3700 sample-3828 sample-3861 sample-4791 1642 3250 2172 844 880 1476
 demo: install
-	@$(MAKE) --no-print-directory replay-demo BAG=bags/argoverse_demo PANELS=12
+	@$(MAKE) --no-print-directory replay-demo BAG=bags/argoverse_demo PANELS="$(addprefix --scene ,$(DEMO_SCENES))"
 
 demo-sample: install
-	@$(MAKE) --no-print-directory replay-demo BAG=$(SAMPLE_BAG) PANELS=9
+	@$(MAKE) --no-print-directory replay-demo BAG=$(SAMPLE_BAG) PANELS="--limit 9"
 
 replay-demo:
 	@rm -rf $(DEMO_DIR) && mkdir -p $(DEMO_DIR)
-	@echo '+ eqdrive-bag replay $(BAG) --offline --record $(DEMO_DIR)/replay.predictions' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag replay $(BAG) --offline --record $(DEMO_DIR)/replay.predictions --no-progress
+	@echo '+ eqdrive-bag replay $(BAG) --offline --ticks scored --record $(DEMO_DIR)/replay.predictions' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag replay $(BAG) --offline --ticks scored --record $(DEMO_DIR)/replay.predictions --no-progress
 	@echo '+ eqdrive-bag score $(DEMO_DIR)/replay.predictions --input $(BAG) --json $(DEMO_DIR)/score.json' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag score $(DEMO_DIR)/replay.predictions --input $(BAG) --json $(DEMO_DIR)/score.json --no-progress
-	@echo '+ eqdrive-bag plot $(DEMO_DIR)/replay.predictions --input $(BAG) -o $(DEMO_DIR)/scenes.png --limit $(PANELS)' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/replay.predictions --input $(BAG) -o $(DEMO_DIR)/scenes.png --limit $(PANELS) --no-progress
+	@echo '+ eqdrive-bag plot $(DEMO_DIR)/replay.predictions --input $(BAG) -o $(DEMO_DIR)/scenes.png' && $(ROS_ENV) $(VENV)/bin/eqdrive-bag plot $(DEMO_DIR)/replay.predictions --input $(BAG) -o $(DEMO_DIR)/scenes.png $(PANELS) --no-progress
 	@echo "== the same scenes scored by eqdrive-eval, with the baselines (scenes and lanes read from the bag):"
 	@echo '+ eqdrive-eval --data $(BAG)' && $(ROS_ENV) $(VENV)/bin/eqdrive-eval --data $(BAG) --no-progress
 
