@@ -31,3 +31,21 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real Argoverse data not found at {SHARED_DATA} (../shared/data beside the repo)")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small randomly initialised EqDrive checkpoint (fast; constant-velocity residual and
+    lane decoder make it move forward): for tests about plumbing, not about accuracy."""
+    import torch
+
+    from eqdrive_ros.model.checkpoint import save_checkpoint
+    from eqdrive_ros.model.config import EqDriveConfig
+    from eqdrive_ros.model.eqdrive import EqDrive
+
+    torch.manual_seed(0)
+    cfg = EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1, node_hidden=32,
+                        prob_hidden=32, map_ffn=32, relation_hidden=8)
+    path = tmp_path_factory.mktemp("model") / "tiny.pt"
+    save_checkpoint(path, EqDrive(cfg), {"note": "test model"})
+    return path

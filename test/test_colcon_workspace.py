@@ -192,23 +192,6 @@ def test_installed_tools_find_the_installed_share_dir(workspace: Workspace) -> N
     assert f"default params:  {share / 'config' / 'predictor.yaml'}\n" in out.stdout
 
 
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small random model: this test is about the install, not about the shipped weights."""
-    import torch
-
-    from eqdrive_ros.model.checkpoint import save_checkpoint
-    from eqdrive_ros.model.config import EqDriveConfig
-    from eqdrive_ros.model.eqdrive import EqDrive
-
-    torch.manual_seed(0)
-    cfg = EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1, node_hidden=32,
-                        prob_hidden=32, map_ffn=32, relation_hidden=8)
-    path = tmp_path_factory.mktemp("model") / "tiny.pt"
-    save_checkpoint(path, EqDrive(cfg), {"note": "test model"})
-    return path
-
-
 def test_installed_node_starts_with_the_installed_params_and_stops_on_sigint(
         workspace: Workspace, tiny_model: Path, tmp_path: Path) -> None:
     # What `ros2 run eqdrive_ros predictor --ros-args --params-file $(ros2 pkg prefix

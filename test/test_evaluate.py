@@ -8,14 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from eqdrive_ros import evaluate as eval_cli
 from eqdrive_ros import plot as plot_cli
 from eqdrive_ros.data.synthetic import write_dataset
-from eqdrive_ros.model.checkpoint import save_checkpoint
-from eqdrive_ros.model.config import EqDriveConfig
-from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.resources import default_model_path
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -26,14 +22,6 @@ def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("synthetic_eval")
     write_dataset(root, num_scenes=12, seed=5, compress=True)
     return root
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("m") / "tiny.pt"
-    save_checkpoint(path, EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1)), {})
-    return path
 
 
 def test_eval_writes_json_and_per_scene_csv(synthetic: Path, tiny_model: Path, tmp_path: Path,

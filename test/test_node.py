@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point
@@ -20,9 +19,6 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import Marker, MarkerArray
 
 from eqdrive_ros.client import decode_predictions
-from eqdrive_ros.model.checkpoint import save_checkpoint
-from eqdrive_ros.model.config import EqDriveConfig
-from eqdrive_ros.model.eqdrive import EqDrive
 from ros_harness import PREDICTOR, NodeProcess, RosHarness
 
 NS = 1_000_000_000
@@ -30,17 +26,6 @@ RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 TOPIC = "/eqdrive_predictor"
 START_TIMEOUT = 30.0
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small randomly initialised model (constant-velocity residual: moves forward)."""
-    torch.manual_seed(0)
-    cfg = EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1, node_hidden=32,
-                        prob_hidden=32, map_ffn=32, relation_hidden=8)
-    path = tmp_path_factory.mktemp("model") / "tiny.pt"
-    save_checkpoint(path, EqDrive(cfg), {"note": "test model"})
-    return path
 
 
 class Client:
