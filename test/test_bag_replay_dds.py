@@ -81,7 +81,9 @@ def test_replay_into_a_running_predictor(tmp_path: Path) -> None:
              "--no-progress")
     node = NodeProcess("-p", "use_sim_time:=true", log=tmp_path / "node.log")
     try:
-        bag_tool("replay", bag, "--rate", "2", "--record", tmp_path / "rec", "--no-progress")
+        # real time: above it the half-step gap between a burst and /clock (25 ms at rate 2) is
+        # close to the node's 20 ms settle time, and a loaded machine can miss a scene's end
+        bag_tool("replay", bag, "--rate", "1", "--record", tmp_path / "rec", "--no-progress")
     finally:
         code, _ = node.stop()
     assert code == 0, node.output()
