@@ -236,10 +236,17 @@ def _remake_sample_bag(out: Path, env: dict[str, str] | None = None) -> list[tup
     return mcap_messages(out / "sample")
 
 
-def _assert_same_bag(fresh: list, shipped: list) -> None:
+def _assert_same_bag(fresh: list, shipped: list, ignore_source: bool = False) -> None:
+    """Every message equal, decoded (floats to 1e-9); ``ignore_source``: the scene infos'
+    source path may differ (a bag remade from files in another folder)."""
     assert len(shipped) > 1000 and len(fresh) == len(shipped)
     for (t1, s1, d1, _), (t2, s2, d2, _) in zip(fresh, shipped):
         assert (t1, s1) == (t2, s2)
+        if ignore_source and t1 == SCENE_INFO:
+            a, b = json.loads(d1.data), json.loads(d2.data)
+            a.pop("source"), b.pop("source")
+            assert a == b
+            continue
         diff = messages_differ(d1, d2, t1)
         assert diff is None, diff
 
@@ -395,14 +402,4 @@ def test_demo_bag_is_what_its_recipe_makes(shared_data: Path, tmp_path: Path) ->
             (scenes / name).write_bytes(src.read_bytes())
     run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "argoverse_demo", "--map",
         shared_data / "argoverse1" / "hd_map", "--concat", "--no-progress")
-    fresh, shipped = mcap_messages(tmp_path / "argoverse_demo"), mcap_messages(DEMO_BAG)
-    assert len(fresh) == len(shipped)
-    for (t1, s1, d1, _), (t2, s2, d2, _) in zip(fresh, shipped):
-        assert (t1, s1) == (t2, s2)
-        if t1 == SCENE_INFO:  # the source path differs (a temp folder here)
-            a, b = json.loads(d1.data), json.loads(d2.data)
-            a.pop("source"), b.pop("source")
-            assert a == b
-            continue
-        diff = messages_differ(d1, d2, t1)
-        assert diff is None, diff
+    _assert_same_bag(mcap_messages(tmp_path / "argoverse_demo"), mcap_messages(DEMO_BAG), ignore_source=True)
