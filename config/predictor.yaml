@@ -12,6 +12,7 @@
     max_tracks: 512              # bounded memory: more ids evict the least recently seen
     max_agents: 128              # agents predicted per cycle (most recently seen first)
     lane_search_radius_m: 20.0   # lanes farther than this from an agent are never its candidates
-    input_settle_ms: 20.0        # predict the previous step while the newest burst may still arrive
-    torch_threads: 2             # 0 = torch's default
+    input_settle_ms: 20.0        # longest wait for a step's burst (until every track of the previous step reported)
+    cycle_on_input: true         # predict a step as soon as its burst is complete (else: at the next timer tick)
+    torch_threads: 1             # 0 = torch's default; 1 leaves a core to the tracker and planner
     use_sim_time: false          # true when replaying bags that publish /clock

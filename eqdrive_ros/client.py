@@ -5,17 +5,20 @@ Example (in a planner node)::
     from visualization_msgs.msg import MarkerArray
     from eqdrive_ros.client import decode_predictions
 
-    def on_predictions(msg: MarkerArray) -> None:
-        pred = decode_predictions(msg)
+    def on_predictions(raw: bytes) -> None:
+        pred = decode_predictions(raw)
         # pred.track_ids [A], pred.xy [A, H, 31, 2] (map frame, poses[0] = now),
         # pred.probs [A, H] (rank 0 = most likely), pred.stamp_ns (prediction time t0)
         for i, tid in enumerate(pred.track_ids):
             best = pred.xy[i, 0]          # the most likely 3 s future of agent tid
 
-    node.create_subscription(MarkerArray, "/eqdrive_predictor/output/predictions", on_predictions, 10)
+    node.create_subscription(MarkerArray, "/eqdrive_predictor/output/predictions", on_predictions, 10,
+                             raw=True)
 
-Works on a deserialized MarkerArray (rclpy, mcap_ros2, rosbags: anything with the
-standard field names) — no ROS import needed here.
+``raw=True`` hands the callback the CDR bytes, which are decoded here straight into
+arrays (128 agents: ~5 ms instead of rclpy building ~24k Point objects). A deserialized
+MarkerArray works too (rclpy, mcap_ros2, rosbags: anything with the standard field
+names) — no ROS import needed here.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from eqdrive_ros.ros.decoders import DecodeError, MarkerFields, decode_marker_array
 
 MARKER_ADD = 0
 MARKER_DELETEALL = 3
@@ -51,22 +56,39 @@ def stamp_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+def _fields(m: Any) -> MarkerFields:
+    """A deserialized Marker (any library) as the raw decoder's record."""
+    pts = np.array([(p.x, p.y, p.z) for p in m.points], dtype=np.float64).reshape(-1, 3)
+    return MarkerFields(stamp_ns(m.header.stamp), m.header.frame_id, m.ns, int(m.id), int(m.type), int(m.action),
+                        pts, m.text)
+
+
 def decode_predictions(msg: Any) -> Predictions:
-    """MarkerArray (DELETEALL + one LINE_STRIP per agent and rank) -> arrays."""
-    markers = list(msg.markers)
+    """MarkerArray (DELETEALL + one LINE_STRIP per agent and rank) -> arrays.
+
+    ``msg`` is a deserialized MarkerArray, or its serialized CDR bytes, as a raw
+    subscription (``create_subscription(..., raw=True)``) delivers them: the fast path
+    (no Python object per point)."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        try:
+            markers = decode_marker_array(bytes(msg))
+        except DecodeError as exc:
+            raise PredictionFormatError(f"not a serialized MarkerArray: {exc}") from None
+    else:
+        markers = [_fields(m) for m in msg.markers]
     if not markers or markers[0].action != MARKER_DELETEALL:
         raise PredictionFormatError("a prediction MarkerArray starts with a DELETEALL marker")
     strips = [m for m in markers[1:] if m.action == MARKER_ADD and m.type == MARKER_LINE_STRIP]
-    frame = markers[0].header.frame_id
+    frame = markers[0].frame_id
     if not strips:
         return Predictions(0, frame, [], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)))
     ids: list[str] = []
-    by_agent: dict[str, dict[int, Any]] = {}
+    by_agent: dict[str, dict[int, MarkerFields]] = {}
     for m in strips:
         if m.ns not in by_agent:
             ids.append(m.ns)
             by_agent[m.ns] = {}
-        by_agent[m.ns][int(m.id)] = m
+        by_agent[m.ns][m.id] = m
     modes = len(by_agent[ids[0]])
     points = len(strips[0].points)
     xy = np.zeros((len(ids), modes, points, 2))
@@ -79,9 +101,9 @@ def decode_predictions(msg: Any) -> Predictions:
             m = ranks[h]
             if len(m.points) != points:
                 raise PredictionFormatError(f"agent {tid!r} rank {h}: {len(m.points)} points, expected {points}")
-            xy[a, h] = [(p.x, p.y) for p in m.points]
+            xy[a, h] = m.points[:, :2]
             try:
                 probs[a, h] = float(m.text)
             except ValueError:
                 raise PredictionFormatError(f"agent {tid!r} rank {h}: text {m.text!r} is not a probability") from None
-    return Predictions(stamp_ns(strips[0].header.stamp), frame, ids, xy, probs)
+    return Predictions(strips[0].stamp_ns, frame, ids, xy, probs)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -78,10 +79,11 @@ class Client:
                 self.send(tid, t, x0 + vx * dt, y0 + vy * dt)
         return now_ns
 
-    def prediction_with(self, ids: set[str], after: int) -> MarkerArray | None:
+    def prediction_with(self, ids: set[str], after: int, stamp: int | None = None) -> MarkerArray | None:
+        """The newest prediction since index ``after`` of exactly ``ids`` (at ``stamp``)."""
         for msg in reversed(self.predictions[after:]):
             got = {m.ns for m in msg.markers[1:]}
-            if got == ids:
+            if got == ids and (stamp is None or decode_predictions(msg).stamp_ns == stamp):
                 return msg
         return None
 
@@ -128,8 +130,9 @@ def test_predicts_straight_car_ahead_with_ranked_modes(running) -> None:
     n_paths_before = len(client.paths)
     now = _now_ns()
     t0 = client.send_history(now, {"car": (1000.0, 500.0, 10.0, 0.0), "parked": (1010.0, 496.0, 0.0, 0.0)})
-    assert client.h.spin_until(lambda: client.prediction_with({"car", "parked"}, before) is not None, 10.0)
-    msg = client.prediction_with({"car", "parked"}, before)
+    # Cycles may predict the earlier steps of the history too, as their bursts complete.
+    assert client.h.spin_until(lambda: client.prediction_with({"car", "parked"}, before, t0) is not None, 10.0)
+    msg = client.prediction_with({"car", "parked"}, before, t0)
     pred = decode_predictions(msg)
     assert pred.frame_id == "map" and pred.stamp_ns == t0
     assert pred.xy.shape == (2, 6, 31, 2)
@@ -291,7 +294,7 @@ def test_sim_time_and_clock_jump_back(tiny_model: Path, tmp_path: Path) -> None:
         run_clock(sim, range(25))
         t0 = client.send_history(sim + 24 * NS // 10, {"s": (0.0, 0.0, 4.0, 0.0)})
         run_clock(sim, range(25, 60))
-        pred = client.prediction_with({"s"}, 0)
+        pred = client.prediction_with({"s"}, 0, t0)
         assert pred is not None, proc.output()
         assert decode_predictions(pred).stamp_ns == t0
         # Jump back by 500 s: the old track must disappear, new ones be accepted at once.
@@ -311,7 +314,8 @@ def test_sim_time_and_clock_jump_back(tiny_model: Path, tmp_path: Path) -> None:
 
 def test_in_process_node_declares_described_ranged_parameters_and_skips_ticks_on_overrun(tiny_model: Path) -> None:
     """PredictorNode in this process: every parameter carries its description and range,
-    and a cycle that takes longer than the period skips the next tick (never queues)."""
+    and a timer cycle that takes longer than the period skips the next tick (never queues);
+    the cycle runs on its own thread, so the executor stays free meanwhile."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
@@ -332,13 +336,15 @@ def test_in_process_node_declares_described_ranged_parameters_and_skips_ticks_on
                 (rng,) = d.floating_point_range or d.integer_range
                 assert (rng.from_value, rng.to_value) == (p.low, p.high), p.name
 
-        real_tick = node.core.tick
+        real_next_t0 = node.core.next_t0
+        threads = set()
 
-        def slow_tick(*args, **kwargs):  # 80 ms cycles against a 50 ms period
+        def slow_next_t0(*args, **kwargs):  # 80 ms cycles against a 50 ms period
+            threads.add(threading.get_ident())
             time.sleep(0.08)
-            return real_tick(*args, **kwargs)
+            return real_next_t0(*args, **kwargs)
 
-        node.core.tick = slow_tick
+        node.core.next_t0 = slow_next_t0
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         deadline = time.monotonic() + 2.0
@@ -346,7 +352,9 @@ def test_in_process_node_declares_described_ranged_parameters_and_skips_ticks_on
             executor.spin_once(timeout_sec=0.01)
         assert node.skipped_ticks >= 5  # about every other tick
         assert node.cycles <= 2.0 / 0.08 + 1  # cycles never pile up behind each other
+        assert threads and threading.get_ident() not in threads  # cycles ran off the executor thread
         executor.shutdown()
+        node.core.next_t0 = real_next_t0
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)

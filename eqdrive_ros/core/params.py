@@ -36,9 +36,13 @@ PARAMS = (
     Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 2, 100_000),
     Param("max_agents", 128, "agents predicted per cycle at most (the most recently seen first)", 1, 4096),
     Param("lane_search_radius_m", 20.0, "lanes farther than this from an agent are never its candidates", 1.0, 1000.0),
-    Param("input_settle_ms", 20.0, "a step whose first observation arrived less than this ago is not predicted "
-          "yet, the previous one is (its burst may still be arriving); 0 = always the newest", 0.0, 1000.0),
-    Param("torch_threads", 2, "torch CPU threads (0 = torch default)", 0, 256),
+    Param("input_settle_ms", 20.0, "longest wait for a step's burst: a step is predicted once every track of the "
+          "previous step reported at it, or its first observation is this old (until then its burst may still be "
+          "arriving and a timer cycle predicts the previous step); 0 = always the newest", 0.0, 1000.0),
+    Param("cycle_on_input", True, "run the cycle as soon as a step's burst is complete (every track of the previous "
+          "step reported) instead of at the next timer tick; the timer still runs at rate_hz when input stops"),
+    Param("torch_threads", 1, "torch CPU threads (0 = torch default); 1 leaves the other core to the tracker and the "
+          "planner beside the node (measured by bench/bench_e2e.py)", 0, 256),
 )
 
 

@@ -11,12 +11,12 @@ import logging
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
-from eqdrive_ros.core.scene_builder import SceneBuilder
+from eqdrive_ros.core.scene_builder import AgentWindow, SceneBuilder
 from eqdrive_ros.core.track_buffer import BufferConfig, TrackBuffer
 from eqdrive_ros.data.records import Centerline
 from eqdrive_ros.inference import Forecaster, scene_config_for
@@ -24,6 +24,9 @@ from eqdrive_ros.inference import Forecaster, scene_config_for
 LOG = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
+WARM_UP_LANE_GAP_M = 3.5
+WARM_UP_SPEED_MPS = 10.0
+BURST_QUIET_S = 0.002  # a complete step is ready once no observation of it came for this long
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,18 @@ class CoreConfig:
     max_tracks: int = 512
     max_agents: int = 128  # predicted per cycle (the most recently seen first)
     lane_search_radius_m: float = 20.0
+
+
+@dataclass
+class CycleInput:
+    """What a cycle needs, taken from the buffers at t0 (a snapshot: the buffers may change
+    while the scene is built and the model runs, e.g. on another thread)."""
+
+    t0_ns: int
+    window: AgentWindow
+    focal: list[int]
+    lane_map: LaneMap
+    started_s: float  # perf_counter at the start of the cycle
 
 
 @dataclass
@@ -63,11 +78,17 @@ class PredictorCore:
         self.clock_resets = 0
         self.truncated_agents = 0
         self.settled_cycles = 0  # cycles that predicted the previous step (newest still arriving)
-        # The two newest distinct observation stamps, and when (wall time) the newest first
-        # arrived: a step whose burst may still be arriving is not predicted yet.
+        # The two newest distinct observation stamps, when (wall time) the newest's first
+        # and last observations arrived, and which tracks seen at the previous step have
+        # not reported at the newest yet: a step whose burst may still be arriving is not
+        # predicted yet.
         self._latest_ns: int | None = None
         self._latest_since_s = 0.0
+        self._latest_last_s = 0.0
         self._previous_ns: int | None = None
+        self._ids_latest: set[str] = set()
+        self._pending: set[str] = set()
+        self._had_previous = False
 
     # --- inputs ------------------------------------------------------------------
     def drop(self, reason: str) -> None:
@@ -86,9 +107,36 @@ class PredictorCore:
             return False
         if self._latest_ns is None or stamp_ns > self._latest_ns:
             self._previous_ns, self._latest_ns, self._latest_since_s = self._latest_ns, stamp_ns, received_s
-        elif stamp_ns < self._latest_ns and (self._previous_ns is None or stamp_ns > self._previous_ns):
+            self._had_previous = bool(self._ids_latest)
+            self._pending = self._ids_latest
+            self._pending.discard(track_id)
+            self._ids_latest = {track_id}
+            self._latest_last_s = received_s
+        elif stamp_ns == self._latest_ns:
+            self._ids_latest.add(track_id)
+            self._pending.discard(track_id)
+            self._latest_last_s = received_s
+        elif self._previous_ns is None or stamp_ns > self._previous_ns:
             self._previous_ns = stamp_ns
         return True
+
+    @property
+    def newest_step_ns(self) -> int | None:
+        """Stamp of the newest observation received (None before any, or after a reset)."""
+        return self._latest_ns
+
+    @property
+    def newest_complete(self) -> bool:
+        """Every track seen at the previous step has reported at the newest step."""
+        return self._had_previous and not self._pending
+
+    def ready_at_s(self, settle_s: float) -> float:
+        """Wall time (monotonic) at which the newest step counts as complete (see
+        :meth:`prediction_time`); in the past when it already does."""
+        if self._latest_ns is None:
+            return -math.inf
+        settled = self._latest_since_s + settle_s
+        return min(settled, self._latest_last_s + BURST_QUIET_S) if self.newest_complete else settled
 
     def set_lane(self, ns: str, lane_id: int, points: np.ndarray, frame_id: str) -> bool:
         """ADD/MODIFY a centerline (key = ns, id). Needs >= 2 finite points in our frame."""
@@ -126,17 +174,17 @@ class PredictorCore:
         """t0 = the newest observation, if it is not after ``now`` and not older than the
         track timeout (None: nothing to predict; tracks that went silent expire here).
 
-        With ``wall_s`` (monotonic now) and ``settle_s`` > 0: if the newest step's first
-        observation arrived less than ``settle_s`` ago, its burst may still be arriving,
-        so t0 is the previous step (complete by then) instead.
+        With ``wall_s`` (monotonic now) and ``settle_s`` > 0, the newest step's burst may
+        still be arriving until it is complete (every track seen at the previous step has
+        reported, and nothing more came for BURST_QUIET_S) or its first observation is
+        ``settle_s`` old; until then t0 is the previous step (complete by then).
         """
         self.buffer.expire(now_ns)
         newest = self.buffer.newest_stamp_ns
         if newest is None or newest > now_ns + int(self.cfg.step_s * NS_PER_S / 2):
             return None
-        fresh = wall_s is not None and settle_s > 0 and wall_s - self._latest_since_s < settle_s
+        fresh = wall_s is not None and settle_s > 0 and wall_s < self.ready_at_s(settle_s)
         if fresh and newest == self._latest_ns and self._previous_ns is not None:
-            self.settled_cycles += 1
             return self._previous_ns
         return newest
 
@@ -149,21 +197,34 @@ class PredictorCore:
         replay without wall time: deterministic). A clock that went back by more than a
         step (a bag looped) predicts at ``now``, which makes :meth:`step` clear all buffers.
         """
+        t0 = self.next_t0(now_ns, wall_s, settle_s)
+        return None if t0 is None else self.step(t0)
+
+    def next_t0(self, now_ns: int, wall_s: float | None = None, settle_s: float = 0.0) -> int | None:
+        """The t0 a cycle at ``now`` predicts (:meth:`prediction_time`), or ``now`` itself
+        when the clock went back by more than a step (:meth:`prepare` then clears)."""
         step_ns = int(round(self.cfg.step_s * NS_PER_S))
         t0 = self.prediction_time(now_ns, wall_s, settle_s)
         if self.last_t0_ns is not None and now_ns < self.last_t0_ns - step_ns:
             t0 = now_ns
-        return None if t0 is None else self.step(t0)
+        return t0
 
     def step(self, t0_ns: int) -> CycleResult:
         """Predict every track seen at t0 with enough history, in ONE batched forward."""
+        return self.compute(self.prepare(t0_ns))
+
+    def prepare(self, t0_ns: int) -> CycleInput:
+        """The part of a cycle that reads the buffers (hold the input lock for it)."""
         tick = time.perf_counter()
         if self.last_t0_ns is not None and t0_ns < self.last_t0_ns:
             LOG.warning("clock jumped back by %.3f s: clearing all track buffers",
                         (self.last_t0_ns - t0_ns) / NS_PER_S)
             self.buffer.clear()
             self._latest_ns = self._previous_ns = None
+            self._ids_latest, self._pending, self._had_previous = set(), set(), False
             self.clock_resets += 1
+        if self._latest_ns is not None and t0_ns < self._latest_ns:
+            self.settled_cycles += 1
         self.last_t0_ns = t0_ns
         self.buffer.expire(t0_ns)
         window = self.buffer.window(t0_ns)
@@ -171,7 +232,11 @@ class PredictorCore:
         if len(focal) > self.cfg.max_agents:
             self.truncated_agents += len(focal) - self.cfg.max_agents
             focal = focal[-self.cfg.max_agents :]  # buffer order: most recently seen last
-        batch = self.builder.build(window, focal, self.lane_map())
+        return CycleInput(t0_ns, window, focal, self.lane_map(), tick)
+
+    def compute(self, inp: CycleInput) -> CycleResult:
+        """Scene and forward of a prepared cycle (touches no buffer: no lock needed)."""
+        batch = self.builder.build(inp.window, inp.focal, inp.lane_map)
         built = time.perf_counter()
         fc = self.forecaster.predict(batch)
         predicted = time.perf_counter()
@@ -179,9 +244,29 @@ class PredictorCore:
         current = np.broadcast_to(fc.origin[:, None, None, :], traj.shape[:2] + (1, 2))
         xy = np.concatenate([current, traj], axis=2)
         return CycleResult(
-            stamp_ns=t0_ns, track_ids=fc.focal_ids, xy=xy, probs=fc.probs.astype(np.float64),
-            timings_ms={"scene_ms": (built - tick) * 1e3, "model_ms": (predicted - built) * 1e3},
+            stamp_ns=inp.t0_ns, track_ids=fc.focal_ids, xy=xy, probs=fc.probs.astype(np.float64),
+            timings_ms={"scene_ms": (built - inp.started_s) * 1e3, "model_ms": (predicted - built) * 1e3},
         )
+
+
+def warm_up(forecaster: Forecaster, cfg: CoreConfig, agents: int) -> float:
+    """One full cycle (scene with lane candidates + forward) on a generated scene of
+    ``agents`` cars on parallel straight lanes, in a scratch core: the first forward of a
+    process is several times slower than the next, so a node warms up before live data.
+    Returns the cycle's wall time in ms."""
+    scratch = PredictorCore(forecaster, replace(cfg, max_agents=agents, max_tracks=max(agents, 2)))
+    t0 = 10 * NS_PER_S
+    step_ns = int(round(cfg.step_s * NS_PER_S))
+    steps = forecaster.model.cfg.t_in
+    for a in range(agents):
+        y = WARM_UP_LANE_GAP_M * a
+        scratch.set_lane("warm_up", a, np.array([[-100.0, y], [200.0, y]]), cfg.frame_id)
+        for k in range(steps):
+            x = WARM_UP_SPEED_MPS * cfg.step_s * (k - steps + 1)
+            scratch.on_track(f"warm_up_{a}", t0 - (steps - 1 - k) * step_ns, x, y, cfg.frame_id)
+    start = time.perf_counter()
+    scratch.step(t0)
+    return (time.perf_counter() - start) * 1e3
 
 
 def seconds_to_ns(seconds: float) -> int:

@@ -2,6 +2,12 @@
 
 A thin adapter: messages in -> PredictorCore -> CDR bytes out (DESIGN §4).
 
+Threads: the executor takes the inputs and fires the timer; the cycle runs on a
+:class:`CycleWorker` thread. Track messages arrive raw (CDR bytes, decoded by numpy-free
+struct reads) and each executor wake-up drains every queued one. A cycle runs as soon as
+a step's burst is complete (``cycle_on_input``), at most ``rate_hz`` times a second; the
+timer covers the rest (no input: empty results; a step that never completes).
+
 Topics (relative to the node, remappable with ``--ros-args -r``):
   ~/input/tracks        nav_msgs/Odometry, one per agent per observation (child_frame_id = track id)
   ~/input/centerlines   visualization_msgs/MarkerArray of LINE_STRIPs (latched, transient_local)
@@ -15,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -32,13 +39,15 @@ from visualization_msgs.msg import MarkerArray
 
 from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config
 from eqdrive_ros.errors import UsageError
-from eqdrive_ros.core.predictor_core import CycleResult, PredictorCore
+from eqdrive_ros.core.cycle_worker import CycleWorker
+from eqdrive_ros.core.predictor_core import CycleInput, CycleResult, PredictorCore, warm_up
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
 from eqdrive_ros.resources import default_model_path
 from eqdrive_ros.ros.encoders import encode_result
-from eqdrive_ros.client import stamp_ns
+from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
+from eqdrive_ros.ros.drain import drain
 from eqdrive_ros.ros.inputs import apply_centerlines
 
 
@@ -48,6 +57,18 @@ OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 DIAGNOSTICS_PERIOD_S = 1.0
 LOG_THROTTLE_S = 5.0
 LATENCY_WINDOW = 100
+INPUT_MIN_GAP = 0.9  # input-triggered cycles: t0 at least this many periods after the last
+TIMER_QUIET = 1.5  # the timer stands by while input-triggered cycles came within this many periods
+WARM_UP_AGENTS = 128  # the start-up cycle's scene size at most (max_agents if smaller)
+PATHS_HISTORY_CYCLES = 4  # cycles of Paths the writer keeps for a reader that lags behind
+
+
+def paths_qos(modes: int, max_agents: int) -> QoSProfile:
+    """Reliable, and deep enough for several whole cycles of Paths (one per agent and
+    mode): a shallower history is overwritten by the next bursts before a reader that
+    lags a little behind takes them (KEEP_LAST drops unacknowledged samples too)."""
+    return QoSProfile(depth=max(10, PATHS_HISTORY_CYCLES * modes * max_agents),
+                      reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
 class StartupError(Exception):
@@ -95,28 +116,45 @@ class PredictorNode(Node):
             check_model(values, forecaster.model.cfg.t_in, model_path)
         except UsageError as exc:
             raise StartupError(str(exc)) from None
-        self.core = PredictorCore(forecaster, core_config(values))
+        cfg = core_config(values)
+        self.core = PredictorCore(forecaster, cfg)
+        self.warm_up_ms = warm_up(forecaster, cfg, min(cfg.max_agents, WARM_UP_AGENTS))
         self.step_ns = 100_000_000
         self.frame_id = values["frame_id"]
-        self.create_subscription(Odometry, "~/input/tracks", self._on_track, TRACKS_QOS)
-        self.create_subscription(MarkerArray, "~/input/centerlines", self._on_centerlines, LANES_QOS)
-        self.paths_pub = self.create_publisher(PathMsg, "~/output/paths", OUTPUT_QOS)
-        self.markers_pub = self.create_publisher(MarkerArray, "~/output/predictions", OUTPUT_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
         self.period_s = 1.0 / values["rate_hz"]
+        self.period_ns = int(round(self.period_s * 1e9))
         self.settle_s = values["input_settle_ms"] / 1e3
-        self.timer = self.create_timer(self.period_s, self._on_tick)
-        self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
-        self._skip_next = False
+        self.cycle_on_input = bool(values["cycle_on_input"])
+        self._lock = threading.Lock()  # the core's buffers: input callbacks vs the cycle thread
         self._last_warned: dict[str, float] = {}
         self.cycles = 0
+        self.input_cycles = 0
         self.skipped_ticks = 0
+        self._last_t0: int | None = None
+        self._last_input_cycle_ns: int | None = None
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._cycle_walls: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._last_timings: dict[str, float] = {}
         self.last_agents = 0
+        self.last_truncated = 0
+        modes = forecaster.model.cfg.num_modes
+        self._tracks_sub = self.create_subscription(Odometry, "~/input/tracks", self._on_track, TRACKS_QOS, raw=True)
+        self.create_subscription(MarkerArray, "~/input/centerlines", self._on_centerlines, LANES_QOS)
+        self.paths_pub = self.create_publisher(PathMsg, "~/output/paths", paths_qos(modes, cfg.max_agents))
+        self.markers_pub = self.create_publisher(MarkerArray, "~/output/predictions", OUTPUT_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
+        self.worker = CycleWorker(self._cycle)
+        self.timer = self.create_timer(self.period_s, self._on_tick)
+        self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self.get_logger().info(f"model {model_path} ({sum(p.numel() for p in forecaster.model.parameters()):,} "
-                               f"parameters); frame '{self.frame_id}', {values['rate_hz']} Hz")
+                               f"parameters); frame '{self.frame_id}', {values['rate_hz']} Hz; warm-up cycle "
+                               f"({min(cfg.max_agents, WARM_UP_AGENTS)} agents) {self.warm_up_ms:.0f} ms")
+
+    def destroy_node(self) -> None:
+        worker = getattr(self, "worker", None)
+        if worker is not None:
+            worker.stop()
+        super().destroy_node()
 
     # --- inputs ------------------------------------------------------------------
     def _warn(self, kind: str, text: str) -> None:
@@ -127,33 +165,96 @@ class PredictorNode(Node):
             self._last_warned[kind] = now
             self.get_logger().warning(text)
 
-    def _on_track(self, msg: Odometry) -> None:
-        p = msg.pose.pose.position
-        ok = self.core.on_track(msg.child_frame_id, stamp_ns(msg.header.stamp), p.x, p.y, msg.header.frame_id,
-                                received_s=time.monotonic())
-        if not ok:
+    def _on_track(self, raw: bytes) -> None:
+        """One serialized Odometry, then every other one already queued (one executor
+        wake-up per burst instead of one per message)."""
+        rejected = 0
+        with self._lock:
+            rejected += not self._take_track(raw)
+            for queued in drain(self._tracks_sub):
+                rejected += not self._take_track(queued)
+            newest = self.core.newest_step_ns
+        if rejected:
             self._warn("tracks", f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
+        if self.cycle_on_input and newest is not None and newest != self._last_t0:
+            self.worker.request("input")
+
+    def _take_track(self, raw: bytes) -> bool:
+        try:
+            odo = decode_odometry(raw)
+        except DecodeError:
+            self.core.drop("malformed")
+            return False
+        return self.core.on_track(odo.child_frame_id, odo.stamp_ns, odo.x, odo.y, odo.frame_id,
+                                  received_s=time.monotonic())
 
     def _on_centerlines(self, msg: MarkerArray) -> None:
-        for problem in apply_centerlines(self.core, msg):
+        with self._lock:
+            problems = apply_centerlines(self.core, msg)
+        for problem in problems:
             self._warn("centerlines", problem)
 
     # --- the cycle ---------------------------------------------------------------
     def _on_tick(self) -> None:
-        if self._skip_next:  # the previous cycle overran: skip this tick, never queue
-            self._skip_next = False
+        """Timer (executor thread): hand the cycle to the worker. A tick that finds the
+        previous tick's cycle still running (it overran the period) is skipped, never queued."""
+        reasons, running_s = self.worker.running()
+        if "timer" in reasons or running_s >= self.period_s:
             self.skipped_ticks += 1
+            self._warn("overrun", f"cycle running for {running_s * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms: "
+                                  "skipping a tick")
             return
+        self.worker.request("timer")
+
+    def _cycle(self, reasons: frozenset[str]) -> None:
+        """One cycle (worker thread): which step to predict, under the input lock; the
+        scene, the forward and publishing without it."""
         start = time.perf_counter()
         now_ns = self.get_clock().now().nanoseconds
-        self._publish(self.core.tick(now_ns, time.monotonic(), self.settle_s), now_ns)
-        wall = time.perf_counter() - start
-        self._latencies.append(wall * 1e3)
+        wall = time.monotonic()
+        with self._lock:
+            prepared = self._plan(reasons, now_ns, wall)
+        if prepared is False:
+            return
+        result = None if prepared is None else self.core.compute(prepared)
+        self._publish(result, now_ns)
+        elapsed = time.perf_counter() - start
+        self._latencies.append(elapsed * 1e3)
         self._cycle_walls.append(time.monotonic())
         self.cycles += 1
-        if wall > self.period_s:
-            self._skip_next = True
-            self._warn("overrun", f"cycle took {wall * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms: skipping a tick")
+
+    def _plan(self, reasons: frozenset[str], now_ns: int, wall: float) -> CycleInput | None | bool:
+        """The prepared cycle, None for an empty result, False for no cycle now.
+
+        Input: the newest step once complete (or settled), if at least INPUT_MIN_GAP
+        periods after the last t0 (rate_hz caps the rate); not ready yet: look again when
+        it will be. Timer: as ``PredictorCore.tick`` (also empty results, clock jumps),
+        unless input-triggered cycles are flowing."""
+        core = self.core
+        if "input" in reasons:
+            t0 = core.prediction_time(now_ns, wall, self.settle_s)
+            due = t0 is not None and (self._last_t0 is None or t0 >= self._last_t0 + INPUT_MIN_GAP * self.period_ns)
+            if due:
+                self._last_input_cycle_ns = now_ns
+                self.input_cycles += 1
+                return self._prepare(t0)
+            ready = core.ready_at_s(self.settle_s)
+            if ready > wall:  # the newest step is still arriving: look again when it is complete
+                self.worker.request("input", at=ready)
+        if "timer" not in reasons:
+            return False
+        recent = self._last_input_cycle_ns is not None and now_ns - self._last_input_cycle_ns < TIMER_QUIET * self.period_ns
+        if recent and now_ns >= self._last_input_cycle_ns:
+            return False
+        t0 = core.next_t0(now_ns, wall, self.settle_s)
+        return None if t0 is None else self._prepare(t0)
+
+    def _prepare(self, t0: int) -> CycleInput:
+        self._last_t0 = t0
+        before = self.core.truncated_agents
+        prepared = self.core.prepare(t0)
+        self.last_truncated = self.core.truncated_agents - before
+        return prepared
 
     def _publish(self, result: CycleResult | None, now_ns: int) -> None:
         t = time.perf_counter()
@@ -174,12 +275,24 @@ class PredictorNode(Node):
         walls = np.array(self._cycle_walls)
         rate = (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and walls[-1] > walls[0] else 0.0
         overrun = self.skipped_ticks > 0 and lat.max() > self.period_s * 1e3
-        status.level = DiagnosticStatus.WARN if (overrun or self.core.dropped) else DiagnosticStatus.OK
-        status.message = "skipping ticks: cycles overrun" if overrun else (
-            "dropping bad input" if self.core.dropped else "ok")
+        problems = []
+        if overrun:
+            problems.append("skipping ticks: cycles overrun")
+        if self.last_truncated:
+            problems.append(f"capped at max_agents={self.core.cfg.max_agents}: {self.last_truncated} agents not "
+                            "predicted in the last cycle")
+        if self.core.dropped:
+            problems.append("dropping bad input")
+        if self.worker.errors:
+            problems.append(f"{self.worker.errors} cycles failed (see the log)")
+        status.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        status.message = "; ".join(problems) or "ok"
         values = {
             "cycle_rate_hz": f"{rate:.2f}", "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
-            "latency_ms_max": f"{lat.max():.2f}", "cycles": str(self.cycles), "skipped_ticks": str(self.skipped_ticks),
+            "latency_ms_max": f"{lat.max():.2f}", "cycles": str(self.cycles), "input_cycles": str(self.input_cycles),
+            "skipped_ticks": str(self.skipped_ticks), "failed_cycles": str(self.worker.errors),
+            "warm_up_ms": f"{self.warm_up_ms:.1f}", "max_agents": str(self.core.cfg.max_agents),
+            "capped_agents_last_cycle": str(self.last_truncated),
             "tracks": str(len(self.core.buffer)), "lanes": str(self.core.num_lanes),
             "predicted_agents": str(self.last_agents), "evicted_tracks": str(self.core.buffer.evicted),
             "clock_resets": str(self.core.clock_resets), "settled_cycles": str(self.core.settled_cycles),

@@ -1,0 +1,375 @@
+"""End-to-end node throughput as a user runs it (prints figures; not a test).
+
+Three processes on this machine, over localhost DDS, as users write them:
+
+* a **tracker** (Python, rclpy): one nav_msgs/Odometry message object per agent per
+  0.1 s step, stamped with the step's time, agents driving along real HD lanes (latched
+  centerlines on ``~/input/centerlines``);
+* the **predictor**, started through its installed executable;
+* a **planner** (Python, rclpy): subscribes to ``~/output/predictions`` (raw bytes,
+  decoded by ``eqdrive_ros.client.decode_predictions``) and, in mode ``paths``, to every
+  ``~/output/paths`` message too (raw, reader depth 5000, grouped by header stamp).
+
+For 16 / 64 / 128 / 256 agents it reports, over the measured seconds after a warm-up:
+the rate at the planner (complete cycles per second: the predictions and, in mode
+``paths``, every Path of the cycle), end-to-end latency (observation stamp of a step ->
+the planner holding that step's complete predictions) p50/p99, Paths lost per cycle,
+cycles with agents missing, skipped ticks (from /diagnostics) and the CPU share of each
+process (1.0 = one core of the two).
+
+``--baseline-rev REV`` (default: the release before the end-to-end work) runs the node
+of that git revision in the same run, side by side, so the ratio is measured, not
+remembered. ``--baseline-rev none`` skips it.
+
+    make bench    # or: python bench/bench_e2e.py [--agents 64 128] [--seconds 6]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import io
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+BENCH = Path(__file__).resolve()
+ROOT = BENCH.parents[1]
+PREDICTOR = Path(sys.prefix) / "lib" / "eqdrive_ros" / "predictor"
+NODE = "/eqdrive_predictor"
+NS = 1_000_000_000
+STEP_NS = NS // 10
+MODES = 6
+BASELINE_REV = "010890b"  # main before issue 12 (the node whose figures the issue reports)
+PLANNER_PATH_DEPTH = 5000
+PLANNER_MODES = ("paths", "paths-drain", "predictions")
+
+
+# --- the tracker process --------------------------------------------------------
+def lane_tracks(agents: int, seed: int) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray, float, float]]]:
+    """Lanes, and per agent (polyline, cumulative length, start s, speed) along one lane
+    (wrapping at its end)."""
+    sys.path.insert(0, str(BENCH.parent))
+    from bench_node import bench_lanes  # the same lanes as the cycle benchmark
+
+    _, lanes = bench_lanes()
+    rng = np.random.default_rng(seed)
+    lengths = np.array([np.hypot(*np.diff(xy, axis=0).T).sum() for xy in lanes])
+    long_enough = np.flatnonzero(lengths > 25.0)
+    tracks = []
+    for li in rng.choice(long_enough, agents, replace=agents > len(long_enough)):
+        xy = lanes[li]
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+        tracks.append((xy, s, float(rng.uniform(0, s[-1])), float(rng.uniform(3.0, 15.0))))
+    return lanes, tracks
+
+
+def position(track: tuple[np.ndarray, np.ndarray, float, float], t_s: float) -> tuple[float, float]:
+    xy, s, s0, speed = track
+    at = (s0 + speed * t_s) % s[-1]
+    return float(np.interp(at, s, xy[:, 0])), float(np.interp(at, s, xy[:, 1]))
+
+
+def run_tracker(args: argparse.Namespace) -> int:
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from visualization_msgs.msg import MarkerArray
+
+    from eqdrive_ros.ros.encoders import encode_line_strips
+
+    lanes, tracks = lane_tracks(args.agents, args.seed)
+    rclpy.init()
+    node = rclpy.create_node("bench_tracker")
+    pub = node.create_publisher(Odometry, f"{NODE}/input/tracks",
+                                QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    lanes_pub = node.create_publisher(MarkerArray, f"{NODE}/input/centerlines",
+                                      QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                                 durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    lanes_pub.publish(encode_line_strips([("lanes", i) for i in range(len(lanes))], lanes, time.time_ns(), "map"))
+    deadline = time.monotonic() + 60
+    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if pub.get_subscription_count() == 0:
+        print("the predictor never subscribed", file=sys.stderr)
+        return 1
+    time.sleep(0.5)  # let the latched lanes arrive
+    steps = int(round(args.seconds * 10))
+    first = (time.time_ns() // STEP_NS + 2) * STEP_NS
+    print(f"START {first}", flush=True)
+    late = 0
+    msg = Odometry()
+    for k in range(steps):
+        t_ns = first + k * STEP_NS
+        wait = (t_ns - time.time_ns()) / NS
+        if wait > 0:
+            time.sleep(wait)
+        else:
+            late += 1
+        for a, track in enumerate(tracks):
+            msg = Odometry()  # one message object per agent per step, as trackers do
+            msg.header.frame_id = "map"
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, NS)
+            msg.child_frame_id = f"agent_{a}"
+            msg.pose.pose.position.x, msg.pose.pose.position.y = position(track, k * 0.1)
+            msg.pose.pose.orientation.w = 1.0
+            pub.publish(msg)
+    print(f"END {late}", flush=True)
+    time.sleep(0.5)
+    node.destroy_node()
+    rclpy.shutdown()
+    return 0
+
+
+# --- the planner process --------------------------------------------------------
+def run_planner(args: argparse.Namespace) -> int:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from visualization_msgs.msg import MarkerArray
+
+    from eqdrive_ros.client import decode_predictions
+    from eqdrive_ros.ros.decoders import stamp_of
+    from eqdrive_ros.ros.drain import drain
+
+    cycles: dict[int, dict[str, float]] = {}
+    diagnostics: list[tuple[float, dict[str, str]]] = []
+
+    def cycle(t0: int) -> dict[str, float]:
+        return cycles.setdefault(t0, {"agents": -1, "paths": 0, "pred_ns": 0, "last_path_ns": 0})
+
+    def on_predictions(raw: bytes) -> None:
+        now = time.time_ns()
+        pred = decode_predictions(raw)
+        if len(pred):
+            c = cycle(pred.stamp_ns)
+            c["agents"], c["pred_ns"] = len(pred), now
+
+    def on_path(raw: bytes) -> None:
+        c = cycle(stamp_of(raw))
+        c["paths"] += 1
+        c["last_path_ns"] = time.time_ns()
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for s in msg.status:
+            if s.name.startswith("eqdrive_predictor"):
+                diagnostics.append((time.time_ns(), {kv.key: kv.value for kv in s.values}))
+
+    rclpy.init()
+    node = rclpy.create_node("bench_planner")
+    node.create_subscription(MarkerArray, f"{NODE}/output/predictions", on_predictions,
+                             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    if args.mode in ("paths", "paths-drain"):
+        qos = QoSProfile(depth=PLANNER_PATH_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        if args.mode == "paths":
+            node.create_subscription(PathMsg, f"{NODE}/output/paths", on_path, qos, raw=True)
+        else:  # the recipe of eqdrive_ros.ros.drain: a burst per executor wake-up
+            def on_path_drained(raw: bytes) -> None:
+                on_path(raw)
+                for queued in drain(sub):
+                    on_path(queued)
+
+            sub = node.create_subscription(PathMsg, f"{NODE}/output/paths", on_path_drained, qos, raw=True)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
+    stop = []
+    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    while not stop:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    Path(args.out).write_text(json.dumps({"cycles": {str(k): v for k, v in cycles.items()}, "diagnostics": diagnostics}))
+    node.destroy_node()
+    rclpy.shutdown()
+    return 0
+
+
+# --- the orchestrator -----------------------------------------------------------
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process (and its waited-for children) in seconds."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return sum(int(v) for v in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class Row:
+    variant: str
+    mode: str
+    agents: int
+    rate_hz: float
+    latency_p50_ms: float
+    latency_p99_ms: float
+    paths_lost_per_cycle: float
+    cycles_missing_agents: int
+    cycles: int
+    skipped_ticks: int
+    truncated: int
+    cpu_node: float
+    cpu_planner: float
+    cpu_tracker: float
+    tracker_late_steps: int
+    node_timings: str  # the node's own /diagnostics: last cycle's stages (ms)
+
+
+def baseline_tree(rev: str, into: Path) -> Path:
+    """The eqdrive_ros package of git revision ``rev`` extracted under ``into``."""
+    data = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev, "eqdrive_ros"],
+                          check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+def node_command(variant: str, baseline: Path | None, model: Path, max_agents: int,
+                 params: list[str]) -> tuple[list[str], dict[str, str]]:
+    ros_args = ["--ros-args", "-p", f"model_path:={model}", "-p", f"max_agents:={max_agents}"]
+    for p in params:
+        ros_args += ["-p", p]
+    env = dict(os.environ)
+    if variant == "baseline":
+        env["PYTHONPATH"] = str(baseline) + os.pathsep + env.get("PYTHONPATH", "")
+        code = "import sys, eqdrive_ros.ros.node as n; print('baseline node from', n.__file__, flush=True); sys.exit(n.main())"
+        return [sys.executable, "-c", code, *ros_args], env
+    return [str(PREDICTOR), *ros_args], env
+
+
+def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, baseline: Path | None,
+            work: Path) -> Row:
+    tag = f"{variant}-{mode}-{agents}"
+    cmd, env = node_command(variant, baseline, args.model, args.max_agents, args.param)
+    node_log = open(work / f"{tag}.node.log", "w")
+    node = subprocess.Popen(cmd, stdout=node_log, stderr=subprocess.STDOUT, env=env)
+    planner_out = work / f"{tag}.planner.json"
+    planner = subprocess.Popen([sys.executable, str(BENCH), "planner", "--mode", mode, "--out", str(planner_out)])
+    total = args.warmup + args.seconds
+    tracker = subprocess.Popen([sys.executable, str(BENCH), "tracker", "--agents", str(agents), "--seconds",
+                                str(total + 0.5), "--seed", str(args.seed)], stdout=subprocess.PIPE, text=True)
+    try:
+        line = tracker.stdout.readline()
+        if not line.startswith("START"):
+            raise SystemExit(f"{tag}: the tracker did not start (see {node_log.name})")
+        first_ns = int(line.split()[1])
+        time.sleep(max(0.0, (first_ns - time.time_ns()) / NS) + args.warmup)
+        pids = (node.pid, planner.pid, tracker.pid)
+        c0, w0 = [cpu_seconds(p) for p in pids], time.monotonic()
+        time.sleep(args.seconds)
+        c1, w1 = [cpu_seconds(p) for p in pids], time.monotonic()
+        late = int(tracker.stdout.readline().split()[1])
+        tracker.wait(timeout=30)
+        time.sleep(1.0)  # the last cycles reach the planner
+    finally:
+        for p in (planner, node, tracker):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in (planner, node, tracker):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        node_log.close()
+    share = [(b - a) / (w1 - w0) for a, b in zip(c0, c1)]
+    data = json.loads(planner_out.read_text())
+    lo = first_ns + int(args.warmup * NS)
+    hi = lo + int(args.seconds * NS)
+    expected_agents = min(agents, args.max_agents)
+    latencies, lost, missing, complete = [], [], 0, 0
+    for key, c in data["cycles"].items():
+        t0 = int(key)
+        if not lo <= t0 < hi or c["agents"] < 0:
+            continue
+        want = c["agents"] * MODES
+        done_ns = c["pred_ns"]
+        if mode != "predictions":
+            lost.append(max(0, want - int(c["paths"])))
+            done_ns = max(done_ns, c["last_path_ns"])
+        if c["agents"] < expected_agents:
+            missing += 1
+        if mode == "predictions" or int(c["paths"]) >= want:
+            complete += 1
+            latencies.append((done_ns - t0) / 1e6)
+    diags = [d for t, d in data["diagnostics"] if lo <= t <= hi + NS]
+    skipped = int(diags[-1]["skipped_ticks"]) - int(diags[0]["skipped_ticks"]) if len(diags) > 1 else -1
+    truncated = int(diags[-1].get("truncated_agents", 0)) if diags else -1
+    stages = ("scene_ms", "model_ms", "serialize_ms", "publish_ms", "latency_ms_p50")
+    timings = " ".join(f"{k[:-3]} {float(diags[-1][k]):.0f}" for k in stages if diags and k in diags[-1])
+    lat = np.array(latencies) if latencies else np.array([np.nan])
+    return Row(variant, mode, agents, complete / args.seconds, float(np.percentile(lat, 50)),
+               float(np.percentile(lat, 99)), float(np.mean(lost)) if lost else 0.0, missing, len(data["cycles"]),
+               skipped, truncated, share[0], share[1], share[2], late, timings)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    from eqdrive_ros.resources import default_model_path
+
+    args.model = args.model or default_model_path()
+    variants = ["current"]
+    with tempfile.TemporaryDirectory(prefix="eqdrive-e2e-") as tmp:
+        work = Path(tmp)
+        baseline = None
+        if args.baseline_rev != "none":
+            baseline = baseline_tree(args.baseline_rev, work / "baseline")
+            variants.insert(0, "baseline")
+        print(f"model {args.model}; max_agents {args.max_agents}; {args.warmup:g} s warm-up, {args.seconds:g} s "
+              f"measured per row; baseline = node at {args.baseline_rev}; node parameters {args.param or 'defaults'}")
+        rows = []
+        for agents in args.agents:
+            for mode in args.modes:
+                for variant in variants:
+                    row = run_one(variant, mode, agents, args, baseline, work)
+                    rows.append(row)
+                    print(f"  {variant:8s} {mode:11s} {agents:4d} agents: {row.rate_hz:5.2f} Hz, latency p50 "
+                          f"{row.latency_p50_ms:.0f} / p99 {row.latency_p99_ms:.0f} ms, lost {row.paths_lost_per_cycle:.1f}"
+                          f" Paths/cycle, node CPU {row.cpu_node:.2f}; node diagnostics (ms): {row.node_timings}", flush=True)
+        print()
+        print("| node | planner takes | agents | rate at planner (Hz) | latency p50 / p99 (ms) | Paths lost per cycle "
+              "| cycles missing agents | skipped ticks | CPU node / planner / tracker |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            lost = f"{r.paths_lost_per_cycle:.1f} of {min(r.agents, args.max_agents) * MODES}" if r.mode != "predictions" else "-"
+            print(f"| {r.variant} | {r.mode} | {r.agents} | {r.rate_hz:.2f} | {r.latency_p50_ms:.0f} / "
+                  f"{r.latency_p99_ms:.0f} | {lost} | {r.cycles_missing_agents} | {r.skipped_ticks} | "
+                  f"{r.cpu_node:.2f} / {r.cpu_planner:.2f} / {r.cpu_tracker:.2f} |")
+        if args.json:
+            Path(args.json).write_text(json.dumps([r.__dict__ for r in rows], indent=1))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["tracker"]:  # internal roles, started by the benchmark itself
+        t = argparse.ArgumentParser(prog="bench_e2e.py tracker", allow_abbrev=False)
+        t.add_argument("--agents", type=int, required=True)
+        t.add_argument("--seconds", type=float, required=True)
+        t.add_argument("--seed", type=int, default=0)
+        return run_tracker(t.parse_args(argv[1:]))
+    if argv[:1] == ["planner"]:
+        p = argparse.ArgumentParser(prog="bench_e2e.py planner", allow_abbrev=False)
+        p.add_argument("--mode", choices=PLANNER_MODES, required=True)
+        p.add_argument("--out", required=True)
+        return run_planner(p.parse_args(argv[1:]))
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 allow_abbrev=False)
+    ap.add_argument("--agents", type=int, nargs="+", default=[16, 64, 128, 256])
+    ap.add_argument("--modes", nargs="+", choices=PLANNER_MODES, default=list(PLANNER_MODES),
+                    help="what the planner subscribes to: every Path too (one callback per Path, or draining "
+                         "each burst in one callback), or the predictions only")
+    ap.add_argument("--seconds", type=float, default=6.0, help="measured seconds per row")
+    ap.add_argument("--warmup", type=float, default=3.0, help="seconds of traffic before measuring")
+    ap.add_argument("--max-agents", type=int, default=128, help="the node's max_agents parameter")
+    ap.add_argument("--model", type=Path, default=None, help="checkpoint (default: the shipped model)")
+    ap.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision of the baseline node, or none")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="a node parameter for both variants (repeatable), e.g. torch_threads:=1")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", help="also write the rows here")
+    return run_bench(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
