@@ -108,3 +108,44 @@ def test_a_step_still_arriving_is_not_predicted_yet(core: PredictorCore) -> None
     assert late.stamp_ns == now and late.track_ids == ["a"]  # "b" was not seen at step 3
     assert core.tick(now).stamp_ns == now  # no wall time (offline): always the newest step
     assert core.settled_cycles == 1
+
+
+def test_a_step_is_complete_once_every_track_of_the_previous_step_reported(core: PredictorCore) -> None:
+    """With wall time, the newest step is predicted as soon as its burst is complete (and
+    quiet for BURST_QUIET_S), not only after settle_s; a track that vanished makes the
+    step wait for settle_s."""
+    from eqdrive_ros.core.predictor_core import BURST_QUIET_S
+
+    base, step = T0, NS // 10
+    for k in range(3):
+        for name, y in (("a", 0.0), ("b", 5.0)):
+            core.on_track(name, base + k * step, 10.0 * k, y, "map", received_s=float(k))
+    assert core.newest_complete
+    core.on_track("a", base + 3 * step, 30.0, 0.0, "map", received_s=3.0)
+    assert not core.newest_complete and core.ready_at_s(0.02) == 3.02  # "b" has not reported
+    core.on_track("b", base + 3 * step, 30.0, 5.0, "map", received_s=3.001)
+    assert core.newest_complete and core.ready_at_s(0.02) == 3.001 + BURST_QUIET_S
+    now = base + 3 * step
+    assert core.prediction_time(now, wall_s=3.001, settle_s=0.02) == base + 2 * step  # not quiet yet
+    assert core.prediction_time(now, wall_s=3.001 + 2 * BURST_QUIET_S, settle_s=0.02) == now  # before settle_s
+    core.on_track("a", base + 4 * step, 40.0, 0.0, "map", received_s=4.0)  # "b" vanished at step 4
+    assert core.prediction_time(base + 4 * step, wall_s=4.01, settle_s=0.02) == now
+    assert core.prediction_time(base + 4 * step, wall_s=4.03, settle_s=0.02) == base + 4 * step
+
+
+def test_prepare_reads_a_snapshot_that_later_input_does_not_change(core: PredictorCore) -> None:
+    t0 = _feed(core, 2)
+    prepared = core.prepare(t0)
+    before = prepared.window.xy.copy()
+    for k in range(5):  # input arriving while the cycle computes on another thread
+        core.on_track("a0", t0 + (k + 1) * NS // 10, 500.0, 500.0, "map")
+        core.on_track("late", t0 + (k + 1) * NS // 10, 0.0, 0.0, "map")
+    np.testing.assert_array_equal(prepared.window.xy, before)
+    assert core.compute(prepared).track_ids == ["a0", "a1"]
+
+
+def test_warm_up_runs_a_full_cycle_without_touching_the_core(core: PredictorCore) -> None:
+    from eqdrive_ros.core.predictor_core import warm_up
+
+    ms = warm_up(core.forecaster, core.cfg, 8)
+    assert ms > 0 and len(core.buffer) == 0 and core.num_lanes == 0

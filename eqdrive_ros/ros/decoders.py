@@ -19,6 +19,8 @@ _TIME = struct.Struct("<iI")
 _U32 = struct.Struct("<I")
 _XY = struct.Struct("<2d")
 _I3 = struct.Struct("<3i")
+# Odometry after child_frame_id: PoseWithCovariance (7 + 36 float64), TwistWithCovariance (6 + 36)
+_ODOMETRY_TAIL = (7 + 36 + 6 + 36) * 8
 _F64 = np.dtype("<f8")
 HEADER_SIZE = 4
 
@@ -102,6 +104,8 @@ def decode_odometry(raw: bytes) -> OdometryFields:
         frame, at = _string(raw, 12)
         child, at = _string(raw, _align(at, 4))
         at = _align(at, 8)
+        if len(raw) < at + _ODOMETRY_TAIL:
+            raise DecodeError("message too short for a nav_msgs/Odometry")
         x, y = _XY.unpack_from(raw, at)
     except struct.error:
         raise DecodeError("message too short for a nav_msgs/Odometry") from None

@@ -1,0 +1,111 @@
+"""The raw CDR readers (node input, planners' fast path) against rclpy's own serializer,
+on fuzzed layouts: every string length around the alignment boundaries, non-ASCII ids,
+non-finite coordinates, optional Marker fields filled in."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import Point
+from nav_msgs.msg import Odometry
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray, UVCoordinate
+
+from eqdrive_ros.client import PredictionFormatError, decode_predictions
+from eqdrive_ros.ros.decoders import DecodeError, decode_marker_array, decode_odometry
+from eqdrive_ros.ros.encoders import encode_prediction_markers
+
+NS = 1_000_000_000
+IDS = ["", "a", "ab", "abc", "abcd", "abcde", "é", "éé", "車両-7", "🚗🚕", "track/17\tx", "x" * 255]
+COORDS = [(0.0, 0.0), (4321.123456789, -1234.000001), (math.nan, 1.0), (1.0, math.inf), (-math.inf, math.nan),
+          (1e300, -1e-300)]
+
+
+def _same_float(a: float, b: float) -> bool:
+    return (math.isnan(a) and math.isnan(b)) or a == b  # both decoders read the same 8 bytes
+
+
+@pytest.mark.parametrize("frame", ["", "m", "map", "odom", "world_frame", "é"])
+def test_odometry_decoder_equals_rclpy_on_fuzzed_layouts(frame: str) -> None:
+    rng = np.random.default_rng(len(frame))
+    for child in IDS + ["".join(rng.choice(list("aé車🚗_/0"), size=n)) for n in range(1, 40)]:
+        for x, y in COORDS:
+            msg = Odometry()
+            msg.header.frame_id, msg.child_frame_id = frame, child
+            msg.header.stamp.sec, msg.header.stamp.nanosec = int(rng.integers(0, 2**31 - 1)), int(rng.integers(0, NS))
+            msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
+            msg.pose.pose.position.z = float(rng.normal())
+            msg.pose.covariance = rng.normal(size=36).tolist()
+            msg.twist.twist.linear.x = float(rng.normal())
+            raw = serialize_message(msg)
+            ref = deserialize_message(raw, Odometry)
+            got = decode_odometry(raw)
+            assert got.stamp_ns == ref.header.stamp.sec * NS + ref.header.stamp.nanosec
+            assert (got.frame_id, got.child_frame_id) == (ref.header.frame_id, ref.child_frame_id)
+            assert _same_float(got.x, ref.pose.pose.position.x) and _same_float(got.y, ref.pose.pose.position.y)
+
+
+def test_odometry_decoder_rejects_what_is_not_an_odometry() -> None:
+    good = serialize_message(Odometry(child_frame_id="car"))
+    for bad in (b"", b"\x00\x01\x00\x00", good[:20], good[:-300], b"\x01\x00" + good[2:], b"\x00\x01" + b"\xff" * 60):
+        with pytest.raises(DecodeError):
+            decode_odometry(bad)
+
+
+def _marker(k: int, rng: np.random.Generator) -> Marker:
+    """A marker with every optional field of length/alignment depending on k."""
+    m = Marker(ns=IDS[k % len(IDS)], id=int(rng.integers(-2**31, 2**31 - 1)), type=k % 12, action=k % 4,
+               text="t" * (k % 7) + "é" * (k % 3))
+    m.header.frame_id = "f" * (k % 5)
+    m.header.stamp.sec, m.header.stamp.nanosec = k, 7 * k
+    m.points = [Point(x=float(v), y=float(-v), z=float(v) / 3) for v in rng.normal(size=k % 9)]
+    m.colors = [ColorRGBA(r=0.5, a=1.0)] * (k % 3)
+    m.texture_resource = "r" * (k % 6)
+    m.texture.header.frame_id = "tx" * (k % 4)
+    m.texture.format = "png"[: k % 4]
+    m.texture.data = bytes(range(k % 11))
+    m.uv_coordinates = [UVCoordinate(u=0.25, v=0.75)] * (k % 2)
+    m.mesh_resource = "m" * (k % 5)
+    m.mesh_file.filename = "mesh" * (k % 3)
+    m.mesh_file.data = bytes(k % 13)
+    m.frame_locked = bool(k % 2)
+    m.mesh_use_embedded_materials = bool(k % 3)
+    return m
+
+
+def test_marker_array_decoder_equals_rclpy_on_fuzzed_markers() -> None:
+    rng = np.random.default_rng(0)
+    msg = MarkerArray(markers=[_marker(k, rng) for k in range(60)])
+    raw = serialize_message(msg)
+    got = decode_marker_array(raw)
+    ref = deserialize_message(raw, MarkerArray).markers
+    assert len(got) == len(ref)
+    for g, m in zip(got, ref):
+        assert (g.ns, g.id, g.type, g.action, g.text, g.frame_id) == (m.ns, m.id, m.type, m.action, m.text,
+                                                                      m.header.frame_id)
+        assert g.stamp_ns == m.header.stamp.sec * NS + m.header.stamp.nanosec
+        np.testing.assert_array_equal(g.points, np.array([(p.x, p.y, p.z) for p in m.points]).reshape(-1, 3))
+    assert decode_marker_array(serialize_message(MarkerArray())) == []
+    with pytest.raises(DecodeError):
+        decode_marker_array(raw[: len(raw) // 2])
+
+
+def test_raw_predictions_decode_like_the_deserialized_message() -> None:
+    rng = np.random.default_rng(1)
+    ids = [IDS[k % len(IDS)] + str(k) for k in range(13)]
+    xy = rng.normal(size=(13, 6, 31, 2)) * 50 + 4000
+    probs = -np.sort(-rng.dirichlet(np.ones(6), size=13), axis=1)
+    raw = encode_prediction_markers(ids, xy, probs, 1_700_000_000 * NS + 3, "map")
+    fast, slow = decode_predictions(raw), decode_predictions(deserialize_message(raw, MarkerArray))
+    assert fast.track_ids == slow.track_ids == ids
+    assert fast.stamp_ns == slow.stamp_ns == 1_700_000_000 * NS + 3 and fast.frame_id == slow.frame_id == "map"
+    np.testing.assert_array_equal(fast.xy, slow.xy)
+    np.testing.assert_array_equal(fast.probs, slow.probs)
+    np.testing.assert_allclose(fast.xy, xy, atol=0)
+    empty = encode_prediction_markers([], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)), 5, "map")
+    assert decode_predictions(empty).track_ids == []
+    with pytest.raises(PredictionFormatError):
+        decode_predictions(raw[:100])

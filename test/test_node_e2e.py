@@ -1,0 +1,61 @@
+"""The predictor between a tracker process and a planner process, as users run it.
+
+Real DDS on localhost, the installed executable, the shipped model, and the tracker and
+planner of bench/bench_e2e.py (rclpy, one Odometry per agent per 0.1 s step; a planner
+taking the predictions and every Path). Not timed strictly: the checks count messages.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from ros_harness import NodeProcess
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "bench_e2e.py"
+NS = 1_000_000_000
+STEP_NS = NS // 10
+AGENTS = 32
+MODES = 6
+SECONDS = 5.0
+WARM_UP_S = 1.5  # the first steps: tracks still filling their history
+
+
+def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -> None:
+    node = NodeProcess(log=tmp_path / "node.log")
+    out = tmp_path / "planner.json"
+    planner = subprocess.Popen([sys.executable, str(BENCH), "planner", "--mode", "paths", "--out", str(out)])
+    tracker = subprocess.Popen([sys.executable, str(BENCH), "tracker", "--agents", str(AGENTS), "--seconds",
+                                str(SECONDS)], stdout=subprocess.PIPE, text=True)
+    try:
+        start = tracker.stdout.readline()
+        assert start.startswith("START"), node.output()
+        first_ns = int(start.split()[1])
+        assert tracker.wait(timeout=60) == 0
+        subprocess.run(["sleep", "1.0"])  # the last cycles reach the planner
+    finally:
+        for p in (planner, tracker):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        planner.wait(timeout=20)
+        code, _ = node.stop()
+    assert code == 0, node.output()
+    data = json.loads(out.read_text())
+    cycles = {int(k): v for k, v in data["cycles"].items()}
+    # The last step is left out: once input stops, the timer repeats its prediction each tick.
+    steps = range(first_ns + int(WARM_UP_S * NS), first_ns + (int(SECONDS * 10) - 1) * STEP_NS, STEP_NS)
+    missing = [t for t in steps if t not in cycles]
+    assert not missing, f"{len(missing)} of {len(steps)} steps never predicted"
+    for t in steps:
+        c = cycles[t]
+        assert c["agents"] == AGENTS, (t - first_ns, c)
+        assert c["paths"] == AGENTS * MODES, (t - first_ns, c)
+    after_warm_up = [d for t, d in data["diagnostics"] if t >= steps[0]]
+    assert len(after_warm_up) >= 2, "no /diagnostics received"
+    assert after_warm_up[-1]["skipped_ticks"] == after_warm_up[0]["skipped_ticks"]
+    assert after_warm_up[-1]["failed_cycles"] == "0"
+    assert int(after_warm_up[-1]["input_cycles"]) > 0
+    assert "warm-up cycle" in node.output()
