@@ -190,6 +190,69 @@ def run_planner(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- the Path history alone: bursts of pre-serialized Paths to a raw reader ------
+BURST_CYCLES = 50
+BURST_TOPIC = "/bench_e2e/paths_burst"
+
+
+def run_burst_reader(args: argparse.Namespace) -> int:
+    import rclpy
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    got = [0]
+    rclpy.init()
+    node = rclpy.create_node("bench_burst_reader")
+    node.create_subscription(PathMsg, BURST_TOPIC, lambda raw: got.__setitem__(0, got[0] + 1),
+                             QoSProfile(depth=PLANNER_PATH_DEPTH, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    stop = []
+    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    while not stop:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    print(got[0], flush=True)
+    node.destroy_node()
+    rclpy.shutdown()
+    return 0
+
+
+def path_history_check(bursts: list[int], depths: list[int]) -> list[tuple[int, int, int, int]]:
+    """(writer depth, burst, received, sent): one writer publishing ``burst`` serialized
+    Paths every 0.1 s for BURST_CYCLES cycles to a raw reader in another process."""
+    import rclpy
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from eqdrive_ros.ros.encoders import encode_paths
+
+    rows = []
+    rclpy.init()
+    try:
+        for depth in depths:
+            for burst in bursts:
+                node = rclpy.create_node("bench_burst_writer")
+                pub = node.create_publisher(PathMsg, BURST_TOPIC,
+                                            QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE))
+                msgs = encode_paths(np.random.default_rng(0).normal(size=(burst, 31, 2)), 1, STEP_NS, "map")
+                reader = subprocess.Popen([sys.executable, str(BENCH), "burst-reader"], stdout=subprocess.PIPE, text=True)
+                deadline = time.monotonic() + 60
+                while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                time.sleep(1.0)
+                for _ in range(BURST_CYCLES):
+                    start = time.monotonic()
+                    for m in msgs:
+                        pub.publish(m)
+                    time.sleep(max(0.0, 0.1 - (time.monotonic() - start)))
+                time.sleep(3.0)
+                reader.send_signal(signal.SIGINT)
+                received = int(reader.communicate(timeout=30)[0].split()[-1])
+                rows.append((depth, burst, received, burst * BURST_CYCLES))
+                node.destroy_node()
+    finally:
+        rclpy.shutdown()
+    return rows
+
+
 # --- the orchestrator -----------------------------------------------------------
 def cpu_seconds(pid: int) -> float:
     """utime + stime of a process (and its waited-for children) in seconds."""
@@ -215,6 +278,7 @@ class Row:
     cpu_tracker: float
     tracker_late_steps: int
     node_timings: str  # the node's own /diagnostics: last cycle's stages (ms)
+    cycle_max_ms: float  # the node's slowest cycle of the run (its first, cold ones included)
 
 
 def baseline_tree(rev: str, into: Path) -> Path:
@@ -239,9 +303,18 @@ def node_command(variant: str, baseline: Path | None, model: Path, max_agents: i
     return [str(PREDICTOR), *ros_args], env
 
 
+def busy_loop() -> int:
+    """Other software on the same computer: a process that wants a whole core."""
+    signal.signal(signal.SIGINT, lambda *_: sys.exit(0))
+    x = 0
+    while True:
+        x = (x * 1103515245 + 12345) % 2**31
+
+
 def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, baseline: Path | None,
             work: Path) -> Row:
     tag = f"{variant}-{mode}-{agents}"
+    load = [subprocess.Popen([sys.executable, str(BENCH), "busy"]) for _ in range(args.load)]
     cmd, env = node_command(variant, baseline, args.model, args.max_agents, args.param)
     node_log = open(work / f"{tag}.node.log", "w")
     node = subprocess.Popen(cmd, stdout=node_log, stderr=subprocess.STDOUT, env=env)
@@ -264,10 +337,10 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
         tracker.wait(timeout=30)
         time.sleep(1.0)  # the last cycles reach the planner
     finally:
-        for p in (planner, node, tracker):
+        for p in (planner, node, tracker, *load):
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        for p in (planner, node, tracker):
+        for p in (planner, node, tracker, *load):
             try:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
@@ -301,7 +374,8 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
     lat = np.array(latencies) if latencies else np.array([np.nan])
     return Row(variant, mode, agents, complete / args.seconds, float(np.percentile(lat, 50)),
                float(np.percentile(lat, 99)), float(np.mean(lost)) if lost else 0.0, missing, len(data["cycles"]),
-               skipped, truncated, share[0], share[1], share[2], late, timings)
+               skipped, truncated, share[0], share[1], share[2], late, timings,
+               max((float(d["latency_ms_max"]) for _, d in data["diagnostics"]), default=float("nan")))
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -316,7 +390,8 @@ def run_bench(args: argparse.Namespace) -> int:
             baseline = baseline_tree(args.baseline_rev, work / "baseline")
             variants.insert(0, "baseline")
         print(f"model {args.model}; max_agents {args.max_agents}; {args.warmup:g} s warm-up, {args.seconds:g} s "
-              f"measured per row; baseline = node at {args.baseline_rev}; node parameters {args.param or 'defaults'}")
+              f"measured per row; baseline = node at {args.baseline_rev}; node parameters {args.param or 'defaults'}; "
+              f"{args.load} busy processes beside")
         rows = []
         for agents in args.agents:
             for mode in args.modes:
@@ -328,15 +403,27 @@ def run_bench(args: argparse.Namespace) -> int:
                           f" Paths/cycle, node CPU {row.cpu_node:.2f}; node diagnostics (ms): {row.node_timings}", flush=True)
         print()
         print("| node | planner takes | agents | rate at planner (Hz) | latency p50 / p99 (ms) | Paths lost per cycle "
-              "| cycles missing agents | skipped ticks | CPU node / planner / tracker |")
-        print("|---|---|---|---|---|---|---|---|---|")
+              "| cycles missing agents | skipped ticks | slowest cycle (ms) | CPU node / planner / tracker |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             lost = f"{r.paths_lost_per_cycle:.1f} of {min(r.agents, args.max_agents) * MODES}" if r.mode != "predictions" else "-"
             print(f"| {r.variant} | {r.mode} | {r.agents} | {r.rate_hz:.2f} | {r.latency_p50_ms:.0f} / "
-                  f"{r.latency_p99_ms:.0f} | {lost} | {r.cycles_missing_agents} | {r.skipped_ticks} | "
+                  f"{r.latency_p99_ms:.0f} | {lost} | {r.cycles_missing_agents} | {r.skipped_ticks} | {r.cycle_max_ms:.0f} | "
                   f"{r.cpu_node:.2f} / {r.cpu_planner:.2f} / {r.cpu_tracker:.2f} |")
         if args.json:
             Path(args.json).write_text(json.dumps([r.__dict__ for r in rows], indent=1))
+    if args.history_check:
+        from eqdrive_ros.ros.node import paths_qos
+
+        new_depth = paths_qos(MODES, args.max_agents).depth
+        print()
+        print(f"Path history alone: one writer, {BURST_CYCLES} bursts of serialized Paths every 0.1 s, a raw reader "
+              f"(depth {PLANNER_PATH_DEPTH}) in another process; writer depth 10 (before) and {new_depth} (now):")
+        print()
+        print("| writer depth | burst | Paths received |")
+        print("|---|---|---|")
+        for depth, burst, received, sent in path_history_check([MODES * 64, MODES * 128], [10, new_depth]):
+            print(f"| {depth} | {burst} | {received:,} of {sent:,} ({100 * received / sent:.0f} %) |")
     return 0
 
 
@@ -348,6 +435,10 @@ def main(argv: list[str] | None = None) -> int:
         t.add_argument("--seconds", type=float, required=True)
         t.add_argument("--seed", type=int, default=0)
         return run_tracker(t.parse_args(argv[1:]))
+    if argv[:1] == ["burst-reader"]:
+        return run_burst_reader(argparse.Namespace())
+    if argv[:1] == ["busy"]:
+        return busy_loop()
     if argv[:1] == ["planner"]:
         p = argparse.ArgumentParser(prog="bench_e2e.py planner", allow_abbrev=False)
         p.add_argument("--mode", choices=PLANNER_MODES, required=True)
@@ -366,6 +457,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision of the baseline node, or none")
     ap.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                     help="a node parameter for both variants (repeatable), e.g. torch_threads:=1")
+    ap.add_argument("--no-history-check", dest="history_check", action="store_false",
+                    help="skip the Path-history measurement (bursts to a reader, writer depth 10 vs now)")
+    ap.add_argument("--load", type=int, default=0,
+                    help="also run this many busy processes (other software wanting a core each)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="also write the rows here")
     return run_bench(ap.parse_args(argv))
