@@ -175,9 +175,10 @@ def test_bad_input_is_dropped_counted_and_harmless(running) -> None:
     client.send("good", now + NS // 20, 0.0, float("inf"))
     client.send("", now, 1.0, 1.0)
     client.send("elsewhere", now, 1.0, 1.0, frame="odom")
+    client.tracks.publish(b"\x00\x01\x00\x00not an odometry")  # raw bytes: a malformed message
     client.send_lanes({7: [(0.0, 0.0)], 8: [(float("nan"), 0.0), (1.0, float("nan"))], 9: [(0.0, 0.0), (50.0, 0.0)]})
     want = {"dropped_duplicate": 1, "dropped_out_of_order": 1, "dropped_non_finite": 2,
-            "dropped_empty_id": 1, "dropped_wrong_frame": 1, "dropped_bad_centerline": 2}
+            "dropped_empty_id": 1, "dropped_wrong_frame": 1, "dropped_bad_centerline": 2, "dropped_malformed": 1}
 
     def counted() -> bool:
         d = client.last_diagnostics()
@@ -185,7 +186,7 @@ def test_bad_input_is_dropped_counted_and_harmless(running) -> None:
 
     assert client.h.spin_until(counted, 8.0), client.last_diagnostics()
     assert proc.alive()
-    # Six track messages were dropped within a second: logged, but throttled (one line per 5 s).
+    # Seven track messages were dropped within a second: logged, but throttled (one line per 5 s).
     assert 1 <= proc.output().count("dropping track messages") <= 2, proc.output()
     # The good track is still predicted and its buffer was not poisoned by the NaNs.
     before = len(client.predictions)

@@ -149,3 +149,17 @@ def test_warm_up_runs_a_full_cycle_without_touching_the_core(core: PredictorCore
 
     ms = warm_up(core.forecaster, core.cfg, 8)
     assert ms > 0 and len(core.buffer) == 0 and core.num_lanes == 0
+
+
+def test_lane_map_built_outside_the_lock_is_used_only_if_no_lane_changed(core: PredictorCore) -> None:
+    from eqdrive_ros.core.lane_map import LaneMap
+
+    core.set_lane("lanes", 1, np.array([[0.0, 0.0], [50.0, 0.0]]), "map")
+    version, lanes = core.lanes_to_index()
+    assert len(lanes) == 1
+    built = LaneMap(lanes)
+    core.set_lane("lanes", 2, np.array([[0.0, 4.0], [50.0, 4.0]]), "map")  # changed meanwhile
+    assert not core.install_lane_map(version, built)
+    version, lanes = core.lanes_to_index()
+    assert core.install_lane_map(version, LaneMap(lanes))
+    assert core.lanes_to_index() is None and len(core.lane_map().lanes) == 2

@@ -73,6 +73,7 @@ class PredictorCore:
                                                timeout_s=self.cfg.track_timeout_s, max_tracks=self.cfg.max_tracks))
         self._lanes: dict[tuple[str, int], Centerline] = {}
         self._lane_map: LaneMap | None = None
+        self._lanes_version = 0  # bumped by every lane change
         self.dropped: Counter[str] = Counter()
         self.last_t0_ns: int | None = None
         self.clock_resets = 0
@@ -149,16 +150,19 @@ class PredictorCore:
             return False
         self._lanes[(ns, lane_id)] = Centerline(f"{ns}/{lane_id}", xy)
         self._lane_map = None
+        self._lanes_version += 1
         return True
 
     def delete_lane(self, ns: str, lane_id: int) -> None:
         if self._lanes.pop((ns, lane_id), None) is not None:
             self._lane_map = None
+            self._lanes_version += 1
 
     def clear_lanes(self) -> None:
         if self._lanes:
             self._lanes.clear()
             self._lane_map = None
+            self._lanes_version += 1
 
     @property
     def num_lanes(self) -> int:
@@ -168,6 +172,19 @@ class PredictorCore:
         if self._lane_map is None:
             self._lane_map = LaneMap(list(self._lanes.values()))
         return self._lane_map
+
+    def lanes_to_index(self) -> tuple[int, list[Centerline]] | None:
+        """(version, lanes) when the lane map is out of date, else None: build
+        ``LaneMap(lanes)`` without holding the input lock and :meth:`install_lane_map` it,
+        so a big map update never blocks the inputs (a cycle would build it otherwise)."""
+        return None if self._lane_map is not None else (self._lanes_version, list(self._lanes.values()))
+
+    def install_lane_map(self, version: int, lane_map: LaneMap) -> bool:
+        """Use ``lane_map`` (built from the lanes of ``version``) if no lane changed meanwhile."""
+        if self._lane_map is not None or version != self._lanes_version:
+            return False
+        self._lane_map = lane_map
+        return True
 
     # --- one cycle ---------------------------------------------------------------
     def prediction_time(self, now_ns: int, wall_s: float | None = None, settle_s: float = 0.0) -> int | None:

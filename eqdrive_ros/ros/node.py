@@ -40,6 +40,7 @@ from visualization_msgs.msg import MarkerArray
 from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.core.cycle_worker import CycleWorker
+from eqdrive_ros.core.lane_map import LaneMap
 from eqdrive_ros.core.predictor_core import CycleInput, CycleResult, PredictorCore, warm_up
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
@@ -193,6 +194,7 @@ class PredictorNode(Node):
             problems = apply_centerlines(self.core, msg)
         for problem in problems:
             self._warn("centerlines", problem)
+        self.worker.request("lanes")  # index the new map on the cycle thread, before the next cycle
 
     # --- the cycle ---------------------------------------------------------------
     def _on_tick(self) -> None:
@@ -209,6 +211,15 @@ class PredictorNode(Node):
     def _cycle(self, reasons: frozenset[str]) -> None:
         """One cycle (worker thread): which step to predict, under the input lock; the
         scene, the forward and publishing without it."""
+        with self._lock:
+            stale = self.core.lanes_to_index()
+        if stale is not None:  # outside the lock: inputs keep flowing while a big map is indexed
+            version, lanes = stale
+            lane_map = LaneMap(lanes)
+            with self._lock:
+                self.core.install_lane_map(version, lane_map)
+        if reasons == {"lanes"}:
+            return
         start = time.perf_counter()
         now_ns = self.get_clock().now().nanoseconds
         wall = time.monotonic()
