@@ -296,9 +296,10 @@ def node_command(variant: str, baseline: Path | None, model: Path, max_agents: i
     for p in params:
         ros_args += ["-p", p]
     env = dict(os.environ)
-    if variant == "baseline":
-        env["PYTHONPATH"] = str(baseline) + os.pathsep + env.get("PYTHONPATH", "")
-        code = "import sys, eqdrive_ros.ros.node as n; print('baseline node from', n.__file__, flush=True); sys.exit(n.main())"
+    if variant == "baseline":  # sys.path[0] first: `python -c` would put the working directory before it
+        code = (f"import sys; sys.path.insert(0, {str(baseline)!r}); import eqdrive_ros.ros.node as n; "
+                f"assert n.__file__.startswith({str(baseline)!r}), n.__file__; "
+                "print('baseline node from', n.__file__, flush=True); sys.exit(n.main())")
         return [sys.executable, "-c", code, *ros_args], env
     return [str(PREDICTOR), *ros_args], env
 
