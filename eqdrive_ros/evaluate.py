@@ -26,6 +26,7 @@ import torch
 from eqdrive_ros.core.scene_builder import SceneConfig
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.errors import UsageError
+from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
 from eqdrive_ros.evaluation.evaluator import default_methods, evaluate
 from eqdrive_ros.ensemble import DEFAULT_RADIUS_M, SELECTIONS, EnsembleForecaster
 from eqdrive_ros.inference import Forecaster, scene_config_for
@@ -79,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="processes that read the scenes (default: CPU count)")
     p.add_argument("--cache-dir", type=Path, help="reuse/build a feature cache here")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = all cores)")
+    p.add_argument("--device", default="auto", help=f"where the model runs: {DEVICE_HELP}")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -109,6 +111,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--limit must be a positive number of scenes")
     if args.threads:
         torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
     forecaster = None
     scene_cfg = SceneConfig()
     if not args.no_model:
@@ -120,10 +123,12 @@ def _run(args: argparse.Namespace) -> int:
             if len({(m.model.cfg.num_lanes, m.model.cfg.lane_points, m.model.cfg.num_agents)
                     for m in forecaster.members}) > 1:
                 raise UsageError("ensemble members must share num_agents, num_lanes and lane_points")
+        for member in getattr(forecaster, "members", [forecaster]):
+            member.model.to(device)
         path = ", ".join(str(p) for p in paths)
         mc = forecaster.model.cfg
         scene_cfg = scene_config_for(mc)
-        LOG.info("model %s", path)
+        LOG.info("model %s on %s", path, device)
     mlp = _load_mlp_baseline(args.mlp, default_mlp_path(), "past")
     mlp_lanes = _load_mlp_baseline(args.mlp_lanes, default_mlp_lanes_path(), "lanes")
     from eqdrive_ros.bags.scenes import is_bag

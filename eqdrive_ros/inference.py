@@ -33,6 +33,14 @@ class ModelInputs:
     future: torch.Tensor | None = None  # [B, A, T_out, 2]
     future_mask: torch.Tensor | None = None  # [B, A, T_out] bool
 
+    def to(self, device: torch.device | str) -> "ModelInputs":
+        """The same inputs on ``device`` (a no-op on the CPU)."""
+        def move(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x.to(device, non_blocking=True)
+
+        return ModelInputs(move(self.agents), move(self.agent_mask), move(self.lanes), move(self.lane_mask),
+                           move(self.future), move(self.future_mask))
+
 
 def model_inputs(batch: SceneBatch, rows: np.ndarray | slice | None = None, dtype: torch.dtype = torch.float32) -> ModelInputs:
     """Tensors of ``batch`` (optionally only ``rows``); no copy where numpy allows it."""
@@ -90,10 +98,11 @@ class Forecaster:
     @torch.inference_mode()
     def predict(self, batch: SceneBatch) -> Forecast:
         trajs, probs = [], []
+        device = next(self.model.parameters()).device
         for start in range(0, len(batch), self.max_batch):
-            out = run_model(self.model, model_inputs(batch, slice(start, start + self.max_batch)))
-            trajs.append(out.traj[:, 0].float().numpy())  # focal slot: [b, H, T_out, 2]
-            probs.append(out.probs.float().numpy())
+            out = run_model(self.model, model_inputs(batch, slice(start, start + self.max_batch)).to(device))
+            trajs.append(out.traj[:, 0].float().cpu().numpy())  # focal slot: [b, H, T_out, 2]
+            probs.append(out.probs.float().cpu().numpy())
         h = self.model.cfg.num_modes
         t_out = self.model.cfg.t_out
         traj = np.concatenate(trajs) if trajs else np.zeros((0, h, t_out, 2), np.float32)

@@ -30,6 +30,7 @@ from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.summary import parameter_summary
+from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
 from eqdrive_ros.training.samples import cached_samples
 from eqdrive_ros.training.split import SPLITS
@@ -83,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "so validation streets are unseen) or 'scene' (by scene id: leaks places)")
     p.add_argument("--patience", type=int, help="early stopping patience in epochs (0 = off)")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
+    p.add_argument("--device", help=f"where to train: {DEVICE_HELP} (default auto; under torchrun each rank "
+                                    "takes cuda:LOCAL_RANK)")
+    p.add_argument("--amp", action="store_true", default=None,
+                   help="mixed precision (float16 autocast with gradient scaling; CUDA only)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="model config override, e.g. --set hidden=32 --set use_map=false (repeatable)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -108,7 +113,7 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
     run = {k: settings.pop(k) for k in RUN_KEYS if k in settings}
     flag_map = {"epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "weight_decay": "weight_decay",
                 "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads",
-                "split": "split"}
+                "split": "split", "device": "device", "amp": "amp"}
     for attr, key in flag_map.items():
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)
@@ -153,7 +158,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: str | None = None) -> int:
-    ctx = init_distributed()
+    device = resolve_device(cfg.device)  # before anything slow: a missing GPU is a usage error
+    if cfg.amp and device.type != "cuda":
+        raise UsageError(f"--amp (mixed precision) needs a CUDA device; this run is on {device}")
+    LOG.info("device %s", device)
+    ctx = init_distributed(device)
     try:
         model_cfg = cfg.model_config()
         scene_cfg = scene_config_for(model_cfg)

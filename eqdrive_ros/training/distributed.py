@@ -1,8 +1,9 @@
 """Data-parallel training across processes (torchrun + DistributedDataParallel, gloo).
 
 ``torchrun --nproc-per-node N -m eqdrive_ros.train ...`` sets RANK / WORLD_SIZE /
-LOCAL_RANK / MASTER_ADDR / MASTER_PORT; a plain run is a world of one and needs none of
-it. gloo works on CPU; on GPUs the same code path runs with nccl.
+LOCAL_RANK / MASTER_ADDR / MASTER_PORT (or a rendezvous: ``--nnodes 2 --rdzv-backend
+c10d --rdzv-endpoint HOST:PORT`` for several machines); a plain run is a world of one and
+needs none of it. CPU ranks use gloo, CUDA ranks nccl (each on cuda:LOCAL_RANK).
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+
+from eqdrive_ros.training.device import distributed_backend
 
 
 @dataclass(frozen=True)
@@ -28,14 +31,17 @@ class DistContext:
         return self.world_size > 1
 
 
-def init_distributed() -> DistContext:
-    """Join the process group when launched by torchrun, else a world of one."""
+def init_distributed(device: torch.device | None = None) -> DistContext:
+    """Join the process group when launched by torchrun, else a world of one. The
+    backend follows this rank's ``device``: nccl for CUDA, gloo for the CPU."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return DistContext()
     if not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        dist.init_process_group(backend=backend)
+        device = device or torch.device("cpu")
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group(backend=distributed_backend(device))
     return DistContext(dist.get_rank(), dist.get_world_size())
 
 

@@ -29,6 +29,8 @@ from eqdrive_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.loss import eqdrive_loss
+from eqdrive_ros.errors import UsageError
+from eqdrive_ros.training.device import resolve_device
 from eqdrive_ros.training.distributed import DistContext, barrier, mean_across
 from eqdrive_ros.training.samples import Samples
 
@@ -58,6 +60,8 @@ class TrainConfig:
     threads: int = 0  # torch threads per process; 0 = cores / world size
     neighbour_loss_weight: float = 1.0  # weight of the neighbour slots' regression against the focal slot
     winner: str = "ade"  # winner-takes-all mode: "ade" (paper) or "ade+fde" (model/loss.py)
+    device: str = "auto"  # training/device.py: auto (CUDA when torch reports it), cpu, cuda, cuda:N
+    amp: bool = False  # mixed precision (float16 autocast + gradient scaling); CUDA only
     model: dict[str, Any] = field(default_factory=dict)  # EqDriveConfig overrides
 
     def model_config(self) -> EqDriveConfig:
@@ -79,13 +83,15 @@ def lr_factor(step: int, total: int, warmup: int, min_ratio: float) -> float:
 
 @torch.inference_mode()
 def evaluate_model(model: EqDrive, samples: Samples, batch_size: int) -> dict[str, float]:
-    """Focal-slot metrics of ``model`` on ``samples`` (argoverse conventions)."""
+    """Focal-slot metrics of ``model`` on ``samples`` (argoverse conventions), on the
+    model's device."""
     model.eval()
+    device = next(model.parameters()).device
     trajs, probs = [], []
     for start in range(0, len(samples), batch_size):
-        out = run_model(model, model_inputs(samples.batch, slice(start, start + batch_size)))
-        trajs.append(out.traj[:, 0].numpy())
-        probs.append(out.probs.numpy())
+        out = run_model(model, model_inputs(samples.batch, slice(start, start + batch_size)).to(device))
+        trajs.append(out.traj[:, 0].float().cpu().numpy())
+        probs.append(out.probs.float().cpu().numpy())
     traj, prob = rank_modes(np.concatenate(trajs), np.concatenate(probs))
     assert samples.batch.future is not None
     return summarize(forecast_errors(traj, prob, samples.batch.future[:, 0]))
@@ -100,9 +106,17 @@ class Trainer:
         self.ctx = ctx or DistContext()
         threads = cfg.threads or max(1, (torch.get_num_threads() or 1) // self.ctx.world_size)
         torch.set_num_threads(threads)
+        self.device = resolve_device(cfg.device)
+        if cfg.amp and self.device.type != "cuda":
+            raise UsageError(f"amp (mixed precision) needs a CUDA device; this run is on {self.device}")
         seed_everything(cfg.seed)
-        self.model = EqDrive(cfg.model_config())
-        self.net: torch.nn.Module = DistributedDataParallel(self.model, find_unused_parameters=True) if self.ctx.enabled else self.model
+        self.model = EqDrive(cfg.model_config()).to(self.device)
+        if self.ctx.enabled:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net: torch.nn.Module = DistributedDataParallel(self.model, device_ids=ids, find_unused_parameters=True)
+        else:
+            self.net = self.model
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=cfg.amp)
         decay, no_decay = [], []
         for name, p in self.model.named_parameters():
             (no_decay if p.ndim <= 1 or name.endswith("bias") else decay).append(p)
@@ -134,7 +148,7 @@ class Trainer:
             save_checkpoint(self.out_dir / BEST, self.model, self._extra(val))
         state = {
             "epoch": self.epoch, "best": self.best, "stale": self.stale, "history": self.history,
-            "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+            "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(), "scaler": self.scaler.state_dict(),
             "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(),
         }
         tmp = self.out_dir / (STATE + ".tmp")
@@ -146,13 +160,15 @@ class Trainer:
         latest, state_path = self.out_dir / LATEST, self.out_dir / STATE
         if not (latest.exists() and state_path.exists()):
             return False
-        model, _ = load_checkpoint(latest)
+        model, _ = load_checkpoint(latest, map_location=self.device)
         if model.cfg != self.model.cfg:
             raise ValueError(f"{latest} was trained with another model config; use a new --out")
         self.model.load_state_dict(model.state_dict())
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        state = torch.load(state_path, map_location=self.device, weights_only=False)
         self.opt.load_state_dict(state["optimizer"])
         self.sched.load_state_dict(state["scheduler"])
+        if "scaler" in state:
+            self.scaler.load_state_dict(state["scaler"])
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
         self.epoch, self.best, self.stale = state["epoch"], state["best"], state["stale"]
@@ -184,17 +200,20 @@ class Trainer:
                    leave=False, disable=not (progress and self.ctx.is_main))
         for i in bar:
             rows = np.sort(order[i * bs : (i + 1) * bs])
-            x = model_inputs(self.train.batch, rows)
+            x = model_inputs(self.train.batch, rows).to(self.device)
             if not self.model.cfg.use_neighbours:  # ablation: neighbours are not predicted
                 x.future_mask = x.future_mask.clone()
                 x.future_mask[:, 1:] = False
-            out = self.net(x.agents, x.agent_mask, x.lanes, x.lane_mask)
-            parts = eqdrive_loss(out, x.future, x.future_mask, self.model.cfg.beta,
-                                 neighbour_weight=self.cfg.neighbour_loss_weight, winner=self.cfg.winner)
+            with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.cfg.amp):
+                out = self.net(x.agents, x.agent_mask, x.lanes, x.lane_mask)
+                parts = eqdrive_loss(out, x.future, x.future_mask, self.model.cfg.beta,
+                                     neighbour_weight=self.cfg.neighbour_loss_weight, winner=self.cfg.winner)
             self.opt.zero_grad(set_to_none=True)
-            parts.total.backward()
+            self.scaler.scale(parts.total).backward()
+            self.scaler.unscale_(self.opt)
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
-            self.opt.step()
+            self.scaler.step(self.opt)
+            self.scaler.update()
             self.sched.step()
             totals["loss"] += float(parts.total.detach())
             totals["reg"] += float(parts.reg.detach())
