@@ -608,3 +608,23 @@ def test_av1_test_split_scene_is_observation_only(tmp_path: Path) -> None:
     test_split.write_text("\n".join([lines[0]] + [ln for ln in lines[1:] if float(ln.split(",")[0]) <= stamps[19]]))
     scene = read_av1_csv(test_split)
     assert scene.num_steps == scene.num_observed == 20 and not scene.has_future
+
+
+def test_official_layouts_as_users_unpack_them(tmp_path: Path) -> None:
+    """AV1 ``train/data``, ``val/data``, ``test_obs/data`` and AV2 ``train/<id>/``: point
+    --data at a split folder and exactly its scenes are found, in a stable order."""
+    av1 = tmp_path / "argoverse1"
+    for split, names in (("train", ["10", "2", "1"]), ("val", ["7"]), ("test_obs", ["9"])):
+        (av1 / split / "data").mkdir(parents=True)
+        for name in names:
+            write_av1(av1 / split / "data" / f"{name}.csv", av1_rows())
+    train = list_scene_sources(av1 / "train")
+    assert [p.name for p in train] == ["1.csv", "10.csv", "2.csv"]  # sorted by relative path
+    assert [p.name for p in list_scene_sources(av1 / "val")] == ["7.csv"]
+    assert list_scene_sources(av1 / "train", limit=2) == train[:2]
+    assert len(list_scene_sources(av1)) == 5
+    av2 = tmp_path / "av2"
+    write_av2(av2 / "train" / AV2_ID)
+    write_av2(av2 / "val" / AV2_ID)
+    assert list_scene_sources(av2 / "train") == [av2 / "train" / AV2_ID]
+    assert read_scene(list_scene_sources(av2 / "val")[0]).num_observed == 50
