@@ -240,7 +240,8 @@ class PredictorNode(Node):
         Input: the newest step once complete (or settled), if at least INPUT_MIN_GAP
         periods after the last t0 (rate_hz caps the rate); not ready yet: look again when
         it will be. Timer: as ``PredictorCore.tick`` (also empty results, clock jumps),
-        unless input-triggered cycles are flowing."""
+        except that while input-triggered cycles are flowing it only takes a step they
+        have not predicted (e.g. one that came while the clock lagged behind it)."""
         core = self.core
         if "input" in reasons:
             t0 = core.prediction_time(now_ns, wall, self.settle_s)
@@ -254,10 +255,10 @@ class PredictorNode(Node):
                 self.worker.request("input", at=ready)
         if "timer" not in reasons:
             return False
-        recent = self._last_input_cycle_ns is not None and now_ns - self._last_input_cycle_ns < TIMER_QUIET * self.period_ns
-        if recent and now_ns >= self._last_input_cycle_ns:
-            return False
         t0 = core.next_t0(now_ns, wall, self.settle_s)
+        since_input = None if self._last_input_cycle_ns is None else now_ns - self._last_input_cycle_ns
+        if since_input is not None and 0 <= since_input < TIMER_QUIET * self.period_ns and t0 == self._last_t0:
+            return False  # input-triggered cycles are flowing and have this step already
         return None if t0 is None else self._prepare(t0)
 
     def _prepare(self, t0: int) -> CycleInput:
