@@ -32,13 +32,14 @@ from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.summary import parameter_summary
 from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
-from eqdrive_ros.training.samples import cached_samples
+from eqdrive_ros.training.samples import CACHE_FORMATS, SHARDED_ABOVE_SCENES, cached_samples
+from eqdrive_ros.training.shards import in_memory_copy
 from eqdrive_ros.training.split import SPLITS
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
 LOG = logging.getLogger("eqdrive_ros.train")
 
-RUN_KEYS = ("data", "map", "out", "cache_dir", "workers", "limit")
+RUN_KEYS = ("data", "map", "out", "cache_dir", "workers", "limit", "cache_format")
 
 
 def load_yaml(path: Path) -> dict[str, Any]:
@@ -72,6 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="run directory: checkpoints, logs (default runs/eqdrive)")
     p.add_argument("--cache-dir", type=Path, help="feature cache directory (default <out>/../cache)")
     p.add_argument("--workers", type=int, help="processes that build the samples (default: CPU count)")
+    p.add_argument("--cache-format", choices=CACHE_FORMATS,
+                   help="feature cache: 'npz' (one file, loaded into memory), 'shards' (memory-mapped shards, "
+                        "built in parallel, resumable after a kill) or 'auto' (the default: shards above "
+                        f"{SHARDED_ABOVE_SCENES:,} scenes)")
     p.add_argument("--limit", type=int, help="use only the first N scenes")
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
@@ -124,7 +129,7 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
         cfg = TrainConfig(**settings, model=model)
     except (TypeError, ValueError) as exc:
         raise UsageError(f"invalid setting: {exc}") from None
-    for key in ("map", "out", "cache_dir", "workers", "limit"):
+    for key in ("map", "out", "cache_dir", "workers", "limit", "cache_format"):
         value = getattr(args, key)
         if value is not None:
             run[key] = value
@@ -171,7 +176,8 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         if not ctx.is_main:
             barrier(ctx)
         samples = cached_samples(run["data"], run["map"], scene_cfg, run["cache_dir"], limit=run.get("limit"),
-                                 workers=run.get("workers"), progress=progress and ctx.is_main)
+                                 workers=run.get("workers"), progress=progress and ctx.is_main,
+                                 cache_format=run.get("cache_format") or "auto")
         if ctx.is_main:
             barrier(ctx)  # a no-op for a world of one
         is_val_scene = samples.validation_scenes(cfg.split, cfg.val_fraction)
@@ -183,6 +189,7 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         LOG.info("%d scenes -> %d train samples, %d val scenes (AGENT only); data ready in %.1f s",
                  len(samples.scene_ids), len(train_rows), len(val_rows), time.perf_counter() - t0)
         if mlp_only:
+            samples = in_memory_copy(samples)  # the MLP does array math on whole arrays
             return _train_mlp(run, cfg, samples, train_rows, val_rows, t0, variant=mlp_only)
         trainer = Trainer(cfg, samples.subset(train_rows), samples.subset(val_rows), run["out"], ctx)
         if resume:

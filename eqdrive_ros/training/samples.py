@@ -34,6 +34,8 @@ LOG = logging.getLogger(__name__)
 
 CACHE_FORMAT = 4  # bump when the stored arrays or the builder's semantics change
 SCENES_PER_TASK = 32
+CACHE_FORMATS = ("auto", "npz", "shards")
+SHARDED_ABOVE_SCENES = 20_000  # "auto": bigger datasets get the memory-mapped sharded cache
 
 
 @dataclass
@@ -285,9 +287,14 @@ def cached_samples(
     limit: int | None = None,
     workers: int | None = None,
     progress: bool = True,
+    cache_format: str = "auto",
 ) -> Samples:
     """Samples of all scenes under ``data_dirs``, from the cache when it is up to date.
-    ``data_dirs`` may instead be eqdrive scene bags (:func:`bag_samples`)."""
+    ``data_dirs`` may instead be eqdrive scene bags (:func:`bag_samples`).
+
+    ``cache_format``: "npz" (one in-memory file), "shards" (memory-mapped shards built in
+    parallel, resumable: training/shards.py), or "auto" = shards above
+    SHARDED_ABOVE_SCENES scenes (needs ``cache_dir``)."""
     from eqdrive_ros.bags.scenes import is_bag
 
     bags = [Path(d) for d in data_dirs if is_bag(Path(d))]
@@ -302,6 +309,17 @@ def cached_samples(
         sources = sources[:limit]
     if not sources:
         raise DataError(Path(data_dirs[0]) if data_dirs else Path("."), "no scenes found")
+    if cache_format not in CACHE_FORMATS:
+        raise ValueError(f"cache_format must be one of {', '.join(CACHE_FORMATS)}, got {cache_format!r}")
+    sharded = cache_format == "shards" or (cache_format == "auto" and len(sources) > SHARDED_ABOVE_SCENES)
+    if sharded and cache_dir is not None:
+        from eqdrive_ros.training.shards import build_shards, open_shards
+
+        root = build_shards(sources, navmap_dir, cfg, Path(cache_dir), workers=workers, progress=progress)
+        samples = open_shards(root)
+        LOG.info("sharded cache %s: %d samples of %d scenes, memory-mapped", root, len(samples),
+                 len(samples.scene_ids))
+        return samples
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"samples-{cache_key(sources, navmap_dir, cfg)}.npz"

@@ -1,0 +1,91 @@
+"""The sharded, memory-mapped feature cache: the same samples as the in-memory path,
+row for row; resumable after a kill; trains like the in-memory cache."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eqdrive_ros import train as train_cli
+from eqdrive_ros.core.scene_builder import SceneBatch
+from eqdrive_ros.data.directory import list_scene_sources
+from eqdrive_ros.data.synthetic import write_dataset
+from eqdrive_ros.inference import model_inputs, scene_config_for
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.training.samples import build_samples
+from eqdrive_ros.training.shards import RowStack, build_shards, open_shards
+
+TINY = ["--set", "hidden=16", "--set", "channels=16", "--set", "num_shared_layers=1", "--set", "map_layers=1",
+        "--set", "node_hidden=32", "--set", "prob_hidden=32", "--set", "map_ffn=32", "--set", "relation_hidden=8"]
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synthetic")
+    write_dataset(root, num_scenes=23, seed=7)
+    return root
+
+
+def _same(a, b) -> None:
+    for f in fields(SceneBatch):
+        x, y = getattr(a.batch, f.name), getattr(b.batch, f.name)
+        if f.name == "focal_ids":
+            assert x == y
+        elif x is None:
+            assert y is None, f.name
+        else:
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=f.name)
+    np.testing.assert_array_equal(a.scene_of, b.scene_of)
+    np.testing.assert_array_equal(a.is_focal, b.is_focal)
+    assert (a.scene_ids, a.sources, a.cities) == (b.scene_ids, b.sources, b.cities)
+
+
+def test_shards_hold_the_in_memory_samples_and_a_killed_build_resumes(synthetic: Path, tmp_path: Path) -> None:
+    sources = list_scene_sources(synthetic / "scenes")
+    cfg = scene_config_for(EqDriveConfig())
+    ref = build_samples(sources, synthetic / "hd_map", cfg, workers=1, progress=False)
+    root = build_shards(sources, synthetic / "hd_map", cfg, tmp_path, workers=2, shard_scenes=5, progress=False)
+    shards = sorted(p.name for p in root.glob("shard-*"))
+    assert len(shards) == 5  # 23 scenes, 5 per shard
+    got = open_shards(root)
+    assert isinstance(got.batch.agents, RowStack)
+    _same(got, ref)
+    # Rows in any order, across shard boundaries, read only what is asked for.
+    rows = np.array([22, 0, 7, 5, 13, 4, 21])
+    rows = rows[rows < len(ref)]
+    np.testing.assert_array_equal(np.asarray(got.batch.lanes[rows]), ref.batch.lanes[rows])
+    sub = got.subset(np.flatnonzero(got.is_focal))
+    x, y = model_inputs(sub.batch, np.array([1, 3])), model_inputs(ref.subset(np.flatnonzero(ref.is_focal)).batch,
+                                                                   np.array([1, 3]))
+    assert all(np.array_equal(getattr(x, k).numpy(), getattr(y, k).numpy()) for k in ("agents", "lanes", "future"))
+    np.testing.assert_array_equal(sub.batch.future[:, 0], ref.batch.future[ref.is_focal][:, 0])
+    # A build killed after two shards (and one half-written): only the rest is built again.
+    (root / "manifest.json").unlink()
+    for name in shards[2:]:
+        (root / name / "meta.json").unlink()
+        (root / name).rename(root / f"{name}.tmp-999")
+    kept = {name: (root / name / "agents.npy").stat().st_mtime_ns for name in shards[:2]}
+    again = build_shards(sources, synthetic / "hd_map", cfg, tmp_path, workers=1, shard_scenes=5, progress=False)
+    assert again == root and json.loads((root / "manifest.json").read_text())["shards"] == shards
+    assert {name: (root / name / "agents.npy").stat().st_mtime_ns for name in shards[:2]} == kept
+    assert not list(root.glob("*.tmp-*"))
+    _same(open_shards(root), ref)
+
+
+def test_training_on_shards_equals_training_in_memory(synthetic: Path, tmp_path: Path) -> None:
+    logs = []
+    for fmt in ("npz", "shards"):
+        out = tmp_path / fmt
+        args = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
+                "--cache-dir", str(tmp_path / f"cache-{fmt}"), "--cache-format", fmt, "--epochs", "2",
+                "--batch-size", "16", "--val-fraction", "0.3", "--split", "scene", "--workers", "1",
+                "--threads", "1", "--no-progress", *TINY]
+        assert train_cli.main(args) == 0
+        logs.append([json.loads(r) for r in (out / "log.jsonl").read_text().splitlines()])
+    assert (tmp_path / "cache-shards").is_dir() and list((tmp_path / "cache-shards").glob("shards-*/manifest.json"))
+    for a, b in zip(*logs):  # same rows, same order, same process: the same numbers
+        assert a["train_loss"] == b["train_loss"] and a["val_minFDE"] == b["val_minFDE"]
