@@ -36,7 +36,8 @@ GRAD_CLIP = 5.0
 
 
 def peak_rss_mb(who: int) -> float:
-    return resource.getrusage(who).ru_maxrss / 1024  # Linux: KiB
+    """Peak RSS (MB) of this process or of its largest waited-for child (Linux: KiB)."""
+    return resource.getrusage(who).ru_maxrss / 1024
 
 
 def train_steps(samples, device: torch.device, batch: int, steps: int, warmup: int = 2) -> float:
@@ -63,6 +64,37 @@ def train_steps(samples, device: torch.device, batch: int, steps: int, warmup: i
     return len(rows) / float(np.median(times))
 
 
+RSS_CHILD = """
+import sys, numpy as np
+from pathlib import Path
+from eqdrive_ros.inference import model_inputs, scene_config_for
+from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.training.samples import cached_samples
+data, hd_map, cache, fmt, steps = sys.argv[1:6]
+samples = cached_samples([Path(data)], Path(hd_map), scene_config_for(EqDriveConfig()), Path(cache),
+                         workers=2, progress=False, cache_format=fmt)
+train = samples.subset(np.flatnonzero(~samples.is_focal | samples.is_focal))  # every row, as the trainer's subset
+rng = np.random.default_rng(0)
+for _ in range(int(steps)):  # read batches the way the trainer does (the model is not the point here)
+    x = model_inputs(train.batch, np.sort(rng.choice(len(train), 128, replace=False)))
+status = {l.split(":")[0]: int(l.split()[1]) for l in open("/proc/self/status") if l.split(":")[0] in
+          ("VmHWM", "RssAnon", "RssFile")}  # KiB: peak RSS; now: private memory, mapped file pages
+print(len(samples), status["VmHWM"] / 1024, status["RssAnon"] / 1024, status["RssFile"] / 1024)
+"""
+
+
+def trainer_rss(cache_dir: Path, fmt: str, steps: int) -> tuple[int, float, float, float]:
+    """(samples, peak RSS, private RSS, file-backed RSS; MB) of a process that opens the
+    cache (built before) and reads ``steps`` random training batches from it."""
+    import subprocess
+
+    args = [str(SHARED / "forecasting"), str(SHARED / "hd_map"), str(cache_dir), fmt, str(steps)]
+    subprocess.run([sys.executable, "-c", RSS_CHILD, *args], check=True, capture_output=True)  # build the cache
+    out = subprocess.run([sys.executable, "-c", RSS_CHILD, *args], check=True, capture_output=True, text=True).stdout
+    n, peak, anon, file = out.split()
+    return int(n), float(peak), float(anon), float(file)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=int, default=400, help="scenes to build the cache from")
@@ -71,6 +103,8 @@ def main() -> int:
     ap.add_argument("--batches", type=int, nargs="+", default=[128, 512])
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    ap.add_argument("--no-rss", dest="rss", action="store_false",
+                    help="skip the trainer-memory comparison of the two cache formats (all shared scenes)")
     args = ap.parse_args()
     if not (SHARED / "forecasting").is_dir():
         print(f"skipped: {SHARED} not found (real data lives in ../shared/data beside the repo)")
@@ -105,6 +139,17 @@ def main() -> int:
           f"{args.workers or 'all'} workers here")
     for b, r in rates.items():
         print(f"  one epoch at batch {b}: {full_samples / r / 3600:.1f} h")
+    if args.rss:
+        import tempfile
+
+        print()
+        print("peak RSS of a process that opens the feature cache of all shared scenes and reads 200 random "
+              "training batches of 128:")
+        with tempfile.TemporaryDirectory(prefix="eqdrive-bench-cache-") as tmp:
+            for fmt in ("npz", "shards"):
+                n, peak, anon, file = trainer_rss(Path(tmp), fmt, 200)
+                print(f"  {fmt:6s}: peak {peak:,.0f} MB for {n:,} samples; at the end {anon:,.0f} MB private "
+                      f"+ {file:,.0f} MB of mapped file pages (page cache: reclaimed under memory pressure)")
     return 0
 
 
