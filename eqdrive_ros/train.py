@@ -33,13 +33,13 @@ from eqdrive_ros.model.summary import parameter_summary
 from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
 from eqdrive_ros.training.samples import CACHE_FORMATS, SHARDED_ABOVE_SCENES, cached_samples
-from eqdrive_ros.training.shards import in_memory_copy
+from eqdrive_ros.training.shards import SHARD_SCENES, in_memory_copy
 from eqdrive_ros.training.split import SPLITS
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
 LOG = logging.getLogger("eqdrive_ros.train")
 
-RUN_KEYS = ("data", "map", "out", "cache_dir", "workers", "limit", "cache_format")
+RUN_KEYS = ("data", "map", "out", "cache_dir", "workers", "limit", "cache_format", "shard_scenes")
 
 
 def load_yaml(path: Path) -> dict[str, Any]:
@@ -77,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="feature cache: 'npz' (one file, loaded into memory), 'shards' (memory-mapped shards, "
                         "built in parallel, resumable after a kill) or 'auto' (the default: shards above "
                         f"{SHARDED_ABOVE_SCENES:,} scenes)")
+    p.add_argument("--shard-scenes", type=int, help=f"scenes per cache shard (default {SHARD_SCENES}); under "
+                   "torchrun each rank reads its own shards")
     p.add_argument("--limit", type=int, help="use only the first N scenes")
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
@@ -129,7 +131,7 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
         cfg = TrainConfig(**settings, model=model)
     except (TypeError, ValueError) as exc:
         raise UsageError(f"invalid setting: {exc}") from None
-    for key in ("map", "out", "cache_dir", "workers", "limit", "cache_format"):
+    for key in ("map", "out", "cache_dir", "workers", "limit", "cache_format", "shard_scenes"):
         value = getattr(args, key)
         if value is not None:
             run[key] = value
@@ -177,7 +179,8 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
             barrier(ctx)
         samples = cached_samples(run["data"], run["map"], scene_cfg, run["cache_dir"], limit=run.get("limit"),
                                  workers=run.get("workers"), progress=progress and ctx.is_main,
-                                 cache_format=run.get("cache_format") or "auto")
+                                 cache_format=run.get("cache_format") or "auto",
+                                 shard_scenes=run.get("shard_scenes") or SHARD_SCENES)
         if ctx.is_main:
             barrier(ctx)  # a no-op for a world of one
         is_val_scene = samples.validation_scenes(cfg.split, cfg.val_fraction)

@@ -89,3 +89,36 @@ def test_training_on_shards_equals_training_in_memory(synthetic: Path, tmp_path:
     assert (tmp_path / "cache-shards").is_dir() and list((tmp_path / "cache-shards").glob("shards-*/manifest.json"))
     for a, b in zip(*logs):  # same rows, same order, same process: the same numbers
         assert a["train_loss"] == b["train_loss"] and a["val_minFDE"] == b["val_minFDE"]
+
+
+def test_torchrun_ranks_read_their_own_shards(synthetic: Path, tmp_path: Path) -> None:
+    """DDP on CPU (gloo) over a sharded cache: shard i goes to rank i mod 2."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from eqdrive_ros.training.shards import shard_of_rows
+
+    cache = tmp_path / "cache"
+    root = build_shards(list_scene_sources(synthetic / "scenes"), synthetic / "hd_map",
+                        scene_config_for(EqDriveConfig()), cache, workers=1, shard_scenes=4,
+                        progress=False)
+    shard = shard_of_rows(open_shards(root))
+    assert list(np.unique(shard)) == list(range(6)) and np.all(np.diff(shard) >= 0)
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "eqdrive_ros.train", "--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"),
+           "--out", str(out), "--cache-dir", str(cache), "--cache-format", "shards", "--shard-scenes", "4",
+           "--epochs", "1", "--batch-size", "8", "--workers", "1", "--threads", "1", "--no-progress",
+           "--split", "scene", "--val-fraction", "0.2", *TINY]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"), start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        _, stderr = proc.communicate()
+        pytest.fail(f"torchrun did not finish in 180 s: {stderr[-3000:]}")
+    assert proc.returncode == 0, stderr[-3000:]
+    assert (out / "best.pt").exists()

@@ -288,6 +288,7 @@ def cached_samples(
     workers: int | None = None,
     progress: bool = True,
     cache_format: str = "auto",
+    shard_scenes: int | None = None,
 ) -> Samples:
     """Samples of all scenes under ``data_dirs``, from the cache when it is up to date.
     ``data_dirs`` may instead be eqdrive scene bags (:func:`bag_samples`).
@@ -315,7 +316,8 @@ def cached_samples(
     if sharded and cache_dir is not None:
         from eqdrive_ros.training.shards import build_shards, open_shards
 
-        root = build_shards(sources, navmap_dir, cfg, Path(cache_dir), workers=workers, progress=progress)
+        kwargs = {} if shard_scenes is None else {"shard_scenes": shard_scenes}
+        root = build_shards(sources, navmap_dir, cfg, Path(cache_dir), workers=workers, progress=progress, **kwargs)
         samples = open_shards(root)
         LOG.info("sharded cache %s: %d samples of %d scenes, memory-mapped", root, len(samples),
                  len(samples.scene_ids))

@@ -10,7 +10,7 @@ memory stays small at any dataset size and the OS page cache does the rest.
 
 Layout::
 
-    <cache_dir>/shards-<key>/          key: the inputs, as the .npz cache (samples.cache_key)
+    <cache_dir>/shards-<key>-<n>/      key: the inputs, as the .npz cache (samples.cache_key); n scenes per shard
         shard-00000/agents.npy ...     one file per SceneBatch array, rows = samples
         shard-00000/meta.json          scene ids, sources, cities, skipped files of the shard
         manifest.json                  written last: the cache is complete
@@ -90,8 +90,8 @@ class RowStack:
         return out
 
 
-def shard_dir(cache_dir: Path, key: str) -> Path:
-    return Path(cache_dir) / f"shards-{key}"
+def shard_dir(cache_dir: Path, key: str, shard_scenes: int) -> Path:
+    return Path(cache_dir) / f"shards-{key}-{shard_scenes}"
 
 
 def _write_shard(folder: Path, result: "in_memory._ChunkResult") -> int:
@@ -128,7 +128,7 @@ def build_shards(sources: Sequence[Path], map_dir: Path | None, cfg: SceneConfig
                  workers: int | None = None, shard_scenes: int = SHARD_SCENES, progress: bool = True) -> Path:
     """Build (or finish) the sharded cache of ``sources``; returns its folder."""
     key = in_memory.cache_key(sources, map_dir, cfg)
-    root = shard_dir(cache_dir, key)
+    root = shard_dir(cache_dir, key, shard_scenes)
     if (root / MANIFEST).exists():
         return root
     root.mkdir(parents=True, exist_ok=True)
@@ -194,6 +194,14 @@ def open_shards(root: Path) -> "in_memory.Samples":
             batch[f.name] = RowStack(parts)
     return in_memory.Samples(SceneBatch(**batch), np.concatenate(scene_of), np.concatenate(is_focal),
                              scene_ids, sources, skipped, cities)
+
+
+def shard_of_rows(samples: "in_memory.Samples") -> np.ndarray | None:
+    """[S] the shard each sample row lives in, or None for in-memory samples."""
+    agents = samples.batch.agents
+    if not isinstance(agents, RowStack):
+        return None
+    return np.searchsorted(agents.starts, agents._rows(), side="right") - 1
 
 
 def in_memory_copy(samples: "in_memory.Samples") -> "in_memory.Samples":

@@ -33,6 +33,7 @@ from eqdrive_ros.errors import UsageError
 from eqdrive_ros.training.device import resolve_device
 from eqdrive_ros.training.distributed import DistContext, barrier, mean_across
 from eqdrive_ros.training.samples import Samples
+from eqdrive_ros.training.shards import shard_of_rows
 
 LOG = logging.getLogger(__name__)
 
@@ -124,7 +125,19 @@ class Trainer:
             [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
             lr=cfg.lr,
         )
-        self.steps_per_epoch = max(1, len(train) // self.ctx.world_size // cfg.batch_size)
+        # Sharded caches under DDP: each rank reads only its own shards (shard i -> rank
+        # i mod world); every rank runs the same number of steps.
+        shard = shard_of_rows(train) if self.ctx.enabled else None
+        self._rank_rows = None if shard is None else np.flatnonzero(shard % self.ctx.world_size == self.ctx.rank)
+        if shard is None:
+            per_rank = len(train) // self.ctx.world_size
+        else:
+            per_rank = int(np.bincount(shard % self.ctx.world_size, minlength=self.ctx.world_size).min())
+            if per_rank < cfg.batch_size:
+                raise UsageError(f"{int(shard.max()) + 1} cache shards for {self.ctx.world_size} ranks leave a rank "
+                                 f"{per_rank} samples, less than a batch: each rank reads its own shards; use "
+                                 "smaller shards (--shard-scenes), fewer ranks or --cache-format npz")
+        self.steps_per_epoch = max(1, per_rank // cfg.batch_size)
         total = self.steps_per_epoch * cfg.epochs
         warmup = int(self.steps_per_epoch * cfg.warmup_epochs)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
@@ -187,8 +200,10 @@ class Trainer:
     # --- loop --------------------------------------------------------------------
     def _epoch_order(self) -> np.ndarray:
         rng = np.random.default_rng(self.cfg.seed * 100_003 + self.epoch)
-        order = rng.permutation(len(self.train))
         per_rank = self.steps_per_epoch * self.cfg.batch_size
+        if self._rank_rows is not None:  # this rank's shards, shuffled across them
+            return self._rank_rows[rng.permutation(len(self._rank_rows))][:per_rank]
+        order = rng.permutation(len(self.train))
         return order[self.ctx.rank :: self.ctx.world_size][:per_rank]
 
     def train_epoch(self, progress: bool) -> dict[str, float]:
