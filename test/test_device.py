@@ -9,21 +9,15 @@ import torch
 
 from eqdrive_ros import evaluate as eval_cli
 from eqdrive_ros import train as train_cli
-from eqdrive_ros.data.synthetic import write_dataset
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.model.checkpoint import load_checkpoint
 from eqdrive_ros.training.device import distributed_backend, resolve_device
+from train_helpers import TINY, synthetic_fixture
 
 CUDA = torch.cuda.is_available()
-TINY = ["--set", "hidden=16", "--set", "channels=16", "--set", "num_shared_layers=1", "--set", "map_layers=1",
-        "--set", "node_hidden=32", "--set", "prob_hidden=32", "--set", "map_ffn=32", "--set", "relation_hidden=8"]
 
 
-@pytest.fixture(scope="module")
-def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synthetic")
-    write_dataset(root, num_scenes=12, seed=5)
-    return root
+synthetic = synthetic_fixture(num_scenes=12, seed=5)
 
 
 def test_device_specs() -> None:

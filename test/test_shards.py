@@ -13,21 +13,14 @@ import pytest
 from eqdrive_ros import train as train_cli
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.data.directory import list_scene_sources
-from eqdrive_ros.data.synthetic import write_dataset
 from eqdrive_ros.inference import model_inputs, scene_config_for
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.training.samples import build_samples
 from eqdrive_ros.training.shards import RowStack, build_shards, open_shards
-
-TINY = ["--set", "hidden=16", "--set", "channels=16", "--set", "num_shared_layers=1", "--set", "map_layers=1",
-        "--set", "node_hidden=32", "--set", "prob_hidden=32", "--set", "map_ffn=32", "--set", "relation_hidden=8"]
+from train_helpers import TINY, synthetic_fixture
 
 
-@pytest.fixture(scope="module")
-def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synthetic")
-    write_dataset(root, num_scenes=23, seed=7)
-    return root
+synthetic = synthetic_fixture(num_scenes=23, seed=7)
 
 
 def _same(a, b) -> None:

@@ -15,7 +15,6 @@ import torch
 
 from eqdrive_ros import train as train_cli
 from eqdrive_ros.core.scene_builder import SceneConfig
-from eqdrive_ros.data.synthetic import write_dataset
 from eqdrive_ros.inference import model_inputs
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
@@ -23,18 +22,10 @@ from eqdrive_ros.model.loss import eqdrive_loss
 from eqdrive_ros.training.samples import build_samples
 from eqdrive_ros.training.split import is_validation_scene
 from eqdrive_ros.data.directory import list_scene_sources
-
-# A small model so the CLI tests take seconds on 2 cores.
-TINY = ["--set", "hidden=16", "--set", "channels=16", "--set", "num_shared_layers=1",
-        "--set", "map_layers=1", "--set", "node_hidden=32", "--set", "prob_hidden=32",
-        "--set", "map_ffn=32", "--set", "relation_hidden=8"]
+from train_helpers import TINY, synthetic_fixture
 
 
-@pytest.fixture(scope="module")
-def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synthetic")
-    write_dataset(root, num_scenes=40, seed=3)
-    return root
+synthetic = synthetic_fixture(num_scenes=40, seed=3)
 
 
 def _train(args: list[str]) -> int:
