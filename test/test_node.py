@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import signal
+from contextlib import contextmanager
+from typing import Iterator
 import subprocess
 import threading
 import time
@@ -91,6 +93,20 @@ class Client:
         if not self.diagnostics:
             return {}
         return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
+
+
+@contextmanager
+def node_in_namespace(ns: str, tiny_model: Path, log: Path, *params: str) -> Iterator[tuple[NodeProcess, Client]]:
+    """A predictor started under ``/ns`` with the tiny model and ``params`` (-p NAME:=VALUE),
+    and a client for it; both stopped afterwards."""
+    args = [a for p in params for a in ("-p", p)]
+    proc = NodeProcess("-p", f"model_path:={tiny_model}", *args, "-r", f"__ns:=/{ns}", log=log)
+    harness = RosHarness(f"eqdrive_test_{ns}")
+    try:
+        yield proc, Client(harness, prefix=f"/{ns}{TOPIC}")
+    finally:
+        harness.close()
+        proc.stop()
 
 
 @pytest.fixture(scope="module")
@@ -378,21 +394,16 @@ def test_shipped_params_file_and_latched_lanes_for_a_late_node(tiny_model: Path,
 
 
 def test_more_agents_than_max_agents_are_capped_and_said_so(tiny_model: Path, tmp_path: Path) -> None:
-    proc = NodeProcess("-p", f"model_path:={tiny_model}", "-p", "max_agents:=2", "-r", "__ns:=/capped",
-                       log=tmp_path / "capped.log")
-    harness = RosHarness("eqdrive_test_capped")
-    try:
-        client = Client(harness, prefix=f"/capped{TOPIC}")
+    with node_in_namespace("capped", tiny_model, tmp_path / "capped.log", "max_agents:=2") as (_, client):
         client.wait_connected()
         t0 = client.send_history(_now_ns(), {f"car{i}": (100.0 * i, 0.0, 5.0, 0.0) for i in range(4)})
-        assert harness.spin_until(lambda: any(decode_predictions(p).stamp_ns == t0 for p in client.predictions), 10.0)
+        assert client.h.spin_until(lambda: any(decode_predictions(p).stamp_ns == t0 for p in client.predictions),
+                                   10.0)
         pred = next(decode_predictions(p) for p in client.predictions if decode_predictions(p).stamp_ns == t0)
         assert len(pred.track_ids) == 2  # the 2 most recently seen of 4
 
         def said() -> bool:
             return bool(client.diagnostics) and "capped at max_agents=2" in client.diagnostics[-1].status[0].message
-        assert harness.spin_until(said, 5.0), client.last_diagnostics()
+
+        assert client.h.spin_until(said, 5.0), client.last_diagnostics()
         assert client.last_diagnostics()["capped_agents_last_cycle"] == "2"
-    finally:
-        harness.close()
-        proc.stop()
