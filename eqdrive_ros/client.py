@@ -16,7 +16,7 @@ Example (in a planner node)::
                              raw=True)
 
 ``raw=True`` hands the callback the CDR bytes, which are decoded here straight into
-arrays (128 agents: ~5 ms instead of rclpy building ~24k Point objects). A deserialized
+arrays (128 agents: ~7 ms instead of ~93 ms for rclpy building ~24k Point objects). A deserialized
 MarkerArray works too (rclpy, mcap_ros2, rosbags: anything with the standard field
 names) — no ROS import needed here.
 """
