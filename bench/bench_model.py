@@ -4,7 +4,11 @@ Prints the parameter table, inference forward p50/p90 (ms) at several batch size
 ``torch.inference_mode()``, and the training step time (forward + backward + AdamW) at
 batch 64. Optionally a torch.profiler table of the B=64 inference forward.
 
-    PYTHONPATH=. .venv/bin/python bench/bench_model.py [--threads 2] [--profile]
+    PYTHONPATH=. .venv/bin/python bench/bench_model.py [--threads 2] [--profile] [--paper]
+
+The architecture is the shipped model's (its checkpoint's config, random weights);
+``--paper`` takes ``EqDriveConfig()`` instead, ``--set`` overrides either. A third of the
+lane slots are valid, as on real Argoverse 1 scenes (3.3 candidates of 10 on average).
 """
 
 from __future__ import annotations
@@ -18,7 +22,10 @@ import torch
 from eqdrive_ros.model import EqDrive, EqDriveConfig, eqdrive_loss, parameter_summary
 
 
-def synthetic_batch(cfg: EqDriveConfig, B: int, seed: int = 0):
+LANE_FRACTION = 0.33  # valid lane candidates per slot on the real scenes (model card)
+
+
+def synthetic_batch(cfg: EqDriveConfig, B: int, seed: int = 0, lane_fraction: float = LANE_FRACTION):
     g = torch.Generator().manual_seed(seed)
     A, T, L, K = cfg.num_agents, cfg.t_in, cfg.num_lanes, cfg.lane_points
     start = torch.randn(B, A, 1, 2, generator=g) * 15.0
@@ -33,7 +40,8 @@ def synthetic_batch(cfg: EqDriveConfig, B: int, seed: int = 0):
     lane_start = torch.randn(B, L, 1, 2, generator=g) * 20.0
     lane_dir = torch.nn.functional.normalize(torch.randn(B, L, 1, 2, generator=g), dim=-1)
     lanes = lane_start + lane_dir * torch.linspace(-40, 40, K)[None, None, :, None]
-    lane_mask = torch.rand(B, L, generator=g) > 0.2
+    lane_mask = torch.rand(B, L, generator=g) < lane_fraction
+    lane_mask[:, 0] = True
     future_mask = torch.ones(B, A, cfg.t_out, dtype=torch.bool)
     return agents, agent_mask, lanes, lane_mask, future, future_mask
 
@@ -64,6 +72,7 @@ def main() -> None:
     ap.add_argument("--members", type=int, default=3, help="also time an ensemble of this many models (1: no)")
     ap.add_argument("--tune-malloc", action="store_true",
                     help="eqdrive_ros.model.runtime.tune_malloc() first (keeps freed memory mapped)")
+    ap.add_argument("--paper", action="store_true", help="EqDriveConfig() instead of the shipped model's config")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override an EqDriveConfig field (repeatable), e.g. --set decoder_layers=1")
     args = ap.parse_args()
@@ -76,9 +85,17 @@ def main() -> None:
     overrides = {}
     for item in args.set:
         key, _, value = item.partition("=")
+        if not hasattr(EqDriveConfig(), key):
+            ap.error(f"--set {item}: EqDriveConfig has no field {key!r}")
         default = getattr(EqDriveConfig(), key)
         overrides[key] = (value.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(value)
-    cfg = EqDriveConfig(**overrides)
+    base = EqDriveConfig()
+    if not args.paper:
+        from eqdrive_ros.model import load_checkpoint
+        from eqdrive_ros.resources import default_model_path
+        base = load_checkpoint(default_model_path())[0].cfg
+        print(f"architecture of {default_model_path()}")
+    cfg = base.replace(**overrides)
     model = EqDrive(cfg)
     n_params = sum(p.numel() for p in model.parameters())
     print(parameter_summary(model))
@@ -123,8 +140,8 @@ def main() -> None:
 
     def step() -> None:
         opt.zero_grad(set_to_none=True)
-        out = model(*batch[:4])
-        loss = eqdrive_loss(out, batch[4], batch[5], cfg.beta).total
+        out = model(*batch[:4], focal_future=batch[4][:, 0])
+        loss = eqdrive_loss(out, batch[4], batch[5], cfg.beta, cfg=cfg).total
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()

@@ -51,8 +51,8 @@ def train_steps(samples, device: torch.device, batch: int, steps: int, warmup: i
         rows = np.sort(rng.choice(len(samples), size=min(batch, len(samples)), replace=False))
         start = time.perf_counter()
         x = model_inputs(samples.batch, rows).to(device)
-        out = model(x.agents, x.agent_mask, x.lanes, x.lane_mask)
-        loss = eqdrive_loss(out, x.future, x.future_mask, model.cfg.beta).total
+        out = model(x.agents, x.agent_mask, x.lanes, x.lane_mask, focal_future=x.future[:, 0])
+        loss = eqdrive_loss(out, x.future, x.future_mask, model.cfg.beta, cfg=model.cfg).total
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP)

@@ -5,7 +5,7 @@ data:
 map: ../shared/data/argoverse1/hd_map
 out: runs/eqdrive_av1
 cache_dir: runs/cache
-epochs: 80
+epochs: 60
 batch_size: 128
 lr: 0.001
 weight_decay: 0.01
@@ -15,4 +15,5 @@ seed: 0
 val_fraction: 0.15
 split: place
 patience: 15
-model: {}
+model:
+  goal_decoder: true  # endpoint proposals + completion (eqdrive_ros/model/goal_decoder.py)

@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how scenes are held out: 'place' (default; by the focal agent's 500 m grid cell, "
                         "so validation streets are unseen) or 'scene' (by scene id: leaks places)")
     p.add_argument("--patience", type=int, help="early stopping patience in epochs (0 = off)")
+    p.add_argument("--mirror", action="store_true", default=None,
+                   help="reflect half of every training batch (y -> -y): more geometry, left-hand traffic")
+    p.add_argument("--ema-decay", type=float, help="validate and keep an exponential moving average of the "
+                   "weights with this decay per step (e.g. 0.999; 0 = off, the raw weights)")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
     p.add_argument("--device", help=f"where to train: {DEVICE_HELP} (default auto; under torchrun each rank "
                                     "takes cuda:LOCAL_RANK)")
@@ -120,7 +124,7 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
     run = {k: settings.pop(k) for k in RUN_KEYS if k in settings}
     flag_map = {"epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "weight_decay": "weight_decay",
                 "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads",
-                "split": "split", "device": "device", "amp": "amp"}
+                "split": "split", "device": "device", "amp": "amp", "ema_decay": "ema_decay", "mirror": "mirror"}
     for attr, key in flag_map.items():
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)

@@ -12,7 +12,7 @@ import torch
 from eqdrive_ros.model import (CheckpointError, EqDrive, EqDriveConfig, EqDriveOutput, eqdrive_loss,
                                load_checkpoint, parameter_summary, save_checkpoint)
 
-from test_model_symmetry import L, T_IN, make_model, random_scene
+from test_model_symmetry import DECODERS, L, T_IN, make_model, random_scene
 
 
 def run(model, scene):
@@ -22,8 +22,9 @@ def run(model, scene):
 
 # --- masks -----------------------------------------------------------------------------
 
-def test_padded_agent_has_no_influence() -> None:
-    model = make_model()
+@pytest.mark.parametrize("decoder", list(DECODERS))
+def test_padded_agent_has_no_influence(decoder: str) -> None:
+    model = make_model(**DECODERS[decoder])
     agents, mask, lanes, lane_mask = random_scene(seed=7)
     mask[:, 3] = False
     ref = run(model, (agents[:, :3], mask[:, :3], lanes, lane_mask))
@@ -36,8 +37,9 @@ def test_padded_agent_has_no_influence() -> None:
         assert (out.probs - ref.probs).abs().amax().item() < 1e-12
 
 
-def test_garbage_in_invalid_steps_has_no_influence() -> None:
-    model = make_model()
+@pytest.mark.parametrize("decoder", list(DECODERS))
+def test_garbage_in_invalid_steps_has_no_influence(decoder: str) -> None:
+    model = make_model(**DECODERS[decoder])
     agents, mask, lanes, lane_mask = random_scene(seed=8)
     mask[:, 1, ::3] = False
     mask[:, 0, :5] = False
@@ -49,8 +51,9 @@ def test_garbage_in_invalid_steps_has_no_influence() -> None:
         assert (out.probs - ref.probs).abs().amax().item() < 1e-12
 
 
-def test_invalid_lanes_have_no_influence() -> None:
-    model = make_model()
+@pytest.mark.parametrize("decoder", list(DECODERS))
+def test_invalid_lanes_have_no_influence(decoder: str) -> None:
+    model = make_model(**DECODERS[decoder])
     agents, mask, lanes, lane_mask = random_scene(seed=9)
     keep = lane_mask[0]  # use row 0's valid set in every row
     ref = run(model, (agents, mask, lanes[:, keep], torch.ones(lanes.shape[0], int(keep.sum()), dtype=torch.bool)))
@@ -104,19 +107,22 @@ def degenerate_scenes():
     yield "everything static at the origin, no lanes", (still, mask, lanes, torch.zeros_like(lane_mask))
 
 
+@pytest.mark.parametrize("decoder", list(DECODERS))
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_degenerate_inputs_finite_with_finite_gradients(dtype) -> None:
-    model = make_model(dtype)
+def test_degenerate_inputs_finite_with_finite_gradients(dtype, decoder: str) -> None:
+    model = make_model(dtype, **DECODERS[decoder])
     model.train()
     for name, scene in degenerate_scenes():
         scene = tuple(x.to(dtype) if x.is_floating_point() else x for x in scene)
         model.zero_grad()
-        out = model(*scene)
+        with torch.no_grad():
+            future = model.eval()(*scene).traj[:, :, 0] + 1.0
+        model.train()
+        out = model(*scene, focal_future=future[:, 0])
         assert torch.isfinite(out.traj).all(), name
         assert torch.isfinite(out.logits).all(), name
         B, A = out.traj.shape[:2]
-        future = out.traj.detach()[:, :, 0] + 1.0
-        loss = eqdrive_loss(out, future, torch.ones(B, A, 30, dtype=torch.bool), beta=0.5).total
+        loss = eqdrive_loss(out, future, torch.ones(B, A, 30, dtype=torch.bool), beta=0.5, cfg=model.cfg).total
         loss.backward()
         grads = [p.grad for p in model.parameters() if p.grad is not None]
         assert grads, name

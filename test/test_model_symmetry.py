@@ -104,12 +104,15 @@ def check_nontrivial(model: EqDrive, scene) -> None:
 
 
 SCENES = {"generic": random_scene, "parked": parked_scene, "straight": straight_scene}
+# the focal decoders (model/lane_decoder.py, model/goal_decoder.py)
+DECODERS = {"lanes": {}, "goals": {"goal_decoder": True}}
 
 
+@pytest.mark.parametrize("decoder", list(DECODERS))
 @pytest.mark.parametrize("cv_residual", [True, False])
 @pytest.mark.parametrize("name", list(SCENES))
-def test_se2_equivariance_float64(name: str, cv_residual: bool) -> None:
-    model = make_model(cv_residual=cv_residual)
+def test_se2_equivariance_float64(name: str, cv_residual: bool, decoder: str) -> None:
+    model = make_model(cv_residual=cv_residual, **DECODERS[decoder])
     scene = SCENES[name]()
     if name == "generic":
         check_nontrivial(model, scene)
@@ -125,9 +128,10 @@ def test_se2_equivariance_float64(name: str, cv_residual: bool) -> None:
     assert torch.isfinite(out.traj).all()
 
 
+@pytest.mark.parametrize("decoder", list(DECODERS))
 @pytest.mark.parametrize("name", list(SCENES))
-def test_se2_equivariance_float32(name: str) -> None:
-    model = make_model(torch.float32)
+def test_se2_equivariance_float32(name: str, decoder: str) -> None:
+    model = make_model(torch.float32, **DECODERS[decoder])
     agents, mask, lanes, lane_mask = (x.float() if x.is_floating_point() else x for x in SCENES[name]())
     R, t = rot(-0.7, torch.float32), torch.tensor([4.0, -3.0])
     with torch.no_grad():
@@ -152,8 +156,9 @@ def test_float32_city_coordinates_keep_precision() -> None:
     assert err.median().item() < 1e-4
 
 
-def test_neighbour_permutation() -> None:
-    model = make_model()
+@pytest.mark.parametrize("decoder", list(DECODERS))
+def test_neighbour_permutation(decoder: str) -> None:
+    model = make_model(**DECODERS[decoder])
     agents, mask, lanes, lane_mask = random_scene(seed=4)
     perm = torch.tensor([0, 3, 1, 2])
     with torch.no_grad():
@@ -163,8 +168,9 @@ def test_neighbour_permutation() -> None:
     assert (out_p.probs - out.probs).abs().amax().item() < 1e-12
 
 
-def test_lane_permutation() -> None:
-    model = make_model()
+@pytest.mark.parametrize("decoder", list(DECODERS))
+def test_lane_permutation(decoder: str) -> None:
+    model = make_model(**DECODERS[decoder])
     agents, mask, lanes, lane_mask = random_scene(seed=5)
     perm = torch.randperm(L, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
@@ -174,9 +180,10 @@ def test_lane_permutation() -> None:
     assert (out_p.probs - out.probs).abs().amax().item() < 1e-12
 
 
-def test_lane_point_order_matters() -> None:
+@pytest.mark.parametrize("decoder", list(DECODERS))
+def test_lane_point_order_matters(decoder: str) -> None:
     """Lanes are directed (travel direction): reversing one is a different map."""
-    model = make_model()
+    model = make_model(**DECODERS[decoder])
     agents, mask, lanes, lane_mask = random_scene(seed=6)
     lanes2 = lanes.clone()
     lanes2[:, 0] = lanes2[:, 0].flip(-2)

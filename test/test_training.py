@@ -16,6 +16,7 @@ import torch
 from eqdrive_ros import train as train_cli
 from eqdrive_ros.core.scene_builder import SceneConfig
 from eqdrive_ros.inference import model_inputs
+from eqdrive_ros.model.checkpoint import load_checkpoint
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.loss import eqdrive_loss
@@ -66,6 +67,39 @@ def test_train_resume_and_logs(synthetic: Path, tmp_path: Path) -> None:
     assert img.shape[1] > 800 and img[..., :3].std() > 0.05
     (tmp_path / "empty.csv").write_text("epoch,train_loss\n")
     assert cli.main(["curve", str(tmp_path / "empty.csv"), "-o", str(tmp_path / "x.png")]) == 2
+
+
+def test_train_goal_decoder_and_reload(synthetic: Path, tmp_path: Path) -> None:
+    """The trainer feeds the goal decoder its teacher future; the checkpoint reloads as one."""
+    out = tmp_path / "goal"
+    assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
+                   "--cache-dir", str(tmp_path / "cache"), "--epochs", "2", "--batch-size", "16",
+                   "--val-fraction", "0.3", "--set", "goal_decoder=true"]) == 0
+    rows = [json.loads(r) for r in (out / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["val_minFDE"]) and np.isfinite(r["train_loss"]) for r in rows)
+    model, _ = load_checkpoint(out / "best.pt")
+    assert model.cfg.goal_decoder and model.goal_decoder is not None and model.probability is None
+
+
+def test_weight_average_is_scored_and_resumed(synthetic: Path, tmp_path: Path) -> None:
+    """--ema-decay: best.pt holds the averaged weights, latest.pt the raw ones, and a
+    resumed run continues the average exactly where a straight run would be."""
+    def common(out: Path) -> list[str]:
+        return ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
+                "--cache-dir", str(tmp_path / "cache"), "--batch-size", "16", "--val-fraction", "0.3",
+                "--ema-decay", "0.9", "--patience", "0"]
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    assert _train(common(straight) + ["--epochs", "2"]) == 0
+    assert _train(common(resumed) + ["--epochs", "1"]) == 0
+    assert _train(common(resumed) + ["--epochs", "2", "--resume"]) == 0
+    a = torch.load(straight / "train_state.pt", weights_only=False)
+    b = torch.load(resumed / "train_state.pt", weights_only=False)
+    assert a["ema_steps"] == b["ema_steps"] > 0
+    assert all(torch.equal(a["ema"][k], b["ema"][k]) for k in a["ema"])
+    best, _ = load_checkpoint(straight / "best.pt")
+    latest, _ = load_checkpoint(straight / "latest.pt")
+    assert any(not torch.equal(x, y) for x, y in zip(best.state_dict().values(), latest.state_dict().values()))
+    assert _train(common(tmp_path / "bad") + ["--ema-decay", "1.5", "--epochs", "1"]) == 2
 
 
 def test_training_is_deterministic(synthetic: Path, tmp_path: Path) -> None:
@@ -119,19 +153,20 @@ def test_torchrun_two_processes(synthetic: Path, tmp_path: Path) -> None:
     assert (out / "best.pt").exists()
 
 
-def test_overfits_8_real_scenes(shared_data: Path, tmp_path: Path) -> None:
-    """The paper-config model drives its loss down on 8 real AV1 scenes."""
+@pytest.mark.parametrize("goal_decoder", [False, True])
+def test_overfits_8_real_scenes(shared_data: Path, tmp_path: Path, goal_decoder: bool) -> None:
+    """The paper-config model (and its goal-decoder variant) drives its loss down on 8 real AV1 scenes."""
     sources = list_scene_sources(shared_data / "argoverse1" / "forecasting", limit=8)
     samples = build_samples(sources, shared_data / "argoverse1" / "hd_map", SceneConfig(), workers=1, progress=False)
     torch.manual_seed(0)
-    cfg = EqDriveConfig(dropout=0.0)
+    cfg = EqDriveConfig(dropout=0.0, goal_decoder=goal_decoder)
     model = EqDrive(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     x = model_inputs(samples.batch)
     losses = []
     for _ in range(120):
-        out = model(x.agents, x.agent_mask, x.lanes, x.lane_mask)
-        parts = eqdrive_loss(out, x.future, x.future_mask, cfg.beta)
+        out = model(x.agents, x.agent_mask, x.lanes, x.lane_mask, focal_future=x.future[:, 0])
+        parts = eqdrive_loss(out, x.future, x.future_mask, cfg.beta, cfg=cfg)
         opt.zero_grad()
         parts.total.backward()
         opt.step()

@@ -87,6 +87,25 @@ class EqDriveConfig:
     lane_pairing: bool = True  # choice (measured): pair each candidate with the focal state, max-pool
     lane_pair_stride: int = 4  # the pairing sees every 4th candidate point from the projection on
     lane_progress_beta: float = 100.0  # sharpness of the progress softplus (1 / model units)
+    # choice (measured, see the model card): decode the focal agent from endpoint proposals
+    # (goal_decoder.py) instead of the lane decoder; needs use_map
+    goal_decoder: bool = False
+    goal_hidden: int = 64  # width of the proposal-scoring and completion MLPs
+    goal_lane_tokens: bool = False  # choice: proposals also read their candidate's lane token
+    goal_lane_stride: int = 2  # every 2nd candidate point (2 m) from the projection on is a proposal
+    goal_grid_x_min_m: float = -4.0  # fixed proposal grid in frame F (metres): x from ...
+    goal_grid_x_max_m: float = 84.0  # ... to this (along the heading)
+    goal_grid_half_width_m: float = 8.0  # lateral extent either side
+    goal_grid_step_m: float = 4.0  # grid spacing (the offset head refines)
+    goal_select_pool: int = 64  # selection considers the most likely proposals only
+    goal_cover_m: float = 2.0  # radius of the disc each selected goal covers (the miss threshold)
+    goal_select_temperature: float = 1.0  # selection sees softmax(scores / T) (inference-time choice)
+    goal_select_refine: int = 0  # inference only: rounds that move each greedy choice (goal_decoder.py)
+    goal_select_miss_cost_m: float = 0.0  # > 0: refine by E[distance + this if a miss] instead of coverage
+    goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
+    goal_target_sigma_m: float = 1.0  # Gaussian smoothing of the proposal target (metres)
+    goal_offset_weight: float = 1.0  # loss weight of the refined proposals' distance to the endpoint
+    goal_teacher_weight: float = 1.0  # loss weight of the completion at the true endpoint (ADE)
 
     # --- numerical constants -----------------------------------------------------
     eps_norm: float = 1e-8  # clamp of squared norms before sqrt (model units^2)
@@ -100,13 +119,15 @@ class EqDriveConfig:
             "t_in", "t_out", "num_agents", "lane_points", "num_modes", "hidden", "channels",
             "num_relations", "edge_hidden", "relation_hidden", "head_edge_hidden", "head_relation_hidden",
             "head_node_hidden", "node_hidden", "map_heads", "map_embed_hidden", "lane_token_stride",
-            "prob_hidden", "pattern_hidden", "cv_window", "heading_window",
+            "prob_hidden", "pattern_hidden", "cv_window", "heading_window", "goal_hidden", "goal_lane_stride",
+            "goal_select_pool",
         )
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"EqDriveConfig.{name} must be a positive int, got {value!r}")
-        for name in ("num_lanes", "num_shared_layers", "num_head_layers", "decoder_layers", "map_layers", "map_ffn"):
+        for name in ("num_lanes", "num_shared_layers", "num_head_layers", "decoder_layers", "map_layers", "map_ffn",
+                     "goal_select_refine"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"EqDriveConfig.{name} must be a non-negative int, got {value!r}")
@@ -135,6 +156,16 @@ class EqDriveConfig:
             raise ValueError("EqDriveConfig needs 0 <= lane_origin_index < lane_points and lane_spacing_m > 0")
         if self.lane_pair_stride < 1 or self.lane_progress_beta <= 0:
             raise ValueError("EqDriveConfig needs lane_pair_stride >= 1 and lane_progress_beta > 0")
+        if self.goal_select_miss_cost_m < 0:
+            raise ValueError("EqDriveConfig.goal_select_miss_cost_m must be >= 0")
+        if self.goal_decoder and not self.use_map:
+            raise ValueError("EqDriveConfig.goal_decoder needs use_map=True (its proposals are lane points)")
+        for name in ("goal_grid_step_m", "goal_cover_m", "goal_min_mass", "goal_target_sigma_m",
+                     "goal_select_temperature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EqDriveConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.goal_grid_x_min_m <= self.goal_grid_x_max_m or self.goal_grid_half_width_m < 0:
+            raise ValueError("EqDriveConfig needs goal_grid_x_min_m <= goal_grid_x_max_m and goal_grid_half_width_m >= 0")
         if self.stationary_speed_m < 0:
             raise ValueError("EqDriveConfig.stationary_speed_m must be >= 0")
         if not 0.0 < self.cos_clamp < 1.0:

@@ -40,6 +40,7 @@ from .features import constant_velocity, dct_matrix, fill_tracks, speeds, turnin
 from .frame import focal_heading, to_frame
 from .interaction import InteractionReasoning
 from .layers import GroupMLP, masked_mean_vectors, safe_norm
+from .goal_decoder import GoalDecoder, GoalOutput
 from .lane_attention import AgentLaneAttention
 from .lane_decoder import FocalLaneDecoder
 from .map_encoder import MapEncoder
@@ -51,6 +52,7 @@ class EqDriveOutput:
     traj: Tensor  # [B, A, H, T_out, 2] positions, input frame and units (metres)
     logits: Tensor  # [B, H] focal-agent mode logits
     probs: Tensor  # [B, H] softmax(logits)
+    goal: GoalOutput | None = None  # goal decoder only: proposals for the loss (goal_decoder.py)
 
 
 class EqDrive(nn.Module):
@@ -62,7 +64,8 @@ class EqDrive(nn.Module):
         self.register_buffer("dct_in", dct_matrix(T), persistent=False)  # [T(k), T(t)]
         self.map_encoder = MapEncoder(cfg) if cfg.use_map else None
         self.lane_attention = AgentLaneAttention(cfg) if cfg.use_map else None
-        self.lane_decoder = FocalLaneDecoder(cfg) if (cfg.use_map and cfg.lane_decoder) else None
+        self.goal_decoder = GoalDecoder(cfg) if cfg.goal_decoder else None
+        self.lane_decoder = FocalLaneDecoder(cfg) if (cfg.use_map and cfg.lane_decoder and not cfg.goal_decoder) else None
         # h0 = MLP([speeds; angles; step mask; is-focal]), then the agent's own lane
         # context (lane_attention.py). EqMotion's separate linear speed / angle
         # embeddings are absorbed into the first layer (linear o linear).
@@ -83,7 +86,8 @@ class EqDrive(nn.Module):
                          update_pattern=i < n_hd - 1, share_pair_layer=cfg.head_share_pair_layer)
             for i in range(n_hd))
         self.decoder = ModeDecoder(cfg)
-        self.probability = ProbabilityHead(cfg)
+        # the goal decoder's modes carry their own probabilities (the mass they cover)
+        self.probability = None if cfg.goal_decoder else ProbabilityHead(cfg)
         self.profile_sections = False  # True: label forward stages for torch.profiler
 
     def _section(self, name: str):
@@ -91,9 +95,12 @@ class EqDrive(nn.Module):
             return torch.profiler.record_function(f"eqdrive.{name}")
         return contextlib.nullcontext()
 
-    def forward(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor) -> EqDriveOutput:
+    def forward(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor,
+                focal_future: Tensor | None = None) -> EqDriveOutput:
         """agents [B, A, T, 2] metres, agent_mask [B, A, T] bool, lanes [B, L, K, 2] metres,
-        lane_mask [B, L] bool -> EqDriveOutput."""
+        lane_mask [B, L] bool -> EqDriveOutput. ``focal_future`` [B, T_out, 2] (metres, training
+        only): the focal agent's true future, whose endpoint the goal decoder completes
+        (teacher forcing; non-finite values are zeroed); ignored by the other decoders."""
         cfg = self.cfg
         B, A, T, _ = agents.shape
         if T != cfg.t_in:
@@ -170,20 +177,30 @@ class EqDrive(nn.Module):
 
         with self._section("decode"):  # 7. per-mode decoders -> model units relative to the origin
             pred = self.decoder(G, agent_weight)  # [H, 2, B, A, T_out]
-            if self.lane_decoder is not None:  # the focal agent along its lanes, in frame F
+            goal = None
+            if self.lane_decoder is not None or self.goal_decoder is not None:  # the focal agent in frame F
                 c, sn = heading.t()[:, None, :, None]  # [1, B, 1] each
-                gx, gy = G[:, 0, :, 0], G[:, 1, :, 0]  # [H, B, C] focal geometry
-                g = torch.cat([c * gx + sn * gy, c * gy - sn * gx], dim=-1)  # [H, B, 2C] in F (invariant)
                 sx, sy = g_shared[0], g_shared[1]  # [B, C]
                 c1, s1 = c[0], sn[0]  # [B, 1]
                 gs = torch.cat([c1 * sx + s1 * sy, c1 * sy - s1 * sx], dim=-1)  # [B, 2C] in F
                 cv = constant_velocity(tracks, cfg.t_out, cfg.cv_window)  # [2, B, A, T_out]
-                v0 = safe_norm(cv[:, :, 0, 0] - xf[:, :, 0, T - 1], cfg.eps_norm, dim=0)  # [B] per step
-                focal_f = self.lane_decoder(g, gs, focal_h, m[:, 0], tokens, token_valid, lanes_f, v0)  # [H, B, T_out, 2]
+                vel = cv[:, :, 0, 0] - xf[:, :, 0, T - 1]  # [2, B] focal per-step velocity
+                if self.goal_decoder is not None:
+                    target = None
+                    if focal_future is not None:
+                        rel = torch.nan_to_num((focal_future - origin[:, None]) / s, 0.0, 0.0, 0.0).to(dtype)
+                        target = to_frame(rel, heading)  # [B, T_out, 2] in F
+                    focal_f, goal_logits, goal = self.goal_decoder(
+                        gs, focal_h, m[:, 0], lanes_f, lane_mask, to_frame(vel.t(), heading), target, tokens)
+                else:
+                    gx, gy = G[:, 0, :, 0], G[:, 1, :, 0]  # [H, B, C] focal geometry
+                    g = torch.cat([c * gx + sn * gy, c * gy - sn * gx], dim=-1)  # [H, B, 2C] in F (invariant)
+                    v0 = safe_norm(vel, cfg.eps_norm, dim=0)  # [B] per step
+                    focal_f = self.lane_decoder(g, gs, focal_h, m[:, 0], tokens, token_valid, lanes_f, v0)  # [H, B, T_out, 2]
                 fx, fy = focal_f.unbind(-1)  # [H, B, T_out]
                 focal = torch.stack([c * fx - sn * fy, sn * fx + c * fy], dim=1)  # [H, 2, B, T_out] model frame
                 rest = pred[:, :, :, 1:] + cv[:, :, 1:] if cfg.cv_residual else pred[:, :, :, 1:] + centre[..., None, None]
-                if cfg.cv_residual:  # the equivariant decoder's residual refines the focal agent too
+                if cfg.cv_residual and self.goal_decoder is None:  # the equivariant decoder's residual refines the focal agent too
                     focal = focal + pred[:, :, :, 0]
                 pred = torch.cat([focal.unsqueeze(3), rest], dim=3)
             elif cfg.cv_residual:
@@ -192,8 +209,8 @@ class EqDrive(nn.Module):
                 pred = pred + centre[..., None, None]
 
         with self._section("probability"):  # 8. probabilities (detached focal trajectories in F)
-            logits = self.probability(pred[:, :, :, 0], heading, focal_h)  # [B, H]
+            logits = goal_logits if self.probability is None else self.probability(pred[:, :, :, 0], heading, focal_h)  # [B, H]
             # metres, input frame: [H, 2, B, A, T_out] -> [B, A, H, T_out, 2]
             traj = torch.addcmul(origin.t()[None, :, :, None, None], pred, torch.full((), s, dtype=dtype))
             traj = traj.permute(2, 3, 0, 4, 1).contiguous()
-        return EqDriveOutput(traj=traj, logits=logits, probs=F.softmax(logits, dim=-1))
+        return EqDriveOutput(traj=traj, logits=logits, probs=F.softmax(logits, dim=-1), goal=goal)

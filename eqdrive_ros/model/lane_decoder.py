@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import EqDriveConfig
+from .lane_pairing import pair_candidates
 from .layers import GroupMLP
 
 
@@ -85,16 +86,11 @@ class FocalLaneDecoder(nn.Module):
         keys = tokens
         if self.pairing:
             # 1a. each candidate (from the projection on) with the agent's state -> max-pool
-            pts = lanes_f[:, :, self.pair_index]  # [B, L, P, 2]
-            state = torch.cat([g_shared, h_focal], dim=-1)  # [B, 2C + D]
-            pair_in = torch.cat([state.unsqueeze(1).expand(B, L, -1), pts.transpose(-1, -2).reshape(B, L, 2 * len(self.pair_index))], -1)
-            cand = self.pair(pair_in)  # [B, L, D] (>= 0: final activation)
             lane_valid = valid[:, 1:]  # [B, L]
-            pooled = torch.where(lane_valid.unsqueeze(-1), cand, float("-inf")).amax(1) if L else \
-                cand.new_full((B, cand.shape[-1]), float("-inf"))
-            pooled = torch.where(lane_valid.any(-1, keepdim=True), pooled, self.no_pair.expand(B, -1))  # [B, D]
+            cand, pooled = pair_candidates(self.pair, self.no_pair, self.pair_index, g_shared, h_focal, lanes_f,
+                                           lane_valid)  # [B, L, D], [B, D]
             parts.append(pooled)
-            keys = torch.cat([tokens[:, :1], torch.where(lane_valid.unsqueeze(-1), cand, 0.0)], dim=1)  # [B, N, D]
+            keys = torch.cat([tokens[:, :1], cand], dim=1)  # [B, N, D]
         ctx = torch.cat(parts, dim=-1).unsqueeze(0).expand(H, B, -1)  # [H, B, 2D (+ D)]
         z = self.body(torch.cat([g_focal, ctx], dim=-1)) + self.mode_embed  # [H, B, D]
         # 2. lane choice per mode

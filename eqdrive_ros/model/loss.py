@@ -6,6 +6,13 @@ reg = beta * mean over supervised slots of ADE_h*;
 cls = (1 - beta) * mean over scenes with a supervised focal agent of CE(logits, h*_focal).
 Slots with an incomplete future are not supervised; garbage in their invalid steps never
 enters the loss (``torch.where``, NaN-safe).
+
+With the goal decoder (goal_decoder.py; ``out.goal`` carries the true focal future) three
+terms join, on scenes with a supervised focal agent (metres): the proposal scores learn
+the target q_j ~ exp(-d_j^2 / 2 sigma^2) of each proposal's distance to the true
+endpoint (cross-entropy, replacing the mode CE, weight 1 - beta); the refined proposals
+move towards it (sum_j q_j |pos_j - endpoint|) and the completion at the true endpoint
+follows the true future (ADE) -- both weighted inside the beta regression term.
 """
 
 from __future__ import annotations
@@ -16,7 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .config import EqDriveConfig
 from .eqdrive import EqDriveOutput
+from .goal_decoder import GoalOutput
 from .layers import safe_norm
 
 
@@ -32,14 +41,35 @@ class LossParts:
     supervised: Tensor | None = None  # [B, A] bool, slots that were supervised
 
 
+def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig) -> tuple[Tensor, Tensor, Tensor]:
+    """Proposal cross-entropy, offset and teacher-forced completion terms (metres), each a
+    mean over scenes weighted by ``focal_w`` [B]: scalars (ce, offset, teacher)."""
+    if goal.target is None or goal.teacher is None:
+        raise ValueError("the goal decoder was run without the true future (pass focal_future= in training)")
+    s = cfg.scale
+    end = goal.target[:, -1]  # [B, 2] model units, F
+    d2 = (goal.anchor - end[:, None]).square().sum(-1) * (s * s)  # [B, N] m^2
+    d2 = torch.where(goal.valid, d2, float("inf"))
+    logq = -(d2 - d2.amin(-1, keepdim=True)) / (2.0 * cfg.goal_target_sigma_m ** 2)
+    q = torch.softmax(logq, dim=-1)  # [B, N] target distribution (0 where invalid)
+    logp = torch.where(goal.valid, torch.log_softmax(goal.logits, dim=-1), 0.0)
+    ce = -(q * logp).sum(-1)  # [B]
+    off = (q * safe_norm(goal.pos - end[:, None], 1e-12, dim=-1)).sum(-1) * s  # [B]
+    teach = safe_norm(goal.teacher - goal.target, 1e-12, dim=-1).mean(-1) * s  # [B]
+    n = focal_w.sum().clamp_min(1.0)
+    return (ce * focal_w).sum() / n, (off * focal_w).sum() / n, (teach * focal_w).sum() / n
+
+
 def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: float,
-                 eps_sq: float = 1e-12, neighbour_weight: float = 1.0, winner: str = "ade") -> LossParts:
+                 eps_sq: float = 1e-12, neighbour_weight: float = 1.0, winner: str = "ade",
+                 cfg: EqDriveConfig | None = None) -> LossParts:
     """out.traj [B, A, H, T_out, 2], out.logits [B, H]; future [B, A, T_out, 2] metres in the
     input frame; future_mask [B, A, T_out] bool; ``eps_sq`` (m^2) clamps the squared
     displacement before the sqrt (finite gradient at a perfect prediction);
     ``neighbour_weight`` weighs slots 1.. against the focal slot in the regression mean;
     ``winner`` picks h* by ``"ade"`` (EqMotion / the paper) or ``"ade+fde"`` (the endpoint
-    counts twice: closer to what minFDE and the miss rate score)."""
+    counts twice: closer to what minFDE and the miss rate score); ``cfg`` (the model's) is
+    needed when ``out.goal`` is set (goal decoder in training)."""
     if winner not in WINNER_RULES:
         raise ValueError(f"unknown winner rule {winner!r}; choose one of {', '.join(WINNER_RULES)}")
     traj = out.traj
@@ -60,6 +90,13 @@ def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: 
     if neighbour_weight != 1.0:
         w = torch.cat([w[:, :1], w[:, 1:] * neighbour_weight], dim=1)
     reg = beta * (ade_best * w).sum() / w.sum().clamp_min(1.0)  # ade_best finite everywhere
+    if out.goal is not None:
+        if cfg is None:
+            raise ValueError("eqdrive_loss needs the model config (cfg=) for the goal decoder's terms")
+        goal_ce, off, teach = goal_terms(out.goal, focal_w, cfg)
+        reg = reg + beta * (cfg.goal_offset_weight * off + cfg.goal_teacher_weight * teach)
+        cls = (1.0 - beta) * goal_ce
+        return LossParts(total=reg + cls, reg=reg, cls=cls, best_mode=best, supervised=supervised)
     ce = F.cross_entropy(out.logits, best[:, 0], reduction="none")  # [B]
     cls = (1.0 - beta) * (ce * focal_w).sum() / focal_w.sum().clamp_min(1.0)
     return LossParts(total=reg + cls, reg=reg, cls=cls, best_mode=best, supervised=supervised)

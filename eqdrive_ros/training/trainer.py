@@ -8,6 +8,7 @@ on 200k scenes is far too slow for ~27k samples.
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import logging
@@ -23,7 +24,7 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from eqdrive_ros.inference import model_inputs, rank_modes, run_model
+from eqdrive_ros.inference import ModelInputs, model_inputs, rank_modes, run_model
 from eqdrive_ros.metrics import forecast_errors, summarize
 from eqdrive_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from eqdrive_ros.model.config import EqDriveConfig
@@ -63,6 +64,13 @@ class TrainConfig:
     winner: str = "ade"  # winner-takes-all mode: "ade" (paper) or "ade+fde" (model/loss.py)
     device: str = "auto"  # training/device.py: auto (CUDA when torch reports it), cpu, cuda, cuda:N
     amp: bool = False  # mixed precision (float16 autocast + gradient scaling); CUDA only
+    # exponential moving average of the weights (0 = off): validated, early-stopped and
+    # saved as best.pt instead of the raw weights (latest.pt keeps the raw ones to resume)
+    ema_decay: float = 0.0
+    # choice: mirror half of every batch (y -> -y of agents, lanes and futures): a
+    # reflected scene is a plausible scene with left-hand traffic, which doubles the
+    # geometry seen; off by default (measured in the model card)
+    mirror: bool = False
     model: dict[str, Any] = field(default_factory=dict)  # EqDriveConfig overrides
 
     def model_config(self) -> EqDriveConfig:
@@ -112,6 +120,10 @@ class Trainer:
             raise UsageError(f"amp (mixed precision) needs a CUDA device; this run is on {self.device}")
         seed_everything(cfg.seed)
         self.model = EqDrive(cfg.model_config()).to(self.device)
+        if not 0.0 <= cfg.ema_decay < 1.0:
+            raise UsageError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
+        self.ema = copy.deepcopy(self.model) if cfg.ema_decay > 0 else None
+        self.ema_steps = 0
         if self.ctx.enabled:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net: torch.nn.Module = DistributedDataParallel(self.model, device_ids=ids, find_unused_parameters=True)
@@ -152,14 +164,29 @@ class Trainer:
     def _extra(self, val: dict[str, float]) -> dict[str, Any]:
         return {"epoch": self.epoch, "val": val, "train_config": asdict(self.cfg)}
 
+    @property
+    def scored(self) -> EqDrive:
+        """The weights that are validated and saved as best.pt: the EMA when it is on."""
+        return self.ema if self.ema is not None else self.model
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        if self.ema is None:
+            return
+        self.ema_steps += 1
+        # the usual warm-up: early on the average follows the weights closely
+        decay = min(self.cfg.ema_decay, (1.0 + self.ema_steps) / (10.0 + self.ema_steps))
+        torch._foreach_lerp_(list(self.ema.parameters()), list(self.model.parameters()), 1.0 - decay)
+
     def save(self, val: dict[str, float], is_best: bool) -> None:
         if not self.ctx.is_main:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         save_checkpoint(self.out_dir / LATEST, self.model, self._extra(val))
         if is_best:
-            save_checkpoint(self.out_dir / BEST, self.model, self._extra(val))
+            save_checkpoint(self.out_dir / BEST, self.scored, self._extra(val))
         state = {
+            "ema": None if self.ema is None else self.ema.state_dict(), "ema_steps": self.ema_steps,
             "epoch": self.epoch, "best": self.best, "stale": self.stale, "history": self.history,
             "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(), "scaler": self.scaler.state_dict(),
             "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(),
@@ -184,6 +211,11 @@ class Trainer:
             self.scaler.load_state_dict(state["scaler"])
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
+        if self.ema is not None:
+            if state.get("ema") is None:
+                raise ValueError(f"{state_path} holds no weight average; resume without ema_decay or use a new --out")
+            self.ema.load_state_dict(state["ema"])
+            self.ema_steps = state["ema_steps"]
         self.epoch, self.best, self.stale = state["epoch"], state["best"], state["stale"]
         self.history = state["history"]
         return True
@@ -206,6 +238,20 @@ class Trainer:
         order = rng.permutation(len(self.train))
         return order[self.ctx.rank :: self.ctx.world_size][:per_rank]
 
+    def _mirrored(self, x: ModelInputs, step: int) -> ModelInputs:
+        """Half of the rows reflected about the x axis (new tensors: the inputs may be views
+        of the cache)."""
+        rng = np.random.default_rng((self.cfg.seed, self.epoch, step, self.ctx.rank))
+        flip = torch.from_numpy(rng.random(x.agents.shape[0]) < 0.5).to(x.agents.device)
+        sign = torch.ones(x.agents.shape[0], 2, dtype=x.agents.dtype, device=x.agents.device)
+        sign[:, 1] = torch.where(flip, -1.0, 1.0).to(sign.dtype)
+
+        def reflect(t: torch.Tensor) -> torch.Tensor:
+            return t * sign.view((t.shape[0],) + (1,) * (t.dim() - 2) + (2,))
+
+        return ModelInputs(reflect(x.agents), x.agent_mask, reflect(x.lanes), x.lane_mask, reflect(x.future),
+                           x.future_mask)
+
     def train_epoch(self, progress: bool) -> dict[str, float]:
         self.net.train()
         order = self._epoch_order()
@@ -216,13 +262,16 @@ class Trainer:
         for i in bar:
             rows = np.sort(order[i * bs : (i + 1) * bs])
             x = model_inputs(self.train.batch, rows).to(self.device)
+            if self.cfg.mirror:
+                x = self._mirrored(x, i)
             if not self.model.cfg.use_neighbours:  # ablation: neighbours are not predicted
                 x.future_mask = x.future_mask.clone()
                 x.future_mask[:, 1:] = False
             with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.cfg.amp):
-                out = self.net(x.agents, x.agent_mask, x.lanes, x.lane_mask)
+                out = self.net(x.agents, x.agent_mask, x.lanes, x.lane_mask, focal_future=x.future[:, 0])
                 parts = eqdrive_loss(out, x.future, x.future_mask, self.model.cfg.beta,
-                                     neighbour_weight=self.cfg.neighbour_loss_weight, winner=self.cfg.winner)
+                                     neighbour_weight=self.cfg.neighbour_loss_weight, winner=self.cfg.winner,
+                                     cfg=self.model.cfg)
             self.opt.zero_grad(set_to_none=True)
             self.scaler.scale(parts.total).backward()
             self.scaler.unscale_(self.opt)
@@ -230,6 +279,7 @@ class Trainer:
             self.scaler.step(self.opt)
             self.scaler.update()
             self.sched.step()
+            self._update_ema()
             totals["loss"] += float(parts.total.detach())
             totals["reg"] += float(parts.reg.detach())
             totals["cls"] += float(parts.cls.detach())
@@ -244,7 +294,7 @@ class Trainer:
         while self.epoch < self.cfg.epochs:
             t0 = time.perf_counter()
             tr = self.train_epoch(progress)
-            val = evaluate_model(self.model, self.val, self.cfg.eval_batch_size)
+            val = evaluate_model(self.scored, self.val, self.cfg.eval_batch_size)
             self.epoch += 1
             is_best = val["minFDE"] < self.best
             if is_best:

@@ -1,0 +1,230 @@
+"""Goal decoder: the focal agent's H futures from endpoint proposals, in frame F.
+
+An alternative to :mod:`lane_decoder` (``EqDriveConfig.goal_decoder``), in the spirit of
+TNT / DenseTNT: instead of regressing H trajectories and hoping that one lands near the
+true endpoint, score a dense set of endpoint proposals, pick H of them that cover the
+probability mass, then complete a trajectory to each. Frame F rotates and translates
+with the scene, so everything here is equivariant by construction (as lane_decoder.py).
+
+Shapes: B scenes, L candidates of K points, P lane proposals per candidate, G grid
+proposals, N = L * P + G proposals, H modes, T = T_out steps, E = goal_hidden.
+
+1. proposals [B, N, 2] in F (model units): every ``goal_lane_stride``-th point of every
+   candidate from the agent's projection on (P per candidate), plus a fixed grid in F
+   (``goal_grid_*``: endpoints off every candidate -- lane changes into lanes that start
+   later, parking, lanes missing from the map);
+2. per proposal a feature [xy; tangent; arc length; xy - constant-velocity endpoint;
+   is-lane], its candidate's pairing with the focal state (lane_pairing.py, a learned
+   vector for grid proposals) and the scene context [G in F; h; m; pooled pairs] go
+   through one MLP (the first layer split by input, so the context is embedded once per
+   scene) -> a score and an offset [B, N, 3]: refined proposal = proposal + offset;
+3. selection (no gradient): among the ``goal_select_pool`` most likely proposals, H times
+   the one whose ``goal_cover_m`` disc holds the most remaining probability (greedy
+   coverage: the miss rate rewards covering, not the mode); at inference then
+   ``goal_select_refine`` rounds that move each choice in turn to where the expected cost
+   of the nearest choice -- distance + ``goal_select_miss_cost_m`` for a miss -- is least
+   (minFDE and the miss rate together); a choice's probability is the mass it covers;
+4. completion [H, B, T, 2]: a quadratic Bezier from the agent (its constant velocity as
+   the start tangent) to the refined goal, plus a residual MLP of [context; goal; velocity].
+   In training the true endpoint is completed too (teacher forcing, TNT) and the proposal
+   scores learn a Gaussian-smoothed target around it (model/loss.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .config import EqDriveConfig
+from .lane_pairing import LanePairing
+
+GOAL_FEATURES = 8  # per proposal: xy, tangent, arc length, xy - CV endpoint, is-lane
+
+
+@dataclass
+class GoalOutput:
+    """What the loss needs from the goal decoder (frame F, model units)."""
+
+    logits: Tensor  # [B, N] proposal scores (-inf where invalid)
+    anchor: Tensor  # [B, N, 2] proposals
+    pos: Tensor  # [B, N, 2] refined proposals (anchor + offset)
+    valid: Tensor  # [B, N] bool
+    teacher: Tensor | None = None  # [B, T, 2] completion at the true endpoint (training)
+    target: Tensor | None = None  # [B, T, 2] the true future (training)
+
+
+def grid_proposals(cfg: EqDriveConfig) -> Tensor:
+    """The fixed proposal grid in F, model units: [G, 2]."""
+    xs = torch.arange(cfg.goal_grid_x_min_m, cfg.goal_grid_x_max_m + 1e-6, cfg.goal_grid_step_m)
+    half = cfg.goal_grid_half_width_m
+    ys = torch.arange(-half, half + 1e-6, cfg.goal_grid_step_m)
+    gx, gy = torch.meshgrid(xs, ys, indexing="ij")
+    return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1) / cfg.scale
+
+
+def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
+                 refine: int = 0, miss_cost: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Greedy coverage: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num] into N
+    and the probability mass each choice covers [B, num] (descending). Among the ``pool``
+    most likely proposals, repeatedly take the one whose disc of ``radius`` (pos units)
+    holds the most remaining mass, then remove that mass. ``refine`` rounds then move each
+    choice in turn to where it covers the most mass the others leave (never less than
+    before) or, with ``miss_cost`` > 0 (pos units), to where the expected cost of the
+    nearest choice, distance + miss_cost if farther than ``radius``, is least (a blend of
+    minFDE and the miss rate). Without gradient."""
+    with torch.no_grad():
+        B, N = prob.shape
+        m = min(pool, N)
+        p, top = prob.topk(m, dim=-1)  # [B, M] descending
+        pts = pos.gather(1, top.unsqueeze(-1).expand(B, m, 2))  # [B, M, 2]
+        d2 = (pts.unsqueeze(2) - pts.unsqueeze(1)).square().sum(-1)  # [B, M, M]
+        near = (d2 <= radius * radius).to(p.dtype)
+        rows = torch.arange(B, device=prob.device)
+        tie = p * 1e-6  # ties (nothing left to cover) go to the most likely proposal not taken
+        left = p.clone()
+        taken = torch.zeros(B, m, dtype=torch.bool, device=prob.device)
+        picks = []
+        for _ in range(min(num, m)):
+            cover = torch.matmul(near, left.unsqueeze(-1)).squeeze(-1)  # [B, M]
+            j = (cover.masked_fill(taken, -1.0) + tie).argmax(-1)  # [B]
+            picks.append(j)
+            taken[rows, j] = True
+            left = left * (1.0 - near[rows, j])
+        J = torch.stack(picks, dim=-1)  # [B, H'] indices into the pool
+        if miss_cost > 0:  # refine by the expected cost d + miss_cost * [d > radius] of the nearest choice
+            dist = d2.clamp_min(0.0).sqrt()
+            cost = dist + miss_cost * (1.0 - near)  # [B, M (choice), M (proposal)]
+        for _ in range(refine):
+            for k in range(J.shape[1]):
+                others = torch.cat([J[:, :k], J[:, k + 1:]], dim=1)  # [B, H' - 1]
+                busy = torch.zeros_like(taken).scatter_(1, others, True)
+                if miss_cost > 0:
+                    best_other = cost.gather(1, others.unsqueeze(-1).expand(-1, -1, m)).amin(1) if others.shape[1] \
+                        else torch.full_like(p, float("inf"))  # [B, M]
+                    gain = -(torch.minimum(cost, best_other.unsqueeze(1)) * p.unsqueeze(1)).sum(-1)  # [B, M]
+                else:  # coverage: the mass the others leave
+                    covered = near.gather(1, others.unsqueeze(-1).expand(-1, -1, m)).amax(1) if others.shape[1] \
+                        else torch.zeros_like(p)  # [B, M]
+                    gain = torch.matmul(near, (p * (1.0 - covered)).unsqueeze(-1)).squeeze(-1)
+                J[:, k] = (gain.masked_fill(busy, -float("inf")) + tie).argmax(-1)
+        # each proposal's mass goes to the first choice covering it; choices by mass, descending
+        left = p.clone()
+        masses = []
+        for k in range(J.shape[1]):
+            reach = near[rows, J[:, k]]  # [B, M]
+            masses.append((left * reach).sum(-1))
+            left = left * (1.0 - reach)
+        mass = torch.stack(masses, dim=-1)
+        mass, order = mass.sort(dim=-1, descending=True, stable=True)
+        idx = top.gather(1, J.gather(1, order))
+        if idx.shape[1] < num:  # fewer proposals than modes: repeat the last
+            pad = num - idx.shape[1]
+            idx = torch.cat([idx, idx[:, -1:].expand(B, pad)], dim=1)
+            mass = torch.cat([mass, mass.new_zeros(B, pad)], dim=1)
+        return idx, mass
+
+
+class GoalDecoder(nn.Module):
+    def __init__(self, cfg: EqDriveConfig) -> None:
+        super().__init__()
+        H, D, C, T, E = cfg.num_modes, cfg.hidden, cfg.channels, cfg.t_out, cfg.goal_hidden
+        self.H, self.T = H, T
+        self.cfg = cfg
+        index = torch.arange(cfg.lane_origin_index, cfg.lane_points, cfg.goal_lane_stride)  # [P]
+        self.register_buffer("lane_index", index, persistent=False)
+        self.register_buffer("lane_next", (index + 1).clamp(max=cfg.lane_points - 1), persistent=False)
+        self.register_buffer("lane_prev", (index - 1).clamp(min=0), persistent=False)
+        arc = (index - cfg.lane_origin_index).float() * (cfg.lane_spacing_m / cfg.scale)  # model units
+        self.register_buffer("lane_arc", arc, persistent=False)  # [P]
+        self.register_buffer("grid", grid_proposals(cfg), persistent=False)  # [G, 2]
+        self.pairing = LanePairing(cfg)
+        n_ctx = 2 * C + 3 * D  # G in F, h, m, pooled pairs
+        self.context = nn.Sequential(nn.Linear(n_ctx, E), nn.ReLU(), nn.Dropout(cfg.dropout), nn.Linear(E, E))
+        self.goal_in = nn.Linear(GOAL_FEATURES, E, bias=False)
+        self.lane_in = nn.Linear(D, E, bias=False)
+        # choice: also the candidate's lane token (map_encoder.py: it has seen the other candidates)
+        self.token_in = nn.Linear(D, E, bias=False) if cfg.goal_lane_tokens else None
+        self.grid_lane = nn.Parameter(torch.randn(D) * (D ** -0.5))  # "no candidate" for grid proposals
+        self.score = nn.Sequential(nn.ReLU(), nn.Linear(E, E), nn.ReLU(), nn.Linear(E, 3))
+        self.complete = nn.Sequential(nn.Linear(E + 4, E), nn.ReLU(), nn.Linear(E, E), nn.ReLU(), nn.Linear(E, 2 * T))
+        with torch.no_grad():  # offsets (score rows 1:) and completion residuals start near zero
+            self.score[-1].weight[1:].mul_(cfg.decoder_out_gain)
+            self.complete[-1].weight.mul_(cfg.decoder_out_gain)
+            self.score[-1].bias.zero_()
+            self.complete[-1].bias.zero_()
+        tau = torch.arange(1, T + 1, dtype=torch.float32) / T
+        self.register_buffer("tau", tau, persistent=False)  # [T]
+
+    def complete_to(self, ctx: Tensor, goal: Tensor, vel: Tensor) -> Tensor:
+        """ctx [..., B, E], goal [..., B, 2], vel [B, 2] (F, per step) -> [..., B, T, 2]."""
+        T = self.T
+        v = vel.expand(goal.shape)
+        ctrl = v * (T / 2.0)  # Bezier control point: start tangent = velocity
+        tau = self.tau.to(goal.dtype).view(-1, 1)  # [T, 1]
+        anchor = (2.0 * tau * (1.0 - tau)) * ctrl.unsqueeze(-2) + (tau * tau) * goal.unsqueeze(-2)
+        res = self.complete(torch.cat([ctx.expand(goal.shape[:-1] + ctx.shape[-1:]), goal, v], dim=-1))
+        return anchor + res.view(goal.shape[:-1] + (2, T)).transpose(-1, -2)
+
+    def forward(self, g_shared: Tensor, h_focal: Tensor, m_focal: Tensor, lanes_f: Tensor, lane_valid: Tensor,
+                vel: Tensor, target: Tensor | None = None, tokens: Tensor | None = None
+                ) -> tuple[Tensor, Tensor, GoalOutput]:
+        """g_shared [B, 2C] focal G in F; h_focal, m_focal [B, D]; lanes_f [B, L, K, 2] in F
+        (invalid ones zeroed); lane_valid [B, L]; vel [B, 2] focal constant velocity in F
+        (model units per step); target [B, T, 2] the true future in F or None (training:
+        its endpoint is completed too); tokens [B, 1 + L, D] the lane tokens (read with
+        ``goal_lane_tokens``).
+        Returns trajectories [H, B, T, 2] in F, mode logits [B, H] and the GoalOutput."""
+        cfg, H, T = self.cfg, self.H, self.T
+        B = lanes_f.shape[0]
+        cand, pooled = self.pairing(g_shared, h_focal, lanes_f, lane_valid)  # [B, L, D], [B, D]
+        ctx = self.context(torch.cat([g_shared, h_focal, m_focal, pooled], dim=-1))  # [B, E]
+        L, K = lanes_f.shape[1:3]
+        P, G, E = self.lane_index.numel(), self.grid.shape[0], ctx.shape[-1]
+        cv_end = vel * T  # [B, 2]
+        # lane proposals: every goal_lane_stride-th point of each candidate from the projection on
+        pts = lanes_f[:, :, self.lane_index]  # [B, L, P, 2]
+        # only valid candidates are scored (3.3 of L = 10 on average): flat rows r of B * L
+        r = lane_valid.reshape(-1).nonzero().squeeze(1)  # [V]
+        b = r // L
+        lanes_v = lanes_f.reshape(B * L, K, 2)[r]  # [V, K, 2]
+        pts_v = lanes_v[:, self.lane_index]  # [V, P, 2]
+        tan = lanes_v[:, self.lane_next] - lanes_v[:, self.lane_prev]
+        tan = tan / tan.norm(dim=-1, keepdim=True).clamp_min(cfg.eps_direction)  # [V, P, 2] unit
+        V = r.shape[0]
+        feat_l = torch.cat([pts_v, tan, self.lane_arc.to(pts.dtype).view(1, P, 1).expand(V, P, 1),
+                            pts_v - cv_end[b].unsqueeze(1), pts.new_ones(V, P, 1)], dim=-1)  # [V, P, 8]
+        grid = self.grid.to(pts.dtype)  # [G, 2]
+        feat_g = torch.cat([grid.expand(B, G, 2), pts.new_zeros(B, G, 3), grid - cv_end.unsqueeze(1),
+                            pts.new_zeros(B, G, 1)], dim=-1)  # [B, G, 8]
+        lane_e = self.lane_in(cand)  # [B, L, E]
+        if self.token_in is not None:
+            if tokens is None:
+                raise ValueError("goal_lane_tokens needs the lane tokens")
+            lane_e = lane_e + self.token_in(tokens[:, 1:])
+        hid_l = self.goal_in(feat_l) + (lane_e.reshape(B * L, E)[r] + ctx[b]).unsqueeze(1)  # [V, P, E]
+        hid_g = self.goal_in(feat_g) + (self.lane_in(self.grid_lane) + ctx).unsqueeze(1)  # [B, G, E]
+        out = self.score(torch.cat([hid_l.reshape(V * P, E), hid_g.reshape(B * G, E)]))  # [V P + B G, 3]
+        out_l, out_g = out[: V * P].view(V, P, 3), out[V * P:].view(B, G, 3)
+        # back to [B, N] (N = L P + G; invalid candidates: -inf scores, no offset)
+        logit_l = pts.new_full((B * L, P), float("-inf")).index_put((r,), out_l[..., 0]).view(B, L * P)
+        off_l = pts.new_zeros(B * L, P, 2).index_put((r,), out_l[..., 1:]).view(B, L * P, 2)
+        logits = torch.cat([logit_l, out_g[..., 0]], dim=1)  # [B, N]
+        pos = torch.cat([pts.reshape(B, L * P, 2), grid.expand(B, G, 2)], dim=1)  # [B, N, 2]
+        refined = pos + torch.cat([off_l, out_g[..., 1:]], dim=1)
+        valid = torch.cat([lane_valid.unsqueeze(-1).expand(B, L, P).reshape(B, L * P),
+                           lane_valid.new_ones(B, G)], dim=1)  # [B, N]
+        prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
+        # training: plain greedy coverage (the winner-takes-all term trains the completion of
+        # what it picks); inference: refined as configured
+        refine = 0 if self.training else cfg.goal_select_refine
+        idx, mass = select_goals(prob, refined, H, cfg.goal_select_pool, cfg.goal_cover_m / cfg.scale,
+                                 refine, cfg.goal_select_miss_cost_m / cfg.scale)
+        goals = refined.gather(1, idx.unsqueeze(-1).expand(B, H, 2)).transpose(0, 1)  # [H, B, 2]
+        traj = self.complete_to(ctx, goals, vel)  # [H, B, T, 2]
+        mode_logits = torch.log(mass.clamp_min(cfg.goal_min_mass))  # [B, H]
+        teacher = self.complete_to(ctx, target[:, -1], vel) if target is not None else None
+        return traj, mode_logits, GoalOutput(logits=logits, anchor=pos, pos=refined, valid=valid, teacher=teacher,
+                                             target=target)
+

@@ -1,0 +1,168 @@
+"""The goal decoder (model/goal_decoder.py): greedy coverage selection, its loss terms,
+completion to the chosen goals, and learning on a small batch (real forward passes).
+Symmetry and mask tests run for both focal decoders in test_model_symmetry.py and
+test_model_behaviour.py."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from eqdrive_ros.model import EqDrive, EqDriveConfig, eqdrive_loss
+from eqdrive_ros.model.goal_decoder import GoalOutput, grid_proposals, select_goals
+from eqdrive_ros.model.loss import goal_terms
+
+from test_model_behaviour import synthetic_batch
+from test_model_symmetry import make_model, random_scene
+
+
+def test_select_goals_greedy_coverage() -> None:
+    prob = torch.tensor([[0.30, 0.25, 0.20, 0.15, 0.10]])
+    pos = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [10.0, 0.0], [20.0, 0.0], [10.5, 0.0]]])
+    idx, mass = select_goals(prob, pos, num=6, pool=64, radius=2.0)
+    # (0, 0) and (1, 0) both cover 0.55: the likelier wins; then the pair at 10 m (0.30),
+    # then 20 m (0.15); nothing is left: the likeliest remaining, then padding
+    assert idx[0].tolist() == [0, 2, 3, 1, 4, 4]
+    assert mass[0].tolist() == pytest.approx([0.55, 0.30, 0.15, 0.0, 0.0, 0.0])
+    # the pool limits what can be chosen (and covered)
+    idx, mass = select_goals(prob, pos, num=2, pool=2, radius=2.0)
+    assert idx[0].tolist() == [0, 1] and mass[0].tolist() == pytest.approx([0.55, 0.0])
+
+
+def test_refinement_fixes_a_greedy_choice() -> None:
+    # on a line, radius 1: greedy takes x = 3 first (0.60) and then covers only 0.24 more;
+    # moving the first choice to x = 2 covers everything
+    x = torch.tensor([3.0, 5.0, 4.0, 1.0, 2.0, 6.0])
+    prob = torch.tensor([[5.0, 4.0, 5.0, 4.0, 5.0, 2.0]]) / 25.0
+    pos = torch.stack([x, torch.zeros(6)], dim=-1).unsqueeze(0)
+    idx, mass = select_goals(prob, pos, num=2, pool=64, radius=1.0)
+    assert idx[0].tolist() == [0, 1] and mass[0].tolist() == pytest.approx([0.60, 0.24])
+    idx, mass = select_goals(prob, pos, num=2, pool=64, radius=1.0, refine=1)
+    assert idx[0].tolist() == [4, 1] and mass[0].tolist() == pytest.approx([0.56, 0.44])
+
+
+def test_refinement_by_expected_cost_never_costs_more() -> None:
+    g = torch.Generator().manual_seed(3)
+    prob = torch.rand(64, 40, generator=g) ** 4
+    prob = prob / prob.sum(-1, keepdim=True)
+    pos = torch.randn(64, 40, 2, generator=g) * 3.0
+
+    def expected_cost(idx: torch.Tensor, miss: float, radius: float) -> torch.Tensor:
+        d = (pos.unsqueeze(2) - pos.gather(1, idx.unsqueeze(-1).expand(-1, -1, 2)).unsqueeze(1)).norm(dim=-1)
+        return (prob * (d + miss * (d > radius)).amin(-1)).sum(-1)  # [B]
+
+    greedy, _ = select_goals(prob, pos, num=6, pool=40, radius=2.0)
+    refined, mass = select_goals(prob, pos, num=6, pool=40, radius=2.0, refine=2, miss_cost=4.0)
+    before, after = expected_cost(greedy, 4.0, 2.0), expected_cost(refined, 4.0, 2.0)
+    assert (after <= before + 1e-6).all() and (after < before - 1e-3).any()
+    assert (mass[:, :-1] >= mass[:, 1:]).all() and (mass.sum(-1) <= 1.0 + 1e-6).all()
+    assert all(len(set(row.tolist())) == 6 for row in refined)
+
+
+def test_grid_proposals_cover_the_configured_area() -> None:
+    cfg = EqDriveConfig(goal_decoder=True)
+    g = grid_proposals(cfg) * cfg.scale
+    assert g[:, 0].min().item() == pytest.approx(cfg.goal_grid_x_min_m)
+    assert g[:, 0].max().item() == pytest.approx(cfg.goal_grid_x_max_m)
+    assert g[:, 1].abs().max().item() == pytest.approx(cfg.goal_grid_half_width_m)
+    assert len(g) == len(torch.unique(g, dim=0))
+
+
+def test_goal_loss_terms() -> None:
+    cfg = EqDriveConfig(goal_decoder=True, goal_target_sigma_m=0.01)
+    s = cfg.scale
+    anchor = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]]) / s  # [1, 3, 2]
+    logits = torch.tensor([[0.0, 1.0, float("-inf")]])
+    valid = torch.tensor([[True, True, False]])
+    target = torch.zeros(1, 30, 2)
+    target[0, -1] = torch.tensor([1.0, 0.0]) / s  # the endpoint is proposal 1
+    pos = anchor.clone()
+    pos[0, 1] += torch.tensor([0.0, 0.5]) / s  # refined 0.5 m off the endpoint
+    teacher = target + torch.tensor([0.0, 0.3]) / s  # 0.3 m off at every step
+    ce, off, teach = goal_terms(GoalOutput(logits, anchor, pos, valid, teacher, target), torch.ones(1), cfg)
+    assert ce.item() == pytest.approx(-math.log(math.e / (1 + math.e)), rel=1e-5)
+    assert off.item() == pytest.approx(0.5, rel=1e-4)
+    assert teach.item() == pytest.approx(0.3, rel=1e-4)
+    # an unsupervised scene contributes nothing
+    ce0, off0, teach0 = goal_terms(GoalOutput(logits, anchor, pos, valid, teacher, target), torch.zeros(1), cfg)
+    assert ce0.item() == off0.item() == teach0.item() == 0.0
+    with pytest.raises(ValueError, match="true future"):
+        goal_terms(GoalOutput(logits, anchor, pos, valid), torch.ones(1), cfg)
+
+
+def test_modes_end_at_the_selected_goals() -> None:
+    model = make_model(torch.float64, goal_decoder=True)
+    with torch.no_grad():  # no completion residual: the Bezier ends at the refined goal
+        model.goal_decoder.complete[-1].weight.zero_()
+        model.goal_decoder.complete[-1].bias.zero_()
+    agents, mask, lanes, lane_mask = random_scene(seed=21)
+    with torch.no_grad():
+        out = model(agents, mask, lanes, lane_mask)
+    goal = out.goal
+    assert goal is not None and goal.teacher is None
+    ends = out.traj[:, 0, :, -1] - agents[:, :1, -1]  # [B, H, 2] metres from the focal agent
+    # frame F is centred on the focal agent: every mode ends at the distance of one of the
+    # refined proposals, and (rotation aside) the modes are these proposals
+    radius = goal.pos.norm(dim=-1) * model.cfg.scale  # [B, N]
+    gap = (ends.norm(dim=-1)[..., None] - radius[:, None]).abs().amin(-1)  # [B, H]
+    assert gap.max().item() < 1e-9
+    B = ends.shape[0]
+    probs = out.probs
+    assert torch.allclose(probs.sum(-1), torch.ones(B, dtype=probs.dtype))
+    assert (probs[:, :-1] >= probs[:, 1:] - 1e-12).all(), "modes come in the order of covered mass"
+    # the chosen proposals' spread: distinct modes end at least a little apart
+    d = (ends[:, :, None] - ends[:, None]).norm(dim=-1) + torch.eye(ends.shape[1], dtype=ends.dtype) * 1e9
+    assert (d.amin((-1, -2)) > 1e-6).all()
+
+
+def test_goal_decoder_needs_the_map_and_the_future_in_training() -> None:
+    with pytest.raises(ValueError, match="use_map"):
+        EqDriveConfig(goal_decoder=True, use_map=False)
+    model = make_model(torch.float32, goal_decoder=True)
+    agents, mask, lanes, lane_mask, future, fmask = synthetic_batch(n=2)
+    out = model(agents, mask, lanes, lane_mask)
+    with pytest.raises(ValueError, match="cfg="):
+        eqdrive_loss(out, future, fmask, 0.5)
+    with pytest.raises(ValueError, match="true future"):
+        eqdrive_loss(out, future, fmask, 0.5, cfg=model.cfg)
+    # garbage in an unsupervised focal future does not reach the loss
+    bad = future.clone()
+    bad[0, 0, 5] = float("nan")
+    fm = fmask.clone()
+    fm[0, 0, 5] = False
+    model.train()
+    parts = eqdrive_loss(model(agents, mask, lanes, lane_mask, focal_future=bad[:, 0]), bad, fm, 0.5, cfg=model.cfg)
+    parts.total.backward()
+    assert torch.isfinite(parts.total)
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_goal_decoder_overfits_a_small_batch() -> None:
+    torch.manual_seed(0)
+    cfg = EqDriveConfig(dropout=0.0, goal_decoder=True)
+    model = EqDrive(cfg)
+    agents, mask, lanes, lane_mask, future, fmask = synthetic_batch()
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+
+    def min_fde() -> float:
+        model.eval()
+        with torch.no_grad():
+            ends = model(agents, mask, lanes, lane_mask).traj[:, 0, :, -1]
+        model.train()
+        return (ends - future[:, 0, None, -1]).norm(dim=-1).amin(-1).mean().item()
+
+    before = min_fde()
+    losses = []
+    for _ in range(150):
+        opt.zero_grad()
+        out = model(agents, mask, lanes, lane_mask, focal_future=future[:, 0])
+        parts = eqdrive_loss(out, future, fmask, cfg.beta, cfg=cfg)
+        parts.total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses.append(parts.total.item())
+    assert min(losses[-10:]) < 0.5 * losses[0], (losses[0], losses[-10:])
+    after = min_fde()
+    assert after < 0.5 * before, (before, after)
