@@ -11,6 +11,9 @@ probability p / N. Choosing H from the pool (shapes: B scenes, P = N*H pooled mo
 * ``"nms"``: the same greedy order, but absorbed modes are dropped (endpoint NMS),
   measured here as worse for minFDE (DESIGN §3); kept to compare.
 
+* ``"heatmap"``: goal-decoder members only: their proposal heatmaps are averaged and
+  the modes chosen from them (model/goal_ensemble.py), not from the finished modes.
+
 Latency is N forward passes (the members run one after another on the CPU).
 """
 
@@ -24,7 +27,8 @@ import numpy as np
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.inference import Forecast, Forecaster, rank_modes
 
-SELECTIONS = ("merge", "nms")
+SELECTIONS = ("merge", "nms", "heatmap")
+MODE_SELECTIONS = ("merge", "nms")  # what select_modes does; "heatmap" happens in the model
 DEFAULT_RADIUS_M = 2.0
 
 
@@ -32,8 +36,8 @@ def select_modes(traj: np.ndarray, probs: np.ndarray, count: int, radius_m: floa
                  method: str = "merge") -> tuple[np.ndarray, np.ndarray]:
     """traj [B, P, T, 2], probs [B, P] (rows sum to 1) -> ([B, count, T, 2], [B, count]),
     ranked by probability. Greedy, vectorised over B (a loop over the ``count`` picks)."""
-    if method not in SELECTIONS:
-        raise ValueError(f"unknown mode selection {method!r}; choose one of {', '.join(SELECTIONS)}")
+    if method not in MODE_SELECTIONS:
+        raise ValueError(f"unknown mode selection {method!r}; choose one of {', '.join(MODE_SELECTIONS)}")
     B, P, T, _ = traj.shape
     if P < count:
         raise ValueError(f"{P} pooled modes cannot give {count}")
@@ -77,6 +81,13 @@ class EnsembleForecaster:
     def __init__(self, members: Sequence[Forecaster], radius_m: float = DEFAULT_RADIUS_M, method: str = "merge"):
         if not members:
             raise ValueError("an ensemble needs at least one member")
+        if method not in SELECTIONS:
+            raise ValueError(f"unknown ensemble selection {method!r}; choose one of {', '.join(SELECTIONS)}")
+        if len({(m.model.cfg.num_lanes, m.model.cfg.lane_points, m.model.cfg.num_agents) for m in members}) > 1:
+            raise ValueError("ensemble members must share num_agents, num_lanes and lane_points")
+        if method == "heatmap" and len(members) > 1:  # one forecaster over the heatmap-averaging model
+            from eqdrive_ros.model.goal_ensemble import GoalEnsemble
+            members = [Forecaster(GoalEnsemble([m.model for m in members]), members[0].max_batch)]
         self.members = list(members)
         self.model = self.members[0].model  # config of the first member (sizes, t_out)
         self.radius_m = radius_m

@@ -59,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "ensemble whose modes are chosen from the pooled modes of every member")
     p.add_argument("--ensemble-select", choices=SELECTIONS, default="merge",
                    help="how an ensemble's pooled modes are reduced to H (default merge: greedy by "
-                        "probability, absorbing modes whose endpoints are within --ensemble-radius)")
+                        "probability, absorbing modes whose endpoints are within --ensemble-radius; "
+                        "heatmap: goal-decoder members' proposal heatmaps averaged, modes chosen from them)")
     p.add_argument("--ensemble-radius", type=float, default=DEFAULT_RADIUS_M, metavar="M",
                    help=f"endpoint radius of the ensemble mode selection (default {DEFAULT_RADIUS_M} m)")
     p.add_argument("--no-model", action="store_true", help="score the baselines only")
@@ -119,10 +120,10 @@ def _run(args: argparse.Namespace) -> int:
         if len(paths) == 1:
             forecaster = Forecaster.from_checkpoint(paths[0])
         else:
-            forecaster = EnsembleForecaster.from_checkpoints(paths, args.ensemble_radius, args.ensemble_select)
-            if len({(m.model.cfg.num_lanes, m.model.cfg.lane_points, m.model.cfg.num_agents)
-                    for m in forecaster.members}) > 1:
-                raise UsageError("ensemble members must share num_agents, num_lanes and lane_points")
+            try:
+                forecaster = EnsembleForecaster.from_checkpoints(paths, args.ensemble_radius, args.ensemble_select)
+            except ValueError as exc:  # members that do not fit together
+                raise UsageError(str(exc)) from None
         for member in getattr(forecaster, "members", [forecaster]):
             member.model.to(device)
         path = ", ".join(str(p) for p in paths)

@@ -53,3 +53,49 @@ def test_never_fewer_modes_than_asked() -> None:
         assert t.shape == (2, 6, 30, 2) and np.allclose(p.sum(1), 1.0) and (p > 0).all()
     with pytest.raises(ValueError, match="cannot give"):
         select_modes(traj[:, :4], probs[:, :4], 6)
+
+
+# --- heatmap averaging (goal-decoder members) -------------------------------------------
+
+def test_heatmap_ensemble_of_one_model_twice_is_that_model() -> None:
+    """Two copies of one goal model: the averaged heatmap is the model's own, so the
+    ensemble chooses and completes exactly the model's modes."""
+    import torch
+
+    from eqdrive_ros.model.goal_ensemble import GoalEnsemble
+    from test_model_symmetry import make_model, random_scene
+
+    model = make_model(torch.float64, goal_decoder=True, goal_select_refine=2, goal_select_miss_cost_m=4.0)
+    scene = random_scene(seed=31)
+    with torch.no_grad():
+        single = model(*scene)
+        both = GoalEnsemble([model, model]).eval()(*scene)
+    assert (both.traj[:, 0] - single.traj[:, 0]).abs().amax().item() < 1e-9
+    assert (both.probs - single.probs).abs().amax().item() < 1e-9
+    assert torch.equal(both.traj[:, 1:], single.traj[:, 1:])  # neighbours: the first member's
+
+
+def test_heatmap_ensemble_changes_with_a_second_model_and_refuses_other_decoders() -> None:
+    import torch
+
+    from eqdrive_ros.ensemble import EnsembleForecaster
+    from eqdrive_ros.inference import Forecaster
+    from eqdrive_ros.model.goal_ensemble import GoalEnsemble
+    from test_model_symmetry import make_model, random_scene
+
+    a = make_model(torch.float64, goal_decoder=True)
+    torch.manual_seed(5)
+    from eqdrive_ros.model import EqDrive, EqDriveConfig
+    b = EqDrive(EqDriveConfig(goal_decoder=True)).double().eval()
+    scene = random_scene(seed=32)
+    with torch.no_grad():
+        out = GoalEnsemble([a, b]).eval()(*scene)
+        alone = a(*scene)
+    assert torch.isfinite(out.traj).all() and torch.allclose(out.probs.sum(-1), torch.ones(3, dtype=out.probs.dtype))
+    assert (out.traj[:, 0] - alone.traj[:, 0]).abs().amax().item() > 1e-3
+    with pytest.raises(ValueError, match="no goal decoder"):
+        GoalEnsemble([a, make_model(torch.float64)])
+    fc = EnsembleForecaster([Forecaster(a), Forecaster(b)], method="heatmap")
+    assert len(fc.members) == 1 and isinstance(fc.members[0].model, GoalEnsemble)
+    with pytest.raises(ValueError, match="selection"):
+        EnsembleForecaster([Forecaster(a)], method="vote")

@@ -92,6 +92,7 @@ class EqDriveConfig:
     goal_decoder: bool = False
     goal_hidden: int = 64  # width of the proposal-scoring and completion MLPs
     goal_lane_tokens: bool = False  # choice: proposals also read their candidate's lane token
+    goal_max_candidates: int = 0  # inference only, > 0: only the first candidates propose goals (node cost)
     goal_lane_stride: int = 2  # every 2nd candidate point (2 m) from the projection on is a proposal
     goal_grid_x_min_m: float = -4.0  # fixed proposal grid in frame F (metres): x from ...
     goal_grid_x_max_m: float = 84.0  # ... to this (along the heading)
@@ -102,6 +103,7 @@ class EqDriveConfig:
     goal_select_temperature: float = 1.0  # selection sees softmax(scores / T) (inference-time choice)
     goal_select_refine: int = 0  # inference only: rounds that move each greedy choice (goal_decoder.py)
     goal_select_miss_cost_m: float = 0.0  # > 0: refine by E[distance + this if a miss] instead of coverage
+    goal_select_moves: int = 32  # refinement moves a choice to one of this many likeliest proposals
     goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
     goal_target_sigma_m: float = 1.0  # Gaussian smoothing of the proposal target (metres)
     goal_offset_weight: float = 1.0  # loss weight of the refined proposals' distance to the endpoint
@@ -120,14 +122,14 @@ class EqDriveConfig:
             "num_relations", "edge_hidden", "relation_hidden", "head_edge_hidden", "head_relation_hidden",
             "head_node_hidden", "node_hidden", "map_heads", "map_embed_hidden", "lane_token_stride",
             "prob_hidden", "pattern_hidden", "cv_window", "heading_window", "goal_hidden", "goal_lane_stride",
-            "goal_select_pool",
+            "goal_select_pool", "goal_select_moves",
         )
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"EqDriveConfig.{name} must be a positive int, got {value!r}")
         for name in ("num_lanes", "num_shared_layers", "num_head_layers", "decoder_layers", "map_layers", "map_ffn",
-                     "goal_select_refine"):
+                     "goal_select_refine", "goal_max_candidates"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"EqDriveConfig.{name} must be a non-negative int, got {value!r}")

@@ -17,8 +17,12 @@ D = hidden, C = channels, M group axis = 1 (shared) or H (heads)):
 5. relation categories c [B, A, A, K_rel] (once).
 6. shared feature layers (M = 1), then per-mode feature layers (M = H, batched).
 7. per-mode decoders (batched) -> inverse DCT -> + constant-velocity extrapolation
-   (``cv_residual``) -> * scale + o.
-8. probability head on the detached focal trajectories in F.
+   (``cv_residual``) -> * scale + o; the focal agent instead through one of the focal
+   decoders in frame F: the goal decoder (``goal_decoder``: endpoint proposals on its
+   lane candidates, chosen to cover the probability, completed; goal_decoder.py) or
+   the lane decoder (``lane_decoder``: soft lane choice + progress; lane_decoder.py).
+8. probability head on the detached focal trajectories in F (the goal decoder's modes
+   carry the probability mass they cover instead).
 
 ``profile_sections = True`` labels these stages for torch.profiler (bench/bench_model.py).
 Performance notes (2-core CPU, DESIGN §6): see layers.py / feature_layer.py.
@@ -53,6 +57,7 @@ class EqDriveOutput:
     logits: Tensor  # [B, H] focal-agent mode logits
     probs: Tensor  # [B, H] softmax(logits)
     goal: GoalOutput | None = None  # goal decoder only: proposals for the loss (goal_decoder.py)
+    heading: Tensor | None = None  # [B, 2] unit x axis of frame F (goal decoder: goal_ensemble.py)
 
 
 class EqDrive(nn.Module):
@@ -213,4 +218,5 @@ class EqDrive(nn.Module):
             # metres, input frame: [H, 2, B, A, T_out] -> [B, A, H, T_out, 2]
             traj = torch.addcmul(origin.t()[None, :, :, None, None], pred, torch.full((), s, dtype=dtype))
             traj = traj.permute(2, 3, 0, 4, 1).contiguous()
-        return EqDriveOutput(traj=traj, logits=logits, probs=F.softmax(logits, dim=-1), goal=goal)
+        return EqDriveOutput(traj=traj, logits=logits, probs=F.softmax(logits, dim=-1), goal=goal,
+                             heading=heading if goal is not None else None)

@@ -53,6 +53,8 @@ class GoalOutput:
     valid: Tensor  # [B, N] bool
     teacher: Tensor | None = None  # [B, T, 2] completion at the true endpoint (training)
     target: Tensor | None = None  # [B, T, 2] the true future (training)
+    ctx: Tensor | None = None  # [B, E] scene context of the completion (goal_ensemble.py)
+    vel: Tensor | None = None  # [B, 2] focal constant velocity in F, per step
 
 
 def grid_proposals(cfg: EqDriveConfig) -> Tensor:
@@ -65,13 +67,13 @@ def grid_proposals(cfg: EqDriveConfig) -> Tensor:
 
 
 def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
-                 refine: int = 0, miss_cost: float = 0.0) -> tuple[Tensor, Tensor]:
+                 refine: int = 0, miss_cost: float = 0.0, moves: int = 32) -> tuple[Tensor, Tensor]:
     """Greedy coverage: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num] into N
     and the probability mass each choice covers [B, num] (descending). Among the ``pool``
     most likely proposals, repeatedly take the one whose disc of ``radius`` (pos units)
     holds the most remaining mass, then remove that mass. ``refine`` rounds then move each
-    choice in turn to where it covers the most mass the others leave (never less than
-    before) or, with ``miss_cost`` > 0 (pos units), to where the expected cost of the
+    choice in turn -- to one of the ``moves`` likeliest proposals -- where it covers the
+    most mass the others leave (never less than before) or, with ``miss_cost`` > 0 (pos units), to where the expected cost of the
     nearest choice, distance + miss_cost if farther than ``radius``, is least (a blend of
     minFDE and the miss rate). Without gradient."""
     with torch.no_grad():
@@ -79,8 +81,12 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
         m = min(pool, N)
         p, top = prob.topk(m, dim=-1)  # [B, M] descending
         pts = pos.gather(1, top.unsqueeze(-1).expand(B, m, 2))  # [B, M, 2]
-        d2 = (pts.unsqueeze(2) - pts.unsqueeze(1)).square().sum(-1)  # [B, M, M]
-        near = (d2 <= radius * radius).to(p.dtype)
+        px, py = pts.unbind(-1)  # [B, M] each
+        d2 = (px.unsqueeze(2) - px.unsqueeze(1)).square_()  # [B, M, M]
+        dy = py.unsqueeze(2) - py.unsqueeze(1)
+        d2.addcmul_(dy, dy)
+        close = d2 <= radius * radius  # [B, M, M] bool
+        near = close.to(p.dtype)
         rows = torch.arange(B, device=prob.device)
         tie = p * 1e-6  # ties (nothing left to cover) go to the most likely proposal not taken
         left = p.clone()
@@ -93,22 +99,31 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
             taken[rows, j] = True
             left = left * (1.0 - near[rows, j])
         J = torch.stack(picks, dim=-1)  # [B, H'] indices into the pool
-        if miss_cost > 0:  # refine by the expected cost d + miss_cost * [d > radius] of the nearest choice
-            dist = d2.clamp_min(0.0).sqrt()
-            cost = dist + miss_cost * (1.0 - near)  # [B, M (choice), M (proposal)]
+        # refinement: a choice may move to one of the ``moves`` likeliest proposals
+        mc = min(moves, m)
+        if miss_cost > 0:  # by the expected cost d + miss_cost * [d > radius] of the nearest choice
+            dist = d2.sqrt_()
+            cost = torch.where(close, dist, dist + miss_cost)  # [B, M, M], symmetric
+        score = cost if miss_cost > 0 else near  # [B, M, M] rows: a choice's cost / reach per proposal
         for _ in range(refine):
             for k in range(J.shape[1]):
                 others = torch.cat([J[:, :k], J[:, k + 1:]], dim=1)  # [B, H' - 1]
-                busy = torch.zeros_like(taken).scatter_(1, others, True)
-                if miss_cost > 0:
-                    best_other = cost.gather(1, others.unsqueeze(-1).expand(-1, -1, m)).amin(1) if others.shape[1] \
-                        else torch.full_like(p, float("inf"))  # [B, M]
-                    gain = -(torch.minimum(cost, best_other.unsqueeze(1)) * p.unsqueeze(1)).sum(-1)  # [B, M]
+                o_rows = score.gather(1, others.unsqueeze(-1).expand(-1, -1, m))  # [B, H' - 1, M]
+                cur_row = score.gather(1, J[:, k, None, None].expand(-1, 1, m))  # [B, 1, M]
+                if miss_cost > 0:  # -E[cost of the nearest choice]: one batched matmul over the proposals
+                    best_other = o_rows.amin(1, keepdim=True) if others.shape[1] else torch.full_like(cur_row, float("inf"))
+                    gain = -torch.matmul(torch.minimum(score[:, :mc], best_other), p.unsqueeze(-1)).squeeze(-1)  # [B, Mc]
+                    cur = -torch.matmul(torch.minimum(cur_row, best_other), p.unsqueeze(-1))[:, 0, 0]  # [B]
                 else:  # coverage: the mass the others leave
-                    covered = near.gather(1, others.unsqueeze(-1).expand(-1, -1, m)).amax(1) if others.shape[1] \
-                        else torch.zeros_like(p)  # [B, M]
-                    gain = torch.matmul(near, (p * (1.0 - covered)).unsqueeze(-1)).squeeze(-1)
-                J[:, k] = (gain.masked_fill(busy, -float("inf")) + tie).argmax(-1)
+                    free = (p * (1.0 - o_rows.amax(1))).unsqueeze(-1) if others.shape[1] else p.unsqueeze(-1)  # [B, M, 1]
+                    gain = torch.matmul(score[:, :mc], free).squeeze(-1)  # [B, Mc]
+                    cur = torch.matmul(cur_row, free)[:, 0, 0]
+                busy = torch.zeros_like(taken).scatter_(1, others, True)[:, :mc]
+                gain = (gain + tie[:, :mc]).masked_fill_(busy, -float("inf"))  # ties: the likelier proposal
+                best = gain.argmax(-1)  # [B]
+                # the current position stays unless a candidate is strictly better (never worse)
+                better = gain.gather(1, best.unsqueeze(1)).squeeze(1) > cur + tie.gather(1, J[:, k:k + 1]).squeeze(1) + 1e-9
+                J[:, k] = torch.where(better, best, J[:, k])
         # each proposal's mass goes to the first choice covering it; choices by mass, descending
         left = p.clone()
         masses = []
@@ -157,6 +172,14 @@ class GoalDecoder(nn.Module):
         tau = torch.arange(1, T + 1, dtype=torch.float32) / T
         self.register_buffer("tau", tau, persistent=False)  # [T]
 
+    def _score(self, hid: Tensor) -> Tensor:
+        """``self.score`` (ReLU, Linear, ReLU, Linear) on [..., E] first-layer sums, the
+        activations in place when no gradient is recorded (the node's large tensors)."""
+        _, lin1, _, lin2 = self.score
+        if torch.is_grad_enabled():
+            return self.score(hid)
+        return lin2(torch.relu_(lin1(torch.relu_(hid))))
+
     def complete_to(self, ctx: Tensor, goal: Tensor, vel: Tensor) -> Tensor:
         """ctx [..., B, E], goal [..., B, 2], vel [B, 2] (F, per step) -> [..., B, T, 2]."""
         T = self.T
@@ -185,8 +208,12 @@ class GoalDecoder(nn.Module):
         cv_end = vel * T  # [B, 2]
         # lane proposals: every goal_lane_stride-th point of each candidate from the projection on
         pts = lanes_f[:, :, self.lane_index]  # [B, L, P, 2]
-        # only valid candidates are scored (3.3 of L = 10 on average): flat rows r of B * L
-        r = lane_valid.reshape(-1).nonzero().squeeze(1)  # [V]
+        # only valid candidates are scored (3.3 of L = 10 on average): flat rows r of B * L;
+        # at inference with goal_max_candidates only the first (best) ones propose goals
+        propose = lane_valid
+        if not self.training and cfg.goal_max_candidates and L > cfg.goal_max_candidates:
+            propose = lane_valid & (torch.arange(L, device=lane_valid.device) < cfg.goal_max_candidates)
+        r = propose.reshape(-1).nonzero().squeeze(1)  # [V]
         b = r // L
         lanes_v = lanes_f.reshape(B * L, K, 2)[r]  # [V, K, 2]
         pts_v = lanes_v[:, self.lane_index]  # [V, P, 2]
@@ -203,28 +230,27 @@ class GoalDecoder(nn.Module):
             if tokens is None:
                 raise ValueError("goal_lane_tokens needs the lane tokens")
             lane_e = lane_e + self.token_in(tokens[:, 1:])
-        hid_l = self.goal_in(feat_l) + (lane_e.reshape(B * L, E)[r] + ctx[b]).unsqueeze(1)  # [V, P, E]
-        hid_g = self.goal_in(feat_g) + (self.lane_in(self.grid_lane) + ctx).unsqueeze(1)  # [B, G, E]
-        out = self.score(torch.cat([hid_l.reshape(V * P, E), hid_g.reshape(B * G, E)]))  # [V P + B G, 3]
-        out_l, out_g = out[: V * P].view(V, P, 3), out[V * P:].view(B, G, 3)
+        hid_l = self.goal_in(feat_l).add_((lane_e.reshape(B * L, E)[r] + ctx[b]).unsqueeze(1))  # [V, P, E]
+        hid_g = self.goal_in(feat_g).add_((self.lane_in(self.grid_lane) + ctx).unsqueeze(1))  # [B, G, E]
+        out_l, out_g = self._score(hid_l), self._score(hid_g)  # [V, P, 3], [B, G, 3]
         # back to [B, N] (N = L P + G; invalid candidates: -inf scores, no offset)
         logit_l = pts.new_full((B * L, P), float("-inf")).index_put((r,), out_l[..., 0]).view(B, L * P)
         off_l = pts.new_zeros(B * L, P, 2).index_put((r,), out_l[..., 1:]).view(B, L * P, 2)
         logits = torch.cat([logit_l, out_g[..., 0]], dim=1)  # [B, N]
         pos = torch.cat([pts.reshape(B, L * P, 2), grid.expand(B, G, 2)], dim=1)  # [B, N, 2]
         refined = pos + torch.cat([off_l, out_g[..., 1:]], dim=1)
-        valid = torch.cat([lane_valid.unsqueeze(-1).expand(B, L, P).reshape(B, L * P),
+        valid = torch.cat([propose.unsqueeze(-1).expand(B, L, P).reshape(B, L * P),
                            lane_valid.new_ones(B, G)], dim=1)  # [B, N]
         prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
         # training: plain greedy coverage (the winner-takes-all term trains the completion of
         # what it picks); inference: refined as configured
         refine = 0 if self.training else cfg.goal_select_refine
         idx, mass = select_goals(prob, refined, H, cfg.goal_select_pool, cfg.goal_cover_m / cfg.scale,
-                                 refine, cfg.goal_select_miss_cost_m / cfg.scale)
+                                 refine, cfg.goal_select_miss_cost_m / cfg.scale, cfg.goal_select_moves)
         goals = refined.gather(1, idx.unsqueeze(-1).expand(B, H, 2)).transpose(0, 1)  # [H, B, 2]
         traj = self.complete_to(ctx, goals, vel)  # [H, B, T, 2]
         mode_logits = torch.log(mass.clamp_min(cfg.goal_min_mass))  # [B, H]
         teacher = self.complete_to(ctx, target[:, -1], vel) if target is not None else None
         return traj, mode_logits, GoalOutput(logits=logits, anchor=pos, pos=refined, valid=valid, teacher=teacher,
-                                             target=target)
+                                             target=target, ctx=ctx, vel=vel)
 
