@@ -41,7 +41,7 @@ class GoalEnsemble(nn.Module):
         cfg = self.cfg
         outs = [m(agents, agent_mask, lanes, lane_mask) for m in self.members]
         goals = [o.goal for o in outs]
-        M, H, T = len(outs), cfg.num_modes, cfg.t_out
+        M, H = len(outs), cfg.num_modes
         prob = torch.cat([torch.softmax(g.logits / cfg.goal_select_temperature, dim=-1) / M for g in goals], 1)  # [B, M N]
         pos = torch.cat([g.pos for g in goals], dim=1)  # [B, M N, 2] frame F, model units
         B = prob.shape[0]
