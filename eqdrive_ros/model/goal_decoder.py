@@ -12,10 +12,12 @@ proposals, N = L * P + G proposals, H modes, T = T_out steps, E = goal_hidden.
 1. proposals [B, N, 2] in F (model units): every ``goal_lane_stride``-th point of every
    candidate from the agent's projection on (P per candidate), plus a fixed grid in F
    (``goal_grid_*``: endpoints off every candidate -- lane changes into lanes that start
-   later, parking, lanes missing from the map);
+   later, parking, lanes missing from the map); at inference ``goal_max_candidates``
+   limits the lane proposals to the first candidates (the node's cost at junctions);
 2. per proposal a feature [xy; tangent; arc length; xy - constant-velocity endpoint;
    is-lane], its candidate's pairing with the focal state (lane_pairing.py, a learned
-   vector for grid proposals) and the scene context [G in F; h; m; pooled pairs] go
+   vector for grid proposals), with ``goal_lane_tokens`` its candidate's lane token, and
+   the scene context [G in F; h; m; pooled pairs] go
    through one MLP (the first layer split by input, so the context is embedded once per
    scene) -> a score and an offset [B, N, 3]: refined proposal = proposal + offset;
 3. selection (no gradient): among the ``goal_select_pool`` most likely proposals, H times
