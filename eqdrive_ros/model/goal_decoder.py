@@ -143,6 +143,15 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
         return idx, mass
 
 
+def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, members: int = 1) -> tuple[Tensor, Tensor]:
+    """:func:`select_goals` with ``cfg``'s settings: plain greedy coverage in training (the
+    winner-takes-all term trains the completion of what it picks), refined at inference;
+    ``members`` models pooled into ``prob`` / ``pos`` (goal_ensemble.py) widen the pools."""
+    return select_goals(prob, pos, cfg.num_modes, cfg.goal_select_pool * members, cfg.goal_cover_m / cfg.scale,
+                        0 if training else cfg.goal_select_refine, cfg.goal_select_miss_cost_m / cfg.scale,
+                        cfg.goal_select_moves * members)
+
+
 class GoalDecoder(nn.Module):
     def __init__(self, cfg: EqDriveConfig) -> None:
         super().__init__()
@@ -244,11 +253,7 @@ class GoalDecoder(nn.Module):
         valid = torch.cat([propose.unsqueeze(-1).expand(B, L, P).reshape(B, L * P),
                            lane_valid.new_ones(B, G)], dim=1)  # [B, N]
         prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
-        # training: plain greedy coverage (the winner-takes-all term trains the completion of
-        # what it picks); inference: refined as configured
-        refine = 0 if self.training else cfg.goal_select_refine
-        idx, mass = select_goals(prob, refined, H, cfg.goal_select_pool, cfg.goal_cover_m / cfg.scale,
-                                 refine, cfg.goal_select_miss_cost_m / cfg.scale, cfg.goal_select_moves)
+        idx, mass = choose_goals(prob, refined, cfg, self.training)
         goals = refined.gather(1, idx.unsqueeze(-1).expand(B, H, 2)).transpose(0, 1)  # [H, B, 2]
         traj = self.complete_to(ctx, goals, vel)  # [H, B, T, 2]
         mode_logits = torch.log(mass.clamp_min(cfg.goal_min_mass))  # [B, H]

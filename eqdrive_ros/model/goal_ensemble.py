@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from .eqdrive import EqDrive, EqDriveOutput
-from .goal_decoder import select_goals
+from .goal_decoder import choose_goals
 
 
 class GoalEnsemble(nn.Module):
@@ -45,10 +45,7 @@ class GoalEnsemble(nn.Module):
         prob = torch.cat([torch.softmax(g.logits / cfg.goal_select_temperature, dim=-1) / M for g in goals], 1)  # [B, M N]
         pos = torch.cat([g.pos for g in goals], dim=1)  # [B, M N, 2] frame F, model units
         B = prob.shape[0]
-        refine = 0 if self.training else cfg.goal_select_refine
-        # M members propose M times as many points: the pools grow with them
-        idx, mass = select_goals(prob, pos, H, cfg.goal_select_pool * M, cfg.goal_cover_m / cfg.scale, refine,
-                                 cfg.goal_select_miss_cost_m / cfg.scale, cfg.goal_select_moves * M)
+        idx, mass = choose_goals(prob, pos, cfg, self.training, members=M)  # M times the proposals
         chosen = pos.gather(1, idx.unsqueeze(-1).expand(B, H, 2)).transpose(0, 1)  # [H, B, 2]
         focal_f = torch.stack([m.goal_decoder.complete_to(g.ctx, chosen, g.vel)
                                for m, g in zip(self.members, goals)]).mean(0)  # [H, B, T, 2]

@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import EqDriveConfig
-from .lane_pairing import pair_candidates
+from .lane_pairing import pair_candidates, pairing_layers
 from .layers import GroupMLP
 
 
@@ -55,10 +55,7 @@ class FocalLaneDecoder(nn.Module):
         self.pairing = cfg.lane_pairing
         n_body = 2 * C + 2 * D
         if self.pairing:  # every candidate paired with the agent's own state, then max-pooled
-            self.pair_index = list(range(cfg.lane_origin_index, cfg.lane_points, cfg.lane_pair_stride))
-            self.pair = GroupMLP(1, (2 * C + D + 2 * len(self.pair_index), cfg.lane_decoder_hidden, D),
-                                 dropout=cfg.dropout, final_act=True, act=cfg.activation)
-            self.no_pair = nn.Parameter(torch.randn(D) * (D ** -0.5))
+            self.pair_index, self.pair, self.no_pair = pairing_layers(cfg)
             n_body += D
         self.body = GroupMLP(1, (n_body, cfg.lane_decoder_hidden, D), dropout=cfg.dropout,
                              final_act=True, act=cfg.activation)

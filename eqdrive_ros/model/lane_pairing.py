@@ -31,16 +31,22 @@ def pair_candidates(pair: nn.Module, no_pair: Tensor, index: list[int], g_shared
     return torch.where(lane_valid.unsqueeze(-1), cand, 0.0), pooled
 
 
+def pairing_layers(cfg: EqDriveConfig) -> tuple[list[int], GroupMLP, nn.Parameter]:
+    """The paired point indices, the pairing MLP [2C + D + 2P] -> [D] and the learned
+    "no candidate" vector [D] (both decoders build theirs here)."""
+    D, C = cfg.hidden, cfg.channels
+    index = list(range(cfg.lane_origin_index, cfg.lane_points, cfg.lane_pair_stride))
+    pair = GroupMLP(1, (2 * C + D + 2 * len(index), cfg.lane_decoder_hidden, D),
+                    dropout=cfg.dropout, final_act=True, act=cfg.activation)
+    return index, pair, nn.Parameter(torch.randn(D) * (D ** -0.5))
+
+
 class LanePairing(nn.Module):
     """The pairing MLP and its "no candidate" vector as one module."""
 
     def __init__(self, cfg: EqDriveConfig) -> None:
         super().__init__()
-        D, C = cfg.hidden, cfg.channels
-        self.index = list(range(cfg.lane_origin_index, cfg.lane_points, cfg.lane_pair_stride))
-        self.pair = GroupMLP(1, (2 * C + D + 2 * len(self.index), cfg.lane_decoder_hidden, D),
-                             dropout=cfg.dropout, final_act=True, act=cfg.activation)
-        self.no_pair = nn.Parameter(torch.randn(D) * (D ** -0.5))
+        self.index, self.pair, self.no_pair = pairing_layers(cfg)
 
     def forward(self, g_shared: Tensor, h_focal: Tensor, lanes_f: Tensor, lane_valid: Tensor) -> tuple[Tensor, Tensor]:
         return pair_candidates(self.pair, self.no_pair, self.index, g_shared, h_focal, lanes_f, lane_valid)
