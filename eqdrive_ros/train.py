@@ -34,7 +34,8 @@ from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
 from eqdrive_ros.training.samples import CACHE_FORMATS, SHARDED_ABOVE_SCENES, cached_samples
 from eqdrive_ros.training.shards import SHARD_SCENES, in_memory_copy
-from eqdrive_ros.training.split import SPLITS
+from eqdrive_ros.training.cross_validation import CrossValConfig, train_folds
+from eqdrive_ros.training.split import DEFAULT_CELL_M, SPLITS
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
 LOG = logging.getLogger("eqdrive_ros.train")
@@ -107,6 +108,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train an MLP baseline on the same split instead of EqDrive: 'past' (the default; focal "
                         "past only, writes <out>/mlp_baseline.pt) or 'lanes' (also the lane candidates, writes "
                         "<out>/mlp_lanes.pt)")
+    p.add_argument("--folds", type=int, metavar="K",
+                   help="K-fold cross-validation by place instead of one split: train EqDrive, the MLP with "
+                        "lanes and the past-only MLP on each fold's training places (fixed --epochs, no early "
+                        "stop) into <out>/fold<k>/; score them with `eqdrive-eval --cv <out>`")
+    p.add_argument("--cell-m", type=float, metavar="M",
+                   help="with --folds: size of the place cells dealt to the folds (default 500 m)")
+    p.add_argument("--no-baselines", action="store_true",
+                   help="with --folds: train EqDrive only (compare it with another run's baselines: "
+                        "`eqdrive-eval --cv RUN_WITH_BASELINES --cv THIS_RUN`)")
+    p.add_argument("--fold", type=int, action="append", metavar="k",
+                   help="with --folds: train only fold k (repeatable; e.g. one fold per machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -162,13 +174,22 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if not run["data"]:
             raise UsageError("no training data: pass --data DIR (or `data:` in --config)")
-        return _train(run, cfg, resume=args.resume, progress=not args.no_progress, mlp_only=args.mlp_baseline)
+        if (args.fold or args.cell_m or args.no_baselines) and not args.folds:
+            raise UsageError("--fold, --cell-m and --no-baselines need --folds K")
+        if args.cell_m is not None and not args.cell_m > 0:
+            raise UsageError(f"--cell-m must be positive, got {args.cell_m}")
+        if args.folds and args.mlp_baseline:
+            raise UsageError("--folds trains the MLP baselines itself; drop --mlp-baseline")
+        return _train(run, cfg, resume=args.resume, progress=not args.no_progress, mlp_only=args.mlp_baseline,
+                      folds=args.folds, only=args.fold, cell_m=args.cell_m, baselines=not args.no_baselines)
     except (UsageError, DataError, CheckpointError) as exc:
         print(f"eqdrive-train: error: {exc}", file=sys.stderr)
         return 2
 
 
-def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: str | None = None) -> int:
+def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: str | None = None,
+           folds: int | None = None, only: list[int] | None = None, cell_m: float | None = None,
+           baselines: bool = True) -> int:
     device = resolve_device(cfg.device)  # before anything slow: a missing GPU is a usage error
     if cfg.amp and device.type != "cuda":
         raise UsageError(f"--amp (mixed precision) needs a CUDA device; this run is on {device}")
@@ -187,6 +208,12 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
                                  shard_scenes=run.get("shard_scenes") or SHARD_SCENES)
         if ctx.is_main:
             barrier(ctx)  # a no-op for a world of one
+        if folds:
+            if ctx.enabled:
+                raise UsageError("--folds runs in one process; start one process per fold with --fold k instead")
+            cv = CrossValConfig(folds=folds, cell_m=cell_m or DEFAULT_CELL_M,
+                                **({} if baselines else {"baselines": ()}))
+            return _cross_validate(run, cfg, samples, cv, only, progress)
         is_val_scene = samples.validation_scenes(cfg.split, cfg.val_fraction)
         val_rows = np.flatnonzero(is_val_scene[samples.scene_of] & samples.is_focal)  # AGENT only
         train_rows = np.flatnonzero(~is_val_scene[samples.scene_of])  # every full-length track
@@ -217,6 +244,28 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         return 0
     finally:
         shutdown_distributed(ctx)
+
+
+def _cross_validate(run: dict[str, Any], cfg: TrainConfig, samples, cv: CrossValConfig, only: list[int] | None,
+                    progress: bool) -> int:
+    from eqdrive_ros.baselines.mlp import mlp_config, save_mlp, train_mlp_baseline
+
+    if cfg.split != "place":
+        raise UsageError("--folds cross-validates by place only (split: place)")
+    samples = in_memory_copy(samples)
+    scene_cfg = scene_config_for(cfg.model_config())
+
+    def train_mlp(batch, variant: str, epochs: int, seed: int, path: Path) -> None:
+        start = time.perf_counter()
+        model = train_mlp_baseline(batch, mlp_config(variant, scene_cfg, epochs=epochs), seed=seed)
+        save_mlp(path, model, {"train_seconds": time.perf_counter() - start, "train_samples": len(batch)})
+
+    t0 = time.perf_counter()
+    summaries = train_folds(samples, cfg, run["out"], cv, progress=progress, train_mlp=train_mlp, only=only)
+    LOG.info("cross-validation: %d fold(s) in %.0f s; score it with `eqdrive-eval --cv %s --data ... --map ...`",
+             len(summaries), time.perf_counter() - t0, run["out"])
+    print(json.dumps({"folds": summaries}))
+    return 0
 
 
 def _train_mlp(run: dict[str, Any], cfg: TrainConfig, samples, train_rows, val_rows, t0: float,
