@@ -10,7 +10,7 @@ import torch
 
 from eqdrive_ros.core.scene_builder import SceneBatch, SceneConfig
 from eqdrive_ros.model.checkpoint import load_checkpoint
-from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.model.config import INFERENCE_KEYS, EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive, EqDriveOutput
 
 
@@ -77,6 +77,19 @@ class Forecast:
         return self.traj_centred.astype(np.float64) + self.origin[:, None, None, :]
 
 
+def apply_inference_settings(model: torch.nn.Module, overrides: dict[str, object]) -> EqDriveConfig:
+    """Change inference-only config fields of ``model`` and of every submodule holding its
+    config (validated; ``ValueError`` for other keys or bad values). Returns the new config."""
+    bad = sorted(set(overrides) - set(INFERENCE_KEYS))
+    if bad:
+        raise ValueError(f"{bad} cannot change after training; inference settings are {list(INFERENCE_KEYS)}")
+    cfg = model.cfg.replace(**overrides)  # type: ignore[union-attr]
+    for module in model.modules():
+        if isinstance(getattr(module, "cfg", None), EqDriveConfig):
+            module.cfg = cfg
+    return cfg
+
+
 def rank_modes(traj: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sort modes by probability, descending (stable). traj [B, H, T, 2], probs [B, H]."""
     order = np.argsort(-probs, axis=1, kind="stable")
@@ -94,6 +107,13 @@ class Forecaster:
     def from_checkpoint(cls, path: Path, max_batch: int = 256) -> "Forecaster":
         model, _ = load_checkpoint(path)
         return cls(model, max_batch)
+
+    def with_settings(self, **overrides: object) -> "Forecaster":
+        """This model with inference-only config fields changed (``INFERENCE_KEYS``: the goal
+        selection's objective and pools), in place; returns self. Other keys are refused:
+        they would change what the weights mean."""
+        apply_inference_settings(self.model, overrides)
+        return self
 
     @torch.inference_mode()
     def predict(self, batch: SceneBatch) -> Forecast:

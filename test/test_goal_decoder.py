@@ -43,22 +43,49 @@ def test_refinement_fixes_a_greedy_choice() -> None:
     assert idx[0].tolist() == [4, 1] and mass[0].tolist() == pytest.approx([0.56, 0.44])
 
 
-def test_refinement_by_expected_cost_never_costs_more() -> None:
+def _expected_cost(prob: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor, r: float, radius: float) -> torch.Tensor:
+    """E over the proposals of the stated cost (1 - r) d / radius + r [d > radius] of the
+    nearest choice, written out independently of the decoder: [B]."""
+    d = (pos.unsqueeze(2) - pos.gather(1, idx.unsqueeze(-1).expand(-1, -1, 2)).unsqueeze(1)).norm(dim=-1)
+    return (prob * ((1 - r) * d / radius + r * (d > radius).double()).amin(-1)).sum(-1)
+
+
+@pytest.mark.parametrize("r", [0.0, 0.5, 0.667, 1.0])
+def test_refinement_lowers_the_stated_expected_cost(r: float) -> None:
     g = torch.Generator().manual_seed(3)
-    prob = torch.rand(64, 40, generator=g) ** 4
+    prob = (torch.rand(64, 40, generator=g, dtype=torch.float64) ** 4)
     prob = prob / prob.sum(-1, keepdim=True)
-    pos = torch.randn(64, 40, 2, generator=g) * 3.0
-
-    def expected_cost(idx: torch.Tensor, miss: float, radius: float) -> torch.Tensor:
-        d = (pos.unsqueeze(2) - pos.gather(1, idx.unsqueeze(-1).expand(-1, -1, 2)).unsqueeze(1)).norm(dim=-1)
-        return (prob * (d + miss * (d > radius)).amin(-1)).sum(-1)  # [B]
-
+    pos = torch.randn(64, 40, 2, generator=g, dtype=torch.float64) * 3.0
     greedy, _ = select_goals(prob, pos, num=6, pool=40, radius=2.0)
-    refined, mass = select_goals(prob, pos, num=6, pool=40, radius=2.0, refine=2, miss_cost=4.0)
-    before, after = expected_cost(greedy, 4.0, 2.0), expected_cost(refined, 4.0, 2.0)
-    assert (after <= before + 1e-6).all() and (after < before - 1e-3).any()
-    assert (mass[:, :-1] >= mass[:, 1:]).all() and (mass.sum(-1) <= 1.0 + 1e-6).all()
+    refined, mass = select_goals(prob, pos, num=6, pool=40, radius=2.0, refine=2, r=r, moves=40)
+    before, after = _expected_cost(prob, pos, greedy, r, 2.0), _expected_cost(prob, pos, refined, r, 2.0)
+    assert (after <= before + 1e-9).all() and (after < before - 1e-3).any()
+    assert (mass[:, :-1] >= mass[:, 1:]).all() and (mass.sum(-1) <= 1.0 + 1e-9).all()
     assert all(len(set(row.tolist())) == 6 for row in refined)
+
+
+def test_r_trades_expected_distance_for_coverage() -> None:
+    """The two ends of the objective do what they say on the heatmap itself: r = 0 gives the
+    lower expected distance, r = 1 the lower expected miss (averaged over many scenes)."""
+    g = torch.Generator().manual_seed(7)
+    prob = (torch.rand(256, 48, generator=g, dtype=torch.float64) ** 6)
+    prob = prob / prob.sum(-1, keepdim=True)
+    pos = torch.randn(256, 48, 2, generator=g, dtype=torch.float64) * 4.0
+    pick = {r: select_goals(prob, pos, num=6, pool=48, radius=2.0, refine=3, r=r, moves=48)[0] for r in (0.0, 1.0)}
+    dist = {r: _expected_cost(prob, pos, pick[r], 0.0, 2.0).mean() for r in pick}
+    miss = {r: _expected_cost(prob, pos, pick[r], 1.0, 2.0).mean() for r in pick}
+    assert dist[0.0] < dist[1.0] and miss[1.0] < miss[0.0]
+
+
+def test_legacy_miss_cost_is_an_r() -> None:
+    """Checkpoints that set goal_select_miss_cost_m M keep their objective: d + M [miss] is
+    (M + R) times the r = M / (M + R) cost."""
+    cfg = EqDriveConfig(goal_decoder=True, goal_cover_m=2.5, goal_select_miss_cost_m=4.0)
+    assert cfg.selection_r() == pytest.approx(4.0 / 6.5)
+    assert EqDriveConfig(goal_decoder=True).selection_r() == 1.0  # no miss cost: coverage
+    assert cfg.replace(goal_select_r=0.2).selection_r() == 0.2
+    with pytest.raises(ValueError, match="goal_select_r"):
+        EqDriveConfig(goal_select_r=1.5)
 
 
 def test_grid_proposals_cover_the_configured_area() -> None:

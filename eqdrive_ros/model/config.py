@@ -13,6 +13,12 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 
+# Settings that change what a trained model answers but not its weights: a checkpoint can be
+# scored with other values (eqdrive-eval --set, the node's model parameters).
+INFERENCE_KEYS = ("goal_select_r", "goal_cover_m", "goal_select_refine", "goal_select_temperature",
+                  "goal_select_pool", "goal_select_moves", "goal_select_miss_cost_m", "goal_max_candidates")
+
+
 @dataclass(frozen=True)
 class EqDriveConfig:
     # --- problem sizes (paper) ---------------------------------------------------
@@ -102,7 +108,12 @@ class EqDriveConfig:
     goal_cover_m: float = 2.0  # radius of the disc each selected goal covers (the miss threshold)
     goal_select_temperature: float = 1.0  # selection sees softmax(scores / T) (inference-time choice)
     goal_select_refine: int = 0  # inference only: rounds that move each greedy choice (goal_decoder.py)
-    goal_select_miss_cost_m: float = 0.0  # > 0: refine by E[distance + this if a miss] instead of coverage
+    goal_select_miss_cost_m: float = 0.0  # legacy (goal_select_r unset): refine by E[distance + this if a miss]
+    # the selection's objective (DenseTNT): the refinement minimises the expected cost of
+    # the nearest goal, (1 - r) * distance / goal_cover_m + r * [distance > goal_cover_m],
+    # from minFDE-optimal (r = 0) to MR-optimal (r = 1); None: from goal_select_miss_cost_m
+    # (M > 0 is r = M / (M + goal_cover_m), 0 is pure coverage, r = 1)
+    goal_select_r: float | None = None
     goal_select_moves: int = 32  # refinement moves a choice to one of this many likeliest proposals
     goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
     goal_target_sigma_m: float = 1.0  # Gaussian smoothing of the proposal target (metres)
@@ -160,6 +171,9 @@ class EqDriveConfig:
             raise ValueError("EqDriveConfig needs lane_pair_stride >= 1 and lane_progress_beta > 0")
         if self.goal_select_miss_cost_m < 0:
             raise ValueError("EqDriveConfig.goal_select_miss_cost_m must be >= 0")
+        if self.goal_select_r is not None and not (isinstance(self.goal_select_r, (int, float))
+                                                   and 0.0 <= self.goal_select_r <= 1.0):
+            raise ValueError(f"EqDriveConfig.goal_select_r must be in [0, 1] or None, got {self.goal_select_r!r}")
         if self.goal_decoder and not self.use_map:
             raise ValueError("EqDriveConfig.goal_decoder needs use_map=True (its proposals are lane points)")
         for name in ("goal_grid_step_m", "goal_cover_m", "goal_min_mass", "goal_target_sigma_m",
@@ -192,6 +206,13 @@ class EqDriveConfig:
                 "The config was written by a different version of eqdrive_ros.model."
             )
         return cls(**dict(data))
+
+    def selection_r(self) -> float:
+        """The selection objective's r in [0, 1] (``goal_select_r``, else the legacy miss cost)."""
+        if self.goal_select_r is not None:
+            return float(self.goal_select_r)
+        m = self.goal_select_miss_cost_m
+        return m / (m + self.goal_cover_m) if m > 0 else 1.0
 
     def replace(self, **changes: Any) -> "EqDriveConfig":
         """Copy with some fields changed (validated)."""

@@ -24,8 +24,9 @@ proposals, N = L * P + G proposals, H modes, T = T_out steps, E = goal_hidden.
    the one whose ``goal_cover_m`` disc holds the most remaining probability (greedy
    coverage: the miss rate rewards covering, not the mode); at inference then
    ``goal_select_refine`` rounds that move each choice in turn to where the expected cost
-   of the nearest choice -- distance + ``goal_select_miss_cost_m`` for a miss -- is least
-   (minFDE and the miss rate together); a choice's probability is the mass it covers;
+   of the nearest choice, (1 - r) distance / goal_cover_m + r [miss], is least, with
+   r = ``goal_select_r`` from minFDE-optimal (0) to MR-optimal (1), as DenseTNT; a
+   choice's probability is the mass it covers;
 4. completion [H, B, T, 2]: a quadratic Bezier from the agent (its constant velocity as
    the start tangent) to the refined goal, plus a residual MLP of [context; goal; velocity].
    In training the true endpoint is completed too (teacher forcing, TNT) and the proposal
@@ -68,16 +69,27 @@ def grid_proposals(cfg: EqDriveConfig) -> Tensor:
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1) / cfg.scale
 
 
+def selection_cost(dist: Tensor, radius: float, r: float) -> Tensor:
+    """The cost of answering with a goal at distance ``dist`` (pos units) from the truth:
+    (1 - r) * dist / radius + r * [dist > radius] -- expected minFDE (r = 0) to the miss
+    rate (r = 1), in units of the miss radius so that r alone sets the trade-off."""
+    miss = (dist > radius).to(dist.dtype)
+    return dist * ((1.0 - r) / radius) + miss * r if r < 1.0 else miss
+
+
 def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
-                 refine: int = 0, miss_cost: float = 0.0, moves: int = 32) -> tuple[Tensor, Tensor]:
-    """Greedy coverage: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num] into N
-    and the probability mass each choice covers [B, num] (descending). Among the ``pool``
-    most likely proposals, repeatedly take the one whose disc of ``radius`` (pos units)
-    holds the most remaining mass, then remove that mass. ``refine`` rounds then move each
-    choice in turn -- to one of the ``moves`` likeliest proposals -- where it covers the
-    most mass the others leave (never less than before) or, with ``miss_cost`` > 0 (pos units), to where the expected cost of the
-    nearest choice, distance + miss_cost if farther than ``radius``, is least (a blend of
-    minFDE and the miss rate). Without gradient."""
+                 refine: int = 0, r: float = 1.0, moves: int = 32) -> tuple[Tensor, Tensor]:
+    """Choose ``num`` goals: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num]
+    into N and the probability mass each choice covers [B, num] (descending).
+
+    Objective: the expected :func:`selection_cost` of the goal nearest to an endpoint
+    drawn from ``prob`` (``r`` from minFDE-optimal 0 to MR-optimal 1), over the ``pool``
+    most likely proposals. Greedy coverage starts it: repeatedly the proposal whose
+    ``radius`` disc holds the most remaining mass. ``refine`` rounds of coordinate descent
+    then move each choice in turn to the one of the ``moves`` likeliest proposals that
+    lowers the expected cost most (never raising it). A choice's probability is the mass
+    it covers (each proposal counted once, by the first choice covering it). Vectorised
+    over B, without gradient."""
     with torch.no_grad():
         B, N = prob.shape
         m = min(pool, N)
@@ -101,31 +113,29 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
             taken[rows, j] = True
             left = left * (1.0 - near[rows, j])
         J = torch.stack(picks, dim=-1)  # [B, H'] indices into the pool
-        # refinement: a choice may move to one of the ``moves`` likeliest proposals
-        mc = min(moves, m)
-        if miss_cost > 0:  # by the expected cost d + miss_cost * [d > radius] of the nearest choice
-            dist = d2.sqrt_()
-            cost = torch.where(close, dist, dist + miss_cost)  # [B, M, M], symmetric
-        score = cost if miss_cost > 0 else near  # [B, M, M] rows: a choice's cost / reach per proposal
-        for _ in range(refine):
-            for k in range(J.shape[1]):
-                others = torch.cat([J[:, :k], J[:, k + 1:]], dim=1)  # [B, H' - 1]
-                o_rows = score.gather(1, others.unsqueeze(-1).expand(-1, -1, m))  # [B, H' - 1, M]
-                cur_row = score.gather(1, J[:, k, None, None].expand(-1, 1, m))  # [B, 1, M]
-                if miss_cost > 0:  # -E[cost of the nearest choice]: one batched matmul over the proposals
-                    best_other = o_rows.amin(1, keepdim=True) if others.shape[1] else torch.full_like(cur_row, float("inf"))
-                    gain = -torch.matmul(torch.minimum(score[:, :mc], best_other), p.unsqueeze(-1)).squeeze(-1)  # [B, Mc]
-                    cur = -torch.matmul(torch.minimum(cur_row, best_other), p.unsqueeze(-1))[:, 0, 0]  # [B]
-                else:  # coverage: the mass the others leave
-                    free = (p * (1.0 - o_rows.amax(1))).unsqueeze(-1) if others.shape[1] else p.unsqueeze(-1)  # [B, M, 1]
-                    gain = torch.matmul(score[:, :mc], free).squeeze(-1)  # [B, Mc]
-                    cur = torch.matmul(cur_row, free)[:, 0, 0]
-                busy = torch.zeros_like(taken).scatter_(1, others, True)[:, :mc]
-                gain = (gain + tie[:, :mc]).masked_fill_(busy, -float("inf"))  # ties: the likelier proposal
-                best = gain.argmax(-1)  # [B]
-                # the current position stays unless a candidate is strictly better (never worse)
-                better = gain.gather(1, best.unsqueeze(1)).squeeze(1) > cur + tie.gather(1, J[:, k:k + 1]).squeeze(1) + 1e-9
-                J[:, k] = torch.where(better, best, J[:, k])
+        if refine > 0:
+            mc = min(moves, m)
+            cost = selection_cost(d2.sqrt_(), radius, r) if r < 1.0 else 1.0 - near  # [B, M, M], symmetric
+            for _ in range(refine):
+                for k in range(J.shape[1]):
+                    others = torch.cat([J[:, :k], J[:, k + 1:]], dim=1)  # [B, H' - 1]
+                    cur_row = cost.gather(1, J[:, k, None, None].expand(-1, 1, m))  # [B, 1, M]
+                    if others.shape[1]:
+                        o_rows = cost.gather(1, others.unsqueeze(-1).expand(-1, -1, m))  # [B, H' - 1, M]
+                        best_other = o_rows.amin(1, keepdim=True)  # [B, 1, M]
+                        new = torch.minimum(cost[:, :mc], best_other)  # [B, Mc, M]
+                        cur_cost = torch.minimum(cur_row, best_other)
+                    else:
+                        new, cur_cost = cost[:, :mc], cur_row
+                    # expected cost over the endpoint distribution: one batched matmul
+                    gain = -torch.matmul(new, p.unsqueeze(-1)).squeeze(-1)  # [B, Mc]
+                    cur = -torch.matmul(cur_cost, p.unsqueeze(-1))[:, 0, 0]  # [B]
+                    busy = torch.zeros_like(taken).scatter_(1, others, True)[:, :mc]
+                    gain = (gain + tie[:, :mc]).masked_fill_(busy, -float("inf"))  # ties: the likelier proposal
+                    best = gain.argmax(-1)  # [B]
+                    # the current position stays unless a candidate is strictly better (never worse)
+                    better = gain.gather(1, best.unsqueeze(1)).squeeze(1) > cur + tie.gather(1, J[:, k:k + 1]).squeeze(1) + 1e-9
+                    J[:, k] = torch.where(better, best, J[:, k])
         # each proposal's mass goes to the first choice covering it; choices by mass, descending
         left = p.clone()
         masses = []
@@ -148,8 +158,7 @@ def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, 
     winner-takes-all term trains the completion of what it picks), refined at inference;
     ``members`` models pooled into ``prob`` / ``pos`` (goal_ensemble.py) widen the pools."""
     return select_goals(prob, pos, cfg.num_modes, cfg.goal_select_pool * members, cfg.goal_cover_m / cfg.scale,
-                        0 if training else cfg.goal_select_refine, cfg.goal_select_miss_cost_m / cfg.scale,
-                        cfg.goal_select_moves * members)
+                        0 if training else cfg.goal_select_refine, cfg.selection_r(), cfg.goal_select_moves * members)
 
 
 class GoalDecoder(nn.Module):
