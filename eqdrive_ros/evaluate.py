@@ -6,10 +6,16 @@ Examples::
     eqdrive-eval --data ../shared/data/argoverse2/forecasting --json out.json   # lanes from each scenario
     eqdrive-eval --data DIR --map MAP_DIR --split val --model runs/av1/best.pt --limit 500
     eqdrive-eval --data bags/argoverse_demo      # the scenes of a scene bag, with the lanes it carries
+    eqdrive-eval --data ../shared/data/argoverse1/forecasting --map ../shared/data/argoverse1/hd_map \
+                 --cv runs/cv --set goal_select_r=1.0     # out-of-fold: every scene by the fold that left it out
 
-Prints a markdown table; ``--json OUT`` writes {"scenes": N, "model": {...},
-"constant_velocity": {...}, "lane_following": {...}} (metres), and ``--csv OUT`` (default:
-next to the JSON as <name>.scenes.csv) one row per scene.
+Prints a markdown table of means, then means ± standard errors with every method paired
+against the MLP with lanes (or lane following) on the same scenes, MR by speed band and
+where the misses come from (evaluation/attribution.py). ``--json OUT`` writes {"scenes":
+N, "model": {...}, "constant_velocity": {...}, "lane_following": {...}, "statistics":
+{...}} (metres), and ``--csv OUT`` (default: next to the JSON as <name>.scenes.csv) one
+row per scene, with the attribution columns (speed_mps, candidate_recall,
+model.proposal_recall, model.goal_mass).
 """
 
 from __future__ import annotations
@@ -27,11 +33,12 @@ from eqdrive_ros.core.scene_builder import SceneConfig
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
-from eqdrive_ros.evaluation.evaluator import default_methods, evaluate
+from eqdrive_ros.evaluation.attribution import goal_recall
+from eqdrive_ros.evaluation.evaluator import default_methods, evaluate, model_method, out_of_fold
 from eqdrive_ros.ensemble import DEFAULT_RADIUS_M, SELECTIONS, EnsembleForecaster
 from eqdrive_ros.inference import Forecaster, scene_config_for
 from eqdrive_ros.model.checkpoint import CheckpointError
-from eqdrive_ros.baselines.mlp import MlpModel, load_mlp
+from eqdrive_ros.baselines.mlp import MlpModel, load_mlp, predict_mlp
 from eqdrive_ros.resources import default_mlp_lanes_path, default_mlp_path, default_model_path
 from eqdrive_ros.training.samples import cached_samples
 from eqdrive_ros.training.split import SPLITS
@@ -63,6 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "heatmap: goal-decoder members' proposal heatmaps averaged, modes chosen from them)")
     p.add_argument("--ensemble-radius", type=float, default=DEFAULT_RADIUS_M, metavar="M",
                    help=f"endpoint radius of the ensemble mode selection (default {DEFAULT_RADIUS_M} m)")
+    p.add_argument("--cv", type=Path, action="append", metavar="RUN",
+                   help="score a cross-validation run (eqdrive-train --folds K --out RUN) out of fold: every "
+                        "scene by the fold models (EqDrive, MLP with lanes, MLP) that never trained on its place; "
+                        "replaces --model/--mlp/--mlp-lanes and --split. Repeat it to compare runs cut into the "
+                        "same folds, paired: the first is 'model', the others 'model:<RUN name>'; baselines come "
+                        "from the first run that has them")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="inference setting of the model(s), e.g. --set goal_select_r=1.0 (the selection's "
+                        "objective: 0 minFDE-optimal .. 1 MR-optimal), goal_cover_m, goal_select_refine, "
+                        "goal_select_temperature, goal_max_candidates (repeatable)")
     p.add_argument("--no-model", action="store_true", help="score the baselines only")
     p.add_argument("--mlp", type=Path, help="MLP baseline checkpoint to score as a third baseline "
                    "(default: the shipped models/mlp_baseline_av1.pt when present)")
@@ -107,9 +124,31 @@ def _load_mlp_baseline(path: Path | None, default: Path, variant: str) -> MlpMod
         raise UsageError(f"cannot load the MLP baseline {path}: {exc}") from None
 
 
+def parse_settings(items: list[str]) -> dict[str, object]:
+    """``--set KEY=VALUE`` items -> {key: YAML value}."""
+    import yaml
+
+    out: dict[str, object] = {}
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--set expects KEY=VALUE, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            out[key.strip()] = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise UsageError(f"--set {item}: not a value: {exc}") from None
+    return out
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise UsageError("--limit must be a positive number of scenes")
+    settings = parse_settings(args.set)
+    if args.cv is not None:
+        if args.model or args.mlp or args.mlp_lanes or args.no_model or args.split != "all":
+            raise UsageError("--cv scores the run's own fold models on all its scenes: drop --model, --mlp, "
+                             "--mlp-lanes, --no-model and --split")
+        return _run_cv(args, settings)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
@@ -126,6 +165,10 @@ def _run(args: argparse.Namespace) -> int:
                 raise UsageError(str(exc)) from None
         for member in getattr(forecaster, "members", [forecaster]):
             member.model.to(device)
+            try:
+                member.with_settings(**settings)
+            except ValueError as exc:
+                raise UsageError(f"--set: {exc}") from None
         path = ", ".join(str(p) for p in paths)
         mc = forecaster.model.cfg
         scene_cfg = scene_config_for(mc)
@@ -149,9 +192,15 @@ def _run(args: argparse.Namespace) -> int:
     agent = samples.subset(rows)
     scene_index = agent.scene_of
     methods = default_methods(forecaster, scene_cfg.t_out, mlp, mlp_lanes)
+    diagnoses = {} if forecaster is None or not isinstance(forecaster, Forecaster) else \
+        {"model": lambda b: goal_recall(forecaster, b)}
     report = evaluate(agent.batch, [samples.scene_ids[i] for i in scene_index],
-                      [samples.sources[i] for i in scene_index], methods)
+                      [samples.sources[i] for i in scene_index], methods, diagnoses)
     LOG.info("scored %d scenes in %.1f s (%d skipped)", len(rows), time.perf_counter() - t0, len(samples.skipped))
+    return _write(report, args)
+
+
+def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
     print(report.markdown())
     if args.json:
         report.write_json(args.json)
@@ -163,3 +212,50 @@ def _run(args: argparse.Namespace) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
+    """Out-of-fold scores of one or more cross-validation runs (training/cross_validation.py)."""
+    from eqdrive_ros.training.cross_validation import load_fold_models, read_cv, scene_folds
+
+    t0 = time.perf_counter()
+    runs = list(args.cv)
+    first = read_cv(runs[0])
+    for other in runs[1:]:
+        desc = read_cv(other)
+        if desc["cells"] != first["cells"] or desc["cell_m"] != first["cell_m"]:
+            raise UsageError(f"{other} is cut into other folds than {runs[0]}: paired comparisons need the same "
+                             "folds (the same scenes, --folds and --cell-m)")
+    folds = [load_fold_models(run, settings) for run in runs]
+    device = resolve_device(args.device)
+    for run in folds:
+        for f in run.model:
+            f.model.to(device)
+    scene_cfg = scene_config_for(folds[0].model[0].model.cfg)
+    for run, loaded in zip(runs, folds):
+        if scene_config_for(loaded.model[0].model.cfg) != scene_cfg:
+            raise UsageError(f"{run} builds other scenes than {runs[0]} (lanes, agents or horizons differ)")
+    samples = cached_samples([args.data], args.map, scene_cfg, args.cache_dir, limit=args.limit,
+                             workers=args.workers, progress=not args.no_progress)
+    rows = np.flatnonzero(samples.is_focal)
+    fold_of_row = scene_folds(runs[0], samples)[samples.scene_of[rows]]
+    outside = int((fold_of_row < 0).sum())
+    if outside:
+        raise UsageError(f"{outside} of {len(rows)} scenes in {args.data} lie in places no fold of {runs[0]} held "
+                         "out: --cv scores the scenes the run was trained on, out of fold (score other scenes "
+                         "with --model)")
+    agent = samples.subset(rows)
+    methods, diagnoses = {}, {}
+    for i, (run, loaded) in enumerate(zip(runs, folds)):
+        name = "model" if i == 0 else f"model:{Path(run).name}"
+        methods[name] = out_of_fold(fold_of_row, [model_method(f) for f in loaded.model])
+        diagnoses[name] = out_of_fold(fold_of_row, [(lambda b, f=f: goal_recall(f, b)) for f in loaded.model])
+    methods.update(default_methods(None, scene_cfg.t_out))
+    for name in ("mlp", "mlp_lanes"):
+        owner = next((r for r in folds if all(m is not None for m in getattr(r, name))), None)
+        if owner is not None:
+            methods[name] = out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in getattr(owner, name)])
+    report = evaluate(agent.batch, [samples.scene_ids[i] for i in agent.scene_of],
+                      [samples.sources[i] for i in agent.scene_of], methods, diagnoses)
+    LOG.info("scored %d scenes out of %d folds in %.1f s", len(rows), folds[0].folds, time.perf_counter() - t0)
+    return _write(report, args)

@@ -1,0 +1,203 @@
+"""Cross-validation by place (training/cross_validation.py, eqdrive-train --folds,
+eqdrive-eval --cv) and the statistics it reports (evaluation/statistics.py): folds that
+never split a place, every scene scored once by the fold that left it out, paired SEs."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eqdrive_ros import evaluate as eval_cli
+from eqdrive_ros import train as train_cli
+from eqdrive_ros.core.scene_builder import SceneBatch
+from eqdrive_ros.evaluation.evaluator import out_of_fold
+from eqdrive_ros.evaluation.statistics import mean_se, paired_difference
+from eqdrive_ros.training.split import folds_of_cells, place_cell, place_folds
+from train_helpers import TINY, synthetic_fixture
+
+synthetic = synthetic_fixture(num_scenes=40, seed=11)
+CELL_M = 12.0  # the generated scenes share one junction: small cells make several places of it
+
+
+# --- folds ---------------------------------------------------------------------------
+
+def test_place_folds_keep_cells_whole_and_balance_scenes() -> None:
+    rng = np.random.default_rng(0)
+    # 30 cells of very different sizes (as the real data: 26 cells, the largest a fifth)
+    sizes = rng.integers(1, 60, size=30)
+    xy = np.concatenate([np.tile([[500.0 * i + 10.0, 250.0]], (n, 1)) for i, n in enumerate(sizes)])
+    xy += rng.uniform(0, 400, size=xy.shape)  # inside the cell
+    cities = ["PIT"] * len(xy)
+    fold, cells = place_folds(cities, xy, folds=5)
+    keys = [place_cell(c, p) for c, p in zip(cities, xy)]
+    for key in set(keys):  # a place is never split
+        assert len({fold[i] for i in range(len(keys)) if keys[i] == key}) == 1
+    counts = np.bincount(fold, minlength=5)
+    assert counts.min() > 0 and counts.max() - counts.min() <= sizes.max()  # LPT bound
+    assert counts.max() / counts.mean() < 1.1  # even, for cells this small
+    # deterministic, and the stored assignment gives the same folds back
+    assert np.array_equal(place_folds(cities, xy, folds=5)[0], fold)
+    assert np.array_equal(folds_of_cells(cities, xy, cells), fold)
+    assert folds_of_cells(["MIA"], xy[:1], cells).tolist() == [-1]  # a place no fold holds
+    with pytest.raises(ValueError, match="at least 2"):
+        place_folds(cities, xy, folds=1)
+
+
+# --- statistics ----------------------------------------------------------------------
+
+def test_mean_se_and_paired_difference() -> None:
+    x = np.array([1.0, 2.0, 3.0, 6.0])
+    s = mean_se(x)
+    assert s.mean == pytest.approx(3.0) and s.se == pytest.approx(np.std(x, ddof=1) / 2.0) and s.n == 4
+    rng = np.random.default_rng(1)
+    hard = rng.gamma(2.0, 1.0, size=2000)  # the shared scene difficulty
+    b = hard + rng.normal(0, 0.1, size=2000)
+    a = 0.9 * hard + rng.normal(0, 0.1, size=2000)
+    d = paired_difference(a, b)
+    assert d.diff.mean == pytest.approx(a.mean() - b.mean())
+    assert d.diff.se < 0.25 * np.hypot(mean_se(a).se, mean_se(b).se)  # pairing removes the shared spread
+    assert d.relative == pytest.approx(a.mean() / b.mean() - 1.0)
+    # the delta-method SE of the relative difference agrees with a bootstrap over scenes
+    boot = []
+    for _ in range(400):
+        i = rng.integers(0, len(a), size=len(a))
+        boot.append(a[i].mean() / b[i].mean() - 1.0)
+    assert d.relative_se == pytest.approx(np.std(boot), rel=0.2)
+    with pytest.raises(ValueError, match="same scenes"):
+        paired_difference(a, b[:-1])
+
+
+def test_out_of_fold_answers_each_row_with_its_fold() -> None:
+    n = 7
+    batch = SceneBatch(focal_ids=[str(i) for i in range(n)], origin=np.zeros((n, 2)),
+                       agent_index=np.zeros((n, 1), np.int64), agents=np.arange(n, dtype=np.float32).reshape(n, 1, 1, 1)
+                       .repeat(2, -1), agent_mask=np.ones((n, 1, 1), bool), lanes=np.zeros((n, 1, 2, 2), np.float32),
+                       lane_mask=np.ones((n, 1), bool))
+    fold = np.array([1, 0, 1, 2, 0, 2, 1])
+
+    def method(k: int):
+        return lambda b: (b.agents[:, 0, 0, 0] * 0 + k, b.agents[:, 0, 0, 0])
+
+    got_fold, got_row = out_of_fold(fold, [method(k) for k in range(3)])(batch)
+    assert got_fold.tolist() == fold.tolist()
+    assert got_row.tolist() == list(range(n))  # scattered back into row order
+    cols = out_of_fold(fold, [lambda b, k=k: {"k": np.full(len(b), k)} for k in range(3)])(batch)
+    assert cols["k"].tolist() == fold.tolist()
+
+
+# --- the commands --------------------------------------------------------------------
+
+def _cv_train(synthetic: Path, out: Path, cache: Path, *extra: str) -> int:
+    return train_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
+                           "--cache-dir", str(cache), "--folds", "2", "--cell-m", str(CELL_M), "--epochs", "1",
+                           "--batch-size", "16", "--set", "goal_decoder=true", "--no-progress", "--workers", "1",
+                           "--threads", "1", *TINY, *extra])
+
+
+@pytest.fixture(scope="module")
+def cv_run(synthetic: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cv") / "run"
+    assert _cv_train(synthetic, out, out.parent / "cache") == 0
+    return out
+
+
+def test_cross_validation_trains_every_fold(cv_run: Path, synthetic: Path) -> None:
+    desc = json.loads((cv_run / "cv.json").read_text())
+    assert desc["folds"] == 2 and desc["cell_m"] == CELL_M and desc["train_config"]["patience"] == 0
+    for k in range(2):
+        d = cv_run / f"fold{k}"
+        assert (d / "final.pt").exists() and (d / "mlp_lanes.pt").exists() and (d / "mlp_baseline.pt").exists()
+        assert json.loads((d / "fold.json").read_text())["val_scenes"] > 0
+    assert (cv_run / "cv_curve.csv").read_text().startswith("epoch,val_minADE,val_minFDE,val_MR")
+    # a second call finds every fold done and trains nothing; other settings are refused
+    before = (cv_run / "fold0" / "final.pt").stat().st_mtime_ns
+    assert _cv_train(synthetic, cv_run, cv_run.parent / "cache") == 0
+    assert (cv_run / "fold0" / "final.pt").stat().st_mtime_ns == before
+    assert _cv_train(synthetic, cv_run, cv_run.parent / "cache", "--lr", "0.01") == 2
+
+
+def test_eval_cv_scores_each_scene_with_the_fold_that_left_it_out(cv_run: Path, synthetic: Path,
+                                                                 tmp_path: Path) -> None:
+    data = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--workers", "1",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--json", str(tmp_path / "cv.json")]) == 0
+    report = json.loads((tmp_path / "cv.json").read_text())
+    assert report["scenes"] == 40
+    stats = report["statistics"]
+    assert stats["reference"] == "mlp_lanes"
+    paired = stats["paired"]["model"]["minFDE"]
+    assert paired["diff"] == pytest.approx(report["model"]["minFDE"] - report["mlp_lanes"]["minFDE"], abs=1e-9)
+    assert np.isfinite(paired["se"]) and paired["se"] > 0
+    att = stats["attribution"]["model"]
+    assert att["MR"] == pytest.approx(att["miss_no_candidate"] + att["miss_with_candidate"])
+    assert 0.0 <= att["proposal_recall"] <= 1.0 and 0.0 <= att["goal_mass"] <= 1.0
+    rows = {r["scene_id"]: r for r in csv.DictReader(open(tmp_path / "cv.scenes.csv"))}
+    assert {"candidate_recall", "speed_mps", "model.proposal_recall", "model.goal_mass"} <= set(next(iter(rows.values())))
+    # fold 0's scenes, scored directly by fold 0's model, give the same per-scene numbers
+    folds = json.loads((cv_run / "cv.json").read_text())["cells"]
+    assert eval_cli.main(data + ["--model", str(cv_run / "fold0" / "final.pt"), "--csv", str(tmp_path / "f0.csv")]) == 0
+    direct = {r["scene_id"]: r for r in csv.DictReader(open(tmp_path / "f0.csv"))}
+    assert sorted(direct) == sorted(rows)
+    from eqdrive_ros.data.directory import list_scene_sources
+    from eqdrive_ros.training.samples import build_samples
+    from eqdrive_ros.core.scene_builder import SceneConfig
+
+    samples = build_samples(list_scene_sources(synthetic / "scenes"), synthetic / "hd_map", SceneConfig(), workers=1)
+    fold_of_scene = folds_of_cells(samples.cities, samples.focal_origins(), folds, CELL_M)
+    in_fold0 = [samples.scene_ids[i] for i in range(len(samples.scene_ids)) if fold_of_scene[i] == 0]
+    assert 0 < len(in_fold0) < 40
+    for sid in in_fold0:
+        for key in ("model.minFDE", "model.MR", "model.proposal_recall"):
+            assert float(rows[sid][key]) == pytest.approx(float(direct[sid][key]), abs=1e-5), (sid, key)
+    # an inference setting changes the out-of-fold answer, and is recorded nowhere else
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--set", "goal_select_r=0", "--set", "goal_select_refine=2",
+                                 "--json", str(tmp_path / "r0.json")]) == 0
+    assert json.loads((tmp_path / "r0.json").read_text())["model"] != report["model"]
+
+
+def test_cv_errors_are_clear(cv_run: Path, synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--workers", "1",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert eval_cli.main(data + ["--cv", str(tmp_path)]) == 2
+    assert "not a cross-validation run" in capsys.readouterr().err
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--set", "hidden=8"]) == 2
+    assert "cannot change after training" in capsys.readouterr().err
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--split", "val"]) == 2
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--set", "goal_select_r=2"]) == 2
+    assert "goal_select_r" in capsys.readouterr().err
+    assert train_cli.main(["--data", str(synthetic / "scenes"), "--fold", "1"]) == 2
+    assert "--folds" in capsys.readouterr().err
+    # one place only (the default 500 m cell around the junction): a fold would be empty
+    assert train_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--folds", "2",
+                           "--out", str(tmp_path / "one"), "--cache-dir", str(tmp_path / "cache"), "--epochs", "1",
+                           "--no-progress", "--workers", "1", *TINY]) == 2
+    assert "without scenes" in capsys.readouterr().err
+
+
+def test_two_runs_compared_paired_on_the_same_folds(cv_run: Path, synthetic: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """A second recipe without baselines (--no-baselines: the paper's decoder here) is scored
+    beside the first run's models and paired against the first run's MLP with lanes."""
+    paper = tmp_path / "paper"
+    assert _cv_train(synthetic, paper, tmp_path / "cache", "--no-baselines", "--set", "goal_decoder=false",
+                     "--set", "lane_decoder=false") == 0
+    assert not (paper / "fold0" / "mlp_lanes.pt").exists() and (paper / "fold1" / "final.pt").exists()
+    data = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--workers", "1",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--cv", str(paper), "--json", str(tmp_path / "both.json")]) == 0
+    both = json.loads((tmp_path / "both.json").read_text())
+    assert {"model", "model:paper", "mlp_lanes", "mlp"} <= set(both)
+    assert "model:paper" in both["statistics"]["paired"] and both["statistics"]["reference"] == "mlp_lanes"
+    assert "proposal_recall" not in both["statistics"]["attribution"]["model:paper"]  # no goal decoder
+    # runs cut into other folds cannot be paired
+    other = tmp_path / "other"
+    assert train_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(other),
+                           "--cache-dir", str(tmp_path / "cache"), "--folds", "3", "--cell-m", str(CELL_M),
+                           "--epochs", "1", "--batch-size", "16", "--no-baselines", "--no-progress", "--workers", "1",
+                           "--threads", "1", *TINY]) == 0
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--cv", str(other)]) == 2
+    assert "other folds" in capsys.readouterr().err
