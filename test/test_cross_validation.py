@@ -115,7 +115,7 @@ def test_cross_validation_trains_every_fold(cv_run: Path, synthetic: Path) -> No
     assert (cv_run / "cv_curve.csv").read_text().startswith("epoch,val_minADE,val_minFDE,val_MR")
     # a second call finds every fold done and trains nothing; other settings are refused
     before = (cv_run / "fold0" / "final.pt").stat().st_mtime_ns
-    assert _cv_train(synthetic, cv_run, cv_run.parent / "cache") == 0
+    assert _cv_train(synthetic, cv_run, cv_run.parent / "cache", "--threads", "2") == 0  # runtime settings may change
     assert (cv_run / "fold0" / "final.pt").stat().st_mtime_ns == before
     assert _cv_train(synthetic, cv_run, cv_run.parent / "cache", "--lr", "0.01") == 2
 

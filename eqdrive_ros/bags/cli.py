@@ -96,7 +96,7 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     core = PredictorCore(forecaster, core_config(values))
     t0 = time.perf_counter()
     topics = [PREDICTIONS] + ([PATHS] if args.record_paths else [])
-    with SceneBag(args.bag) as bag, BagWriter(record, topics) as writer:
+    with SceneBag(args.bag) as bag, BagWriter(record, topics, recording=True) as writer:
         stats = replay_offline(bag, core, writer, ticks=args.ticks, record_paths=args.record_paths,
                                progress=not args.no_progress, rate_hz=values["rate_hz"])
     took = time.perf_counter() - t0

@@ -2,11 +2,15 @@
 
 :class:`SceneBag` gives the raw messages in time order (for replay), the scene infos,
 the tracks (ground truth) and the centerlines; errors name the bag and the problem.
+A recording cut off by a crash or a kill (an MCAP without its summary and footer, a
+folder without metadata.yaml, a file truncated mid-record) is read up to its last
+complete message (bags/recovery.py), with one warning saying how much was lost.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -17,8 +21,12 @@ from rosbags.rosbag2.errors import ReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from eqdrive_ros.bags.errors import BagError
+from eqdrive_ros.bags.recovery import RecoveredBag, RecoveryError
 from eqdrive_ros.bags.topics import CENTERLINES, SCENE_INFO, TRACKS, SceneInfo
 from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
+
+LOG = logging.getLogger(__name__)
+
 
 @functools.cache
 def typestore() -> Any:
@@ -56,16 +64,48 @@ class SceneBag:
 
     def __init__(self, path: Path):
         self.path = Path(path)
+        self.recovered = False  # read through bags/recovery.py: the bag was cut off
         if not self.path.exists():
             raise BagError(self.path, "bag not found")
+        mcaps = sorted(self.path.glob("*.mcap")) if self.path.is_dir() else []
         if not (self.path / "metadata.yaml").is_file():
-            raise BagError(self.path, "not a rosbag2 folder (no metadata.yaml); pass the bag's folder")
-        try:
-            self.reader = Reader(self.path)
-            self.reader.open()
-        except (ReaderError, OSError, KeyError, ValueError) as exc:
-            raise BagError(self.path, f"cannot open the bag: {exc}") from None
+            if not mcaps:
+                raise BagError(self.path, "not a rosbag2 folder (no metadata.yaml); pass the bag's folder")
+            self.reader = self._recover(mcaps, "no metadata.yaml: the recorder did not close it")
+        else:
+            try:
+                self.reader = Reader(self.path)
+                self.reader.open()
+            except (ReaderError, OSError, KeyError, ValueError) as exc:
+                if not mcaps:
+                    raise BagError(self.path, f"cannot open the bag: {exc}") from None
+                self.reader = self._recover(mcaps, f"unreadable as a whole ({exc})", self._recorded_count())
         self.topics = {c.topic: c for c in self.reader.connections}
+
+    def _recorded_count(self) -> int | None:
+        """The message count metadata.yaml promises (None when it does not say)."""
+        import yaml
+
+        try:
+            info = yaml.safe_load((self.path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+            return int(info["message_count"])
+        except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+            return None
+
+    def _recover(self, mcaps: list[Path], why: str, expected: int | None = None) -> RecoveredBag:
+        try:
+            bag = RecoveredBag(mcaps)
+        except (RecoveryError, OSError) as exc:
+            raise BagError(self.path, f"cut off ({why}) and {exc}") from None
+        got = sum(c.msgcount for c in bag.connections)
+        if expected is not None and expected >= got:
+            lost = f"{expected - got:,} of {expected:,} messages lost"
+        else:
+            lost = f"{bag.lost_bytes:,} of {bag.size:,} bytes at the end held no complete message"
+        LOG.warning("%s: cut off (%s): read %s messages up to the last complete one; %s", self.path, why,
+                    f"{got:,}", lost)
+        self.recovered = True
+        return bag
 
     def __enter__(self) -> "SceneBag":
         return self

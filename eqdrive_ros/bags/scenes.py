@@ -10,6 +10,7 @@ as written (float64), so the samples equal those built from the source files.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +24,14 @@ LINE_STRIP = 4
 ADD = 0
 DELETEALL = 3
 
+LOG = logging.getLogger(__name__)
+
 
 def is_bag(path: Path) -> bool:
-    """A rosbag2 folder (what ``eqdrive-bag convert`` writes)."""
-    return Path(path).is_dir() and (Path(path) / "metadata.yaml").is_file()
+    """A rosbag2 folder (what ``eqdrive-bag convert`` writes), or one cut off before it was
+    closed: MCAP files and no metadata.yaml (read by bags/recovery.py)."""
+    path = Path(path)
+    return path.is_dir() and ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap")))
 
 
 def _lane_sets(bag: SceneBag) -> list[tuple[int, list[Centerline]]]:
@@ -58,10 +63,14 @@ def read_bag_scenes(path: Path) -> list[Scene]:
         infos = bag.scene_infos()
         tracks = bag.tracks()
         lane_sets = _lane_sets(bag)
-    scenes = []
-    for info in infos:
-        scenes.append(_scene(Path(path), info, tracks, lane_sets))
-    return scenes
+        last_ns = bag.end_ns if bag.recovered else None
+    if last_ns is not None:  # a cut-off bag: only the scenes it holds to their last step
+        whole = [info for info in infos if info.end_ns <= last_ns]
+        if len(whole) < len(infos):
+            LOG.warning("%s: %d of %d scenes end after the cut and are left out", path, len(infos) - len(whole),
+                        len(infos))
+        infos = whole
+    return [_scene(Path(path), info, tracks, lane_sets) for info in infos]
 
 
 def _scene(path: Path, info: SceneInfo, tracks: dict, lane_sets: list[tuple[int, list[Centerline]]]) -> Scene:

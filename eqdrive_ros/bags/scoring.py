@@ -66,7 +66,7 @@ def focal_predictions(recorded: SceneBag, infos: list[SceneInfo], progress: bool
     for info in infos:
         wanted.setdefault(info.observation_end_ns, []).append(info)
     found: dict[str, Predictions] = {}
-    total = recorded.reader.topics[PREDICTIONS].msgcount
+    total = recorded.topics[PREDICTIONS].msgcount
     for _, _, raw in tqdm(recorded.messages([PREDICTIONS]), total=total, desc="score", unit="cycle",
                           disable=not progress):
         try:

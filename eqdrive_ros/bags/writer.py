@@ -1,7 +1,14 @@
-"""Write a rosbag2 MCAP bag atomically: all of it appears, or nothing does.
+"""Write a rosbag2 MCAP bag: scene bags atomically, recordings in place.
 
-The bag is written into a hidden ``.<name>.partial`` folder beside the target and moved
-into place only when it is complete; on any error the partial folder is removed.
+A scene bag (``eqdrive-bag convert``) is written into a hidden ``.<name>.partial`` folder
+beside the target and moved into place only when it is complete; on any error the
+partial folder is removed: all of it appears, or nothing does.
+
+A recording (``recording=True``: ``replay --record``) is written where it was asked for,
+as a recorder does: stopped by an error or Ctrl-C, it is closed and kept with what it
+holds (removed when that is nothing); killed outright, its folder holds an MCAP without summary and metadata.yaml,
+which every command reading bags reads up to its last complete message
+(bags/recovery.py).
 """
 
 from __future__ import annotations
@@ -29,10 +36,12 @@ class BagWriter:
     profiles from :mod:`eqdrive_ros.bags.topics`.
     """
 
-    def __init__(self, path: Path, topics: Sequence[str], compress: bool = True):
+    def __init__(self, path: Path, topics: Sequence[str], compress: bool = True, recording: bool = False):
         self.path = Path(path)
         self.topics = list(topics)
         self.compress = compress
+        self.recording = recording
+        self._flushed = 0  # file position last flushed (recordings)
         self._partial = self.path.parent / f".{self.path.name}.partial"
         self._writer: Writer | None = None
         self._connections: dict[str, object] = {}
@@ -41,12 +50,17 @@ class BagWriter:
     def __enter__(self) -> "BagWriter":
         if self.path.exists():
             raise BagError(self.path, "exists already; remove it or choose another output")
-        if self._partial.exists():  # left over from a killed run
+        if self._partial.exists() and not self.recording:  # left over from a killed run
             shutil.rmtree(self._partial)
         try:
-            self._partial.mkdir(parents=True)
+            target = self.path
+            if not self.recording:
+                self._partial.mkdir(parents=True)
+                target = self._partial / self.path.name
+            else:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
             typestore = get_typestore(Stores.ROS2_JAZZY)
-            writer = Writer(self._partial / self.path.name, version=ROSBAG2_VERSION, storage_plugin=StoragePlugin.MCAP)
+            writer = Writer(target, version=ROSBAG2_VERSION, storage_plugin=StoragePlugin.MCAP)
             if self.compress:
                 writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
             writer.open()
@@ -66,10 +80,35 @@ class BagWriter:
         assert self._writer is not None, "use BagWriter as a context manager"
         self._writer.write(self._connections[topic], int(stamp_ns), raw)
         self.count += 1
+        if self.recording:
+            self._flush_closed_chunks()
+
+    def _flush_closed_chunks(self) -> None:
+        """A recording hands every chunk the MCAP writer has closed (~1 MiB of messages) to
+        the OS at once, so a killed recorder loses only the chunk it was filling. rosbags
+        keeps its file object private: where it is not found, nothing is flushed early."""
+        bio = getattr(getattr(self._writer, "storage", None), "bio", None)
+        tell = getattr(bio, "tell", None)
+        if tell is None:
+            return
+        pos = tell()
+        if pos != self._flushed:
+            bio.flush()
+            self._flushed = pos
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         writer, self._writer = self._writer, None
+        if self.recording:  # closed and kept with what it holds, whatever stopped it
+            if writer is not None:
+                try:
+                    writer.close()
+                except Exception:
+                    if exc_type is None:
+                        raise  # else the error that stopped it is the one to see; the MCAP stays readable
+            if exc_type is not None and self.count == 0:  # a run that failed before recording anything
+                shutil.rmtree(self.path, ignore_errors=True)
+            return
         try:
             if writer is not None:
                 writer.close()

@@ -148,7 +148,7 @@ def _wait_for_predictor(node, pubs: dict, proc: subprocess.Popen | None, bag_pat
 def _publish_all(bag: SceneBag, pubs: dict, clock_now: list[int], cfg: PlayConfig, stats: PlayStats,
                  progress: bool) -> None:
     step = 100_000_000
-    total = sum(bag.reader.topics[t].msgcount for t in INPUT_TOPICS if t in bag.topics)
+    total = sum(bag.topics[t].msgcount for t in INPUT_TOPICS if t in bag.topics)
     bar = tqdm(total=total, desc="play", unit="msg", disable=not progress)
     first = bag.start_ns
     wall0 = time.monotonic()
@@ -181,7 +181,7 @@ def play(bag_path: Path, record: Path | None = None, record_paths: bool = False,
     with ExitStack() as stack:  # unwinds in reverse: writer last, after everything stopped
         bag = stack.enter_context(SceneBag(bag_path))
         bag.require(TRACKS, CLOCK)
-        writer = stack.enter_context(BagWriter(record, out_topics)) if record else None
+        writer = stack.enter_context(BagWriter(record, out_topics, recording=True)) if record else None
         proc = spawn_predictor(predictor_args or [], predictor_log) if spawn else None
         if proc is not None:
             stack.callback(stop_predictor, proc)

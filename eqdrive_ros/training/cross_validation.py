@@ -89,6 +89,13 @@ def read_cv(out: Path) -> dict[str, Any]:
 
 
 SAME_RUN_KEYS = ("folds", "cell_m", "cells", "train_config")
+RUNTIME_KEYS = ("threads", "device", "eval_batch_size")  # may change when a run resumes
+
+
+def _identity(desc: dict[str, Any]) -> dict[str, Any]:
+    out = {k: json.loads(json.dumps(desc.get(k))) for k in SAME_RUN_KEYS}
+    out["train_config"] = {k: v for k, v in (out["train_config"] or {}).items() if k not in RUNTIME_KEYS}
+    return out
 
 
 def _write_cv(out: Path, cfg: TrainConfig, cv: CrossValConfig, cells: dict[str, int], scenes: int) -> None:
@@ -98,7 +105,7 @@ def _write_cv(out: Path, cfg: TrainConfig, cv: CrossValConfig, cells: dict[str, 
             "train_config": asdict(cfg), "cross_validation": asdict(cv)}
     if path.exists():  # resuming: the run must be the same run
         old = json.loads(path.read_text())
-        if {k: old.get(k) for k in SAME_RUN_KEYS} != {k: json.loads(json.dumps(desc[k])) for k in SAME_RUN_KEYS}:
+        if _identity(old) != _identity(desc):
             raise UsageError(f"{out} holds a cross-validation run with other settings; choose another --out")
     path.write_text(json.dumps(desc, indent=2) + "\n")
 
