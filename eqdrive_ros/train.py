@@ -86,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float)
     p.add_argument("--weight-decay", type=float)
     p.add_argument("--seed", type=int)
-    p.add_argument("--val-fraction", type=float, help="share of scenes held out for validation")
+    p.add_argument("--val-fraction", type=float, help="share of scenes held out for validation (0: train on every "
+                   "scene for the fixed --epochs, no validation, best.pt = the final weights: how the shipped model "
+                   "is trained once --folds has cross-validated the recipe)")
     p.add_argument("--split", choices=SPLITS,
                    help="how scenes are held out: 'place' (default; by the focal agent's 500 m grid cell, "
                         "so validation streets are unseen) or 'scene' (by scene id: leaks places)")
@@ -217,9 +219,12 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         is_val_scene = samples.validation_scenes(cfg.split, cfg.val_fraction)
         val_rows = np.flatnonzero(is_val_scene[samples.scene_of] & samples.is_focal)  # AGENT only
         train_rows = np.flatnonzero(~is_val_scene[samples.scene_of])  # every full-length track
-        if len(val_rows) == 0 or len(train_rows) == 0:
+        if len(train_rows) == 0 or (len(val_rows) == 0 and cfg.val_fraction > 0):
             raise UsageError(f"split left {len(train_rows)} train / {len(val_rows)} val samples; "
                              "use more scenes or another --val-fraction")
+        if cfg.val_fraction == 0:
+            LOG.info("--val-fraction 0: training on every scene for %d epochs; no validation, best.pt is the "
+                     "final weights (cross-validate the recipe with --folds)", cfg.epochs)
         LOG.info("%d scenes -> %d train samples, %d val scenes (AGENT only); data ready in %.1f s",
                  len(samples.scene_ids), len(train_rows), len(val_rows), time.perf_counter() - t0)
         if mlp_only:

@@ -102,6 +102,23 @@ def test_weight_average_is_scored_and_resumed(synthetic: Path, tmp_path: Path) -
     assert _train(common(tmp_path / "bad") + ["--ema-decay", "1.5", "--epochs", "1"]) == 2
 
 
+def test_training_on_every_scene_ships_the_final_weights(synthetic: Path, tmp_path: Path) -> None:
+    """--val-fraction 0 (the shipped model, once cross-validation chose the recipe): every
+    scene trains, nothing validates, and best.pt is the weight average after the last epoch."""
+    out = tmp_path / "all"
+    assert _train(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--out", str(out),
+                   "--cache-dir", str(tmp_path / "cache"), "--batch-size", "16", "--val-fraction", "0",
+                   "--ema-decay", "0.9", "--epochs", "2"]) == 0
+    rows = [json.loads(r) for r in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2] and not any(k.startswith("val_") for r in rows for k in r)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["val_scenes"] == 0 and summary["train_samples"] > 0 and summary["best"]["epoch"] == 2
+    best, extra = load_checkpoint(out / "best.pt")
+    state = torch.load(out / "train_state.pt", weights_only=False)
+    assert extra["epoch"] == 2
+    assert all(torch.equal(v, state["ema"][k]) for k, v in best.state_dict().items())
+
+
 def test_training_is_deterministic(synthetic: Path, tmp_path: Path) -> None:
     losses = []
     for name in ("a", "b"):

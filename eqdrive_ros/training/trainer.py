@@ -294,10 +294,13 @@ class Trainer:
         while self.epoch < self.cfg.epochs:
             t0 = time.perf_counter()
             tr = self.train_epoch(progress)
-            val = evaluate_model(self.scored, self.val, self.cfg.eval_batch_size)
+            validate = len(self.val) > 0  # none: every scene trains (val_fraction 0); the final weights are "best"
+            val = evaluate_model(self.scored, self.val, self.cfg.eval_batch_size) if validate else {}
             self.epoch += 1
-            is_best = val["minFDE"] < self.best
-            if is_best:
+            is_best = val["minFDE"] < self.best if validate else True
+            if not validate:
+                self.stale = 0
+            elif is_best:
                 self.best, self.stale = val["minFDE"], 0
             else:
                 self.stale += 1
@@ -308,6 +311,11 @@ class Trainer:
             self._write_logs()
             barrier(self.ctx)
             outer.update(1)
+            if not validate:
+                outer.set_postfix(loss=f"{tr['loss']:.3f}")
+                if self.ctx.is_main:
+                    LOG.info("epoch %d: loss %.4f (%.0f s; no validation)", self.epoch, tr["loss"], row["seconds"])
+                continue
             outer.set_postfix(loss=f"{tr['loss']:.3f}", val_minFDE=f"{val['minFDE']:.3f}", best=f"{self.best:.3f}")
             if self.ctx.is_main:
                 LOG.info("epoch %d: loss %.4f val minADE %.3f minFDE %.3f MR %.3f (%.0f s)", self.epoch,
@@ -316,5 +324,7 @@ class Trainer:
                 LOG.info("early stop: no better val minFDE for %d epochs", self.stale)
                 break
         outer.close()
-        best_row = min(self.history, key=lambda r: r["val_minFDE"]) if self.history else {}
-        return best_row
+        scored = [r for r in self.history if "val_minFDE" in r]
+        if not scored:  # no validation: the final epoch
+            return self.history[-1] if self.history else {}
+        return min(scored, key=lambda r: r["val_minFDE"])
