@@ -72,7 +72,7 @@ def data_files() -> list[tuple[str, list[str]]]:
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
     ]
-    for folder in ("config", "models"):
+    for folder in ("config", "models", "rviz"):
         found = sorted(str(p.relative_to(ROOT)) for p in (ROOT / folder).glob("*") if p.is_file())
         if found:
             files.append((f"share/{PACKAGE}/{folder}", found))

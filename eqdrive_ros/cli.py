@@ -64,6 +64,31 @@ def _curve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure(args: argparse.Namespace) -> int:
+    """Write a checkpoint with other inference settings (the goal selection's objective,
+    pools, candidate cap): the node and every tool then use them. Weights unchanged."""
+    from eqdrive_ros.evaluate import parse_settings
+    from eqdrive_ros.errors import UsageError
+    from eqdrive_ros.inference import apply_inference_settings
+    from eqdrive_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+    try:
+        settings = parse_settings(args.set)
+        if not settings:
+            raise UsageError("nothing to change: pass --set KEY=VALUE")
+        model, extra = load_checkpoint(args.model)
+        before = {k: getattr(model.cfg, k) for k in settings if hasattr(model.cfg, k)}
+        apply_inference_settings(model, settings)
+    except (UsageError, CheckpointError, ValueError) as exc:
+        print(f"eqdrive configure: error: {exc}", file=sys.stderr)
+        return 2
+    history = list(extra.get("inference_settings_history", []))
+    history.append({"from": before, "to": settings})
+    save_checkpoint(args.output or args.model, model, {**extra, "inference_settings_history": history})
+    print(f"wrote {args.output or args.model}: " + ", ".join(f"{k} {before.get(k)!r} -> {v!r}" for k, v in settings.items()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="eqdrive",
@@ -95,6 +120,16 @@ def build_parser() -> argparse.ArgumentParser:
     curve.add_argument("-o", "--output", type=Path, default=Path("training.png"), help="PNG to write")
     curve.add_argument("--title", help="figure title")
     curve.set_defaults(func=_curve)
+    conf = sub.add_parser("configure", help="write inference settings (e.g. goal_select_r) into a checkpoint",
+                          description="Change inference-only settings of a checkpoint -- the goal selection's "
+                          "objective goal_select_r (0 minFDE-optimal .. 1 MR-optimal), goal_cover_m, "
+                          "goal_select_refine, goal_select_temperature, goal_max_candidates -- and write it (the "
+                          "weights are unchanged; the change is recorded in the checkpoint). The node and every "
+                          "tool then use them; eqdrive-eval --set tries settings without writing.")
+    conf.add_argument("model", type=Path, help="checkpoint (.pt)")
+    conf.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="setting (repeatable)")
+    conf.add_argument("-o", "--output", type=Path, help="write here instead of over MODEL")
+    conf.set_defaults(func=_configure)
     return parser
 
 

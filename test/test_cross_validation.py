@@ -201,3 +201,29 @@ def test_two_runs_compared_paired_on_the_same_folds(cv_run: Path, synthetic: Pat
                            "--threads", "1", *TINY]) == 0
     assert eval_cli.main(data + ["--cv", str(cv_run), "--cv", str(other)]) == 2
     assert "other folds" in capsys.readouterr().err
+
+
+def test_configure_writes_inference_settings_into_a_checkpoint(cv_run: Path, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from eqdrive_ros import cli
+    from eqdrive_ros.model.checkpoint import load_checkpoint
+
+    src = cv_run / "fold0" / "final.pt"
+    out = tmp_path / "r.pt"
+    assert cli.main(["configure", str(src), "--set", "goal_select_r=0.3", "--set", "goal_select_refine=2",
+                     "-o", str(out)]) == 0
+    model, extra = load_checkpoint(out)
+    assert model.cfg.goal_select_r == 0.3 and model.cfg.goal_select_refine == 2
+    assert extra["inference_settings_history"][-1]["to"] == {"goal_select_r": 0.3, "goal_select_refine": 2}
+    original, _ = load_checkpoint(src)
+    assert all(torch_equal(a, b) for a, b in zip(model.state_dict().values(), original.state_dict().values()))
+    assert cli.main(["configure", str(src), "--set", "hidden=8", "-o", str(out)]) == 2
+    assert "cannot change after training" in capsys.readouterr().err
+    assert cli.main(["configure", str(tmp_path / "missing.pt"), "--set", "goal_select_r=1"]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def torch_equal(a, b) -> bool:  # type: ignore[no-untyped-def]
+    import torch
+
+    return bool(torch.equal(a, b))

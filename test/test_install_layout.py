@@ -35,6 +35,7 @@ def test_ament_index_resolves_installed_package() -> None:
     share = Path(get_package_share_directory("eqdrive_ros"))
     assert (share / "package.xml").is_file()
     assert (share / "config").is_dir()
+    assert (share / "rviz" / "eqdrive.rviz").is_file()
     exe = _exe_in_lib(prefix, "eqdrive")
     assert os.access(exe, os.X_OK), f"{exe} missing: `ros2 run eqdrive_ros eqdrive` would fail"
     out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
