@@ -210,9 +210,6 @@ def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
 
 def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
     """Out-of-fold scores of one or more cross-validation runs (training/cross_validation.py)."""
@@ -259,3 +256,7 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
                       [samples.sources[i] for i in agent.scene_of], methods, diagnoses)
     LOG.info("scored %d scenes out of %d folds in %.1f s", len(rows), folds[0].folds, time.perf_counter() - t0)
     return _write(report, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -83,11 +83,12 @@ def apply_inference_settings(model: torch.nn.Module, overrides: dict[str, object
     bad = sorted(set(overrides) - set(INFERENCE_KEYS))
     if bad:
         raise ValueError(f"{bad} cannot change after training; inference settings are {list(INFERENCE_KEYS)}")
-    cfg = model.cfg.replace(**overrides)  # type: ignore[union-attr]
-    for module in model.modules():
+    if not overrides:
+        return model.cfg  # type: ignore[return-value]
+    for module in model.modules():  # each its own config (ensemble members may differ)
         if isinstance(getattr(module, "cfg", None), EqDriveConfig):
-            module.cfg = cfg
-    return cfg
+            module.cfg = module.cfg.replace(**overrides)
+    return model.cfg  # type: ignore[return-value]
 
 
 def rank_modes(traj: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

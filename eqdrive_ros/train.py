@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import fields
@@ -176,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if not run["data"]:
             raise UsageError("no training data: pass --data DIR (or `data:` in --config)")
+        if args.folds is not None and args.folds < 2:
+            raise UsageError(f"--folds needs at least 2 folds, got {args.folds}")
         if (args.fold or args.cell_m or args.no_baselines) and not args.folds:
             raise UsageError("--fold, --cell-m and --no-baselines need --folds K")
         if args.cell_m is not None and not args.cell_m > 0:
@@ -263,7 +266,9 @@ def _cross_validate(run: dict[str, Any], cfg: TrainConfig, samples, cv: CrossVal
     def train_mlp(batch, variant: str, epochs: int, seed: int, path: Path) -> None:
         start = time.perf_counter()
         model = train_mlp_baseline(batch, mlp_config(variant, scene_cfg, epochs=epochs), seed=seed)
-        save_mlp(path, model, {"train_seconds": time.perf_counter() - start, "train_samples": len(batch)})
+        tmp = path.with_name(f".{path.name}.tmp")  # a kill mid-save must not leave a file that looks done
+        save_mlp(tmp, model, {"train_seconds": time.perf_counter() - start, "train_samples": len(batch)})
+        os.replace(tmp, path)
 
     t0 = time.perf_counter()
     summaries = train_folds(samples, cfg, run["out"], cv, progress=progress, train_mlp=train_mlp, only=only)

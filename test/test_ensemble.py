@@ -99,3 +99,23 @@ def test_heatmap_ensemble_changes_with_a_second_model_and_refuses_other_decoders
     assert len(fc.members) == 1 and isinstance(fc.members[0].model, GoalEnsemble)
     with pytest.raises(ValueError, match="selection"):
         EnsembleForecaster([Forecaster(a)], method="vote")
+
+
+def test_inference_settings_keep_each_members_own_config() -> None:
+    """--set on an ensemble changes the named setting in every member and nothing else:
+    members trained with other settings keep theirs."""
+    import torch
+
+    from eqdrive_ros.inference import apply_inference_settings
+    from eqdrive_ros.model.goal_ensemble import GoalEnsemble
+    from test_model_symmetry import make_model
+
+    a = make_model(torch.float64, goal_decoder=True, heading_window=12, goal_select_temperature=2.0)
+    b = make_model(torch.float64, goal_decoder=True)
+    ens = GoalEnsemble([a, b])
+    apply_inference_settings(ens, {})
+    assert a.cfg.heading_window == 12 and a.goal_decoder.cfg.goal_select_temperature == 2.0
+    apply_inference_settings(ens, {"goal_select_r": 0.4})
+    assert a.cfg.heading_window == 12 and a.goal_decoder.cfg.goal_select_temperature == 2.0
+    assert b.cfg.heading_window == 10
+    assert all(m.cfg.goal_select_r == 0.4 and m.goal_decoder.cfg.goal_select_r == 0.4 for m in (a, b))

@@ -183,7 +183,14 @@ class RecoveredBag:
     """A rosbag2 folder read through :func:`recover_mcap` (what SceneBag needs of a reader)."""
 
     def __init__(self, files: Sequence[Path]):
-        self.parts = [recover_mcap(f) for f in files]
+        self.parts, errors = [], []
+        for f in files:  # a split recording killed just after it opened a new file: skip the empty part
+            try:
+                self.parts.append(recover_mcap(f))
+            except RecoveryError as exc:
+                errors.append(exc)
+        if not self.parts:
+            raise errors[0] if errors else RecoveryError("no MCAP files")
         self.connections: list[Connection] = []
         self._by_part: list[dict[int, Connection]] = []
         by_topic: dict[str, Connection] = {}

@@ -64,8 +64,8 @@ def read_bag_scenes(path: Path) -> list[Scene]:
         tracks = bag.tracks()
         lane_sets = _lane_sets(bag)
         last_ns = bag.end_ns if bag.recovered else None
-    if last_ns is not None:  # a cut-off bag: only the scenes it holds to their last step
-        whole = [info for info in infos if info.end_ns <= last_ns]
+    if last_ns is not None:  # a cut-off bag: only the scenes it holds to their last step (the last
+        whole = [info for info in infos if info.end_ns < last_ns]  # stamp itself may be cut part way)
         if len(whole) < len(infos):
             LOG.warning("%s: %d of %d scenes end after the cut and are left out", path, len(infos) - len(whole),
                         len(infos))

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -98,16 +99,22 @@ def _identity(desc: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _write_cv(out: Path, cfg: TrainConfig, cv: CrossValConfig, cells: dict[str, int], scenes: int) -> None:
+def _write_cv(out: Path, cfg: TrainConfig, cv: CrossValConfig, cells: dict[str, int], scenes: int,
+              fold_scenes: list[int]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     path = out / CV_FILE
-    desc = {"folds": cv.folds, "cell_m": cv.cell_m, "scenes": scenes, "cells": dict(sorted(cells.items())),
-            "train_config": asdict(cfg), "cross_validation": asdict(cv)}
-    if path.exists():  # resuming: the run must be the same run
-        old = json.loads(path.read_text())
+    desc = {"folds": cv.folds, "cell_m": cv.cell_m, "scenes": scenes, "fold_scenes": fold_scenes,
+            "cells": dict(sorted(cells.items())), "train_config": asdict(cfg), "cross_validation": asdict(cv)}
+    text = json.dumps(desc, indent=2) + "\n"
+    if path.exists():  # resuming (or another --fold process): the run must be the same run
+        old = read_cv(out)
         if _identity(old) != _identity(desc):
             raise UsageError(f"{out} holds a cross-validation run with other settings; choose another --out")
-    path.write_text(json.dumps(desc, indent=2) + "\n")
+        if path.read_text() == text:
+            return
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # atomic: parallel --fold processes read it
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 # (training batch, variant, epochs, seed, checkpoint path to write)
@@ -128,7 +135,7 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
                          f"scenes ({counts.tolist()} AGENT scenes per fold): use more scenes or fewer --folds")
     LOG.info("%d folds by place (%g m cells): %s AGENT scenes per fold", cv.folds, cv.cell_m, counts.tolist())
     fixed = replace(cfg, patience=0)
-    _write_cv(out, fixed, cv, cells, len(samples.scene_ids))
+    _write_cv(out, fixed, cv, cells, len(samples.scene_ids), counts.tolist())
     summaries = []
     for k in (only if only is not None else range(cv.folds)):
         if not 0 <= k < cv.folds:
@@ -222,7 +229,7 @@ def cv_curve(out: Path) -> list[dict[str, float]]:
     epochs = min(len(log) for log in logs)
     if epochs == 0:
         return []
-    weights = np.array([_val_scenes(out, k) for k in range(len(logs))], dtype=np.float64)
+    weights = np.array(desc.get("fold_scenes") or [_val_scenes(out, k) for k in range(len(logs))], dtype=np.float64)
     rows = []
     for e in range(epochs):
         row: dict[str, float] = {"epoch": float(e + 1)}
@@ -234,5 +241,9 @@ def cv_curve(out: Path) -> list[dict[str, float]]:
 
 
 def _val_scenes(out: Path, fold: int) -> int:
+    """A fold's scenes in a run whose cv.json predates ``fold_scenes`` (its fold.json)."""
     summary = fold_dir(out, fold) / "fold.json"
-    return int(json.loads(summary.read_text())["val_scenes"]) if summary.exists() else 1
+    if not summary.exists():
+        raise UsageError(f"{out}: fold {fold}'s scene count is unknown (no fold.json); resume the run with "
+                         "eqdrive-train --folds to record it")
+    return int(json.loads(summary.read_text())["val_scenes"])
