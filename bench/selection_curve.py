@@ -118,7 +118,7 @@ def plot(rows: list[dict], ref_fde: float, ref_mr: float, png: Path, scenes: int
     ax.plot([ref_mr * 0.75], [ref_fde * 0.88], "r*", markersize=10, label="target (MR -25 %, minFDE -12 %)")
     ax.set_xlabel("miss rate (minFDE > 2 m)")
     ax.set_ylabel("minFDE (m)")
-    ax.set_title(f"Goal selection objective, 5-fold place cross-validation ({scenes} scenes)", fontsize=9)
+    ax.set_title(f"Goal selection objective r, out-of-fold over {scenes} scenes\n(bars: ± SE over scenes, unpaired; paired differences are in the table)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -1,4 +1,9 @@
-# Recipe of the shipped model models/eqdrive_av1.pt:  eqdrive-train --config config/train_av1.yaml
+# Recipe of the shipped model models/eqdrive_av1.pt (model card), cross-validated with
+#   eqdrive-train --config config/train_av1.yaml --folds 5 --out runs/cv_goal      (make cv)
+# then trained on every scene and given the selection chosen by cross-validation:
+#   eqdrive-train --config config/train_av1.yaml --val-fraction 0 --out runs/eqdrive_all
+#   eqdrive configure runs/eqdrive_all/best.pt --set goal_select_r=0.5 --set goal_cover_m=2.0 \
+#       --set goal_select_temperature=1.25 -o models/eqdrive_av1.pt
 # Paths are relative to the repository root; ../shared/data is the real Argoverse data.
 data:
   - ../shared/data/argoverse1/forecasting
@@ -20,8 +25,8 @@ model:
   goal_decoder: true  # endpoint proposals + completion (eqdrive_ros/model/goal_decoder.py)
   goal_hidden: 128
   goal_lane_tokens: true
-  goal_cover_m: 2.5  # selection (model card: chosen on the place split; the trade-off is tabled there)
+  goal_cover_m: 2.5  # training's greedy picks (the shipped checkpoint selects with 2.0 m: eqdrive configure above)
   goal_select_refine: 1  # inference only (1, 2 and 3 rounds measured within 0.01 m; 1 is the fastest)
-  goal_select_miss_cost_m: 4.0
+  goal_select_miss_cost_m: 4.0  # what CV measured as the previous selection (r = 4 / 6.5); shipped: goal_select_r 0.5
   goal_select_moves: 64
   goal_max_candidates: 4  # inference only: bounds the node's cost at junctions (model card)
