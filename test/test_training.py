@@ -116,6 +116,9 @@ def test_training_on_every_scene_ships_the_final_weights(synthetic: Path, tmp_pa
     best, extra = load_checkpoint(out / "best.pt")
     state = torch.load(out / "train_state.pt", weights_only=False)
     assert extra["epoch"] == 2
+    from eqdrive_ros import cli  # its curve: the loss alone
+    assert cli.main(["curve", str(out), "-o", str(tmp_path / "all.png")]) == 0
+    assert (tmp_path / "all.png").read_bytes()[:4] == b"\x89PNG"
     assert all(torch.equal(v, state["ema"][k]) for k, v in best.state_dict().items())
 
 

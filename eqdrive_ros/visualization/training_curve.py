@@ -20,20 +20,27 @@ def plot_training_log(log_csv: Path, out_png: Path, title: str = "") -> Path:
         rows = list(csv.DictReader(f))
     if not rows:
         raise ValueError(f"{log_csv}: no epochs logged")
-    missing = [k for k, _ in PANELS if k not in rows[0]]
-    if missing:
-        raise ValueError(f"{log_csv}: missing columns {missing} (not a log.csv of eqdrive-train?)")
+    if "train_loss" not in rows[0]:
+        raise ValueError(f"{log_csv}: no train_loss column (not a log.csv of eqdrive-train?)")
+    # a run without validation (--val-fraction 0) has the loss panel only
+    panels = [(k, label) for k, label in PANELS if k in rows[0]]
     epochs = [int(r["epoch"]) for r in rows]
-    fde = [float(r["val_minFDE"]) for r in rows]
-    best = epochs[fde.index(min(fde))]
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.2))
-    for ax, (key, label) in zip(axes, PANELS):
+    best = None
+    if "val_minFDE" in rows[0]:
+        fde = [float(r["val_minFDE"]) for r in rows]
+        best = epochs[fde.index(min(fde))]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    for ax, (key, label) in zip(axes[0], panels):
         ax.plot(epochs, [float(r[key]) for r in rows], color="tab:blue")
-        ax.axvline(best, color="tab:red", ls="--", lw=0.8, label=f"best epoch {best}")
+        if best is not None:
+            ax.axvline(best, color="tab:red", ls="--", lw=0.8, label=f"best epoch {best}")
         ax.set_xlabel("epoch")
         ax.set_title(label)
         ax.grid(alpha=0.3)
-    axes[1].legend()
+    if best is not None:
+        axes[0][-1].legend()
+    else:
+        axes[0][0].set_title("train loss (no validation: every scene trains)")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
