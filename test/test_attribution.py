@@ -3,6 +3,9 @@ the goal decoder's proposal recall and heatmap mass, on hand cases and real forw
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -110,6 +113,12 @@ def test_evaluate_attribution_splits_every_miss() -> None:
     assert att["miss_with_candidate"] == pytest.approx(att["miss_candidate_no_proposal"]
                                                        + att["miss_with_proposal"] - _miss_prop_no_cand(report))
     assert "Where the misses come from" in report.markdown()
+    # empty speed bands (NaN MR) are written as null: standard JSON
+    import json
+    path = Path(tempfile.mkdtemp()) / "r.json"
+    report.write_json(path)
+    text = path.read_text()
+    assert "NaN" not in text and json.loads(text)["statistics"]["mr_by_speed"]
 
 
 def _miss_prop_no_cand(report) -> float:

@@ -9,7 +9,6 @@ focal agent's centred frame, exactly as the evaluator does.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from eqdrive_ros.bags.errors import BagError
 from eqdrive_ros.bags.reader import MalformedMessage, SceneBag, deserialize
 from eqdrive_ros.bags.topics import PREDICTIONS, SceneInfo
 from eqdrive_ros.client import PredictionFormatError, Predictions, decode_predictions
-from eqdrive_ros.evaluation.evaluator import EvalReport
+from eqdrive_ros.evaluation.evaluator import EvalReport, strict_json
 from eqdrive_ros.metrics import forecast_errors, summarize
 from eqdrive_ros.ros.decoders import DecodeError, marker_array_stamp
 
@@ -55,7 +54,7 @@ class ScoreReport:
 
     def write_json(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        path.write_text(strict_json(self.to_json()) + "\n")
 
 
 def focal_predictions(recorded: SceneBag, infos: list[SceneInfo], progress: bool = False) -> dict[str, Predictions]:

@@ -154,7 +154,7 @@ class EvalReport:
         return lines
 
     def write_json(self, path: Path) -> None:
-        path.write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        path.write_text(strict_json(self.to_json()) + "\n")
 
     def write_csv(self, path: Path) -> None:
         methods = list(self.per_scene)
@@ -166,6 +166,21 @@ class EvalReport:
             for i, sid in enumerate(self.scene_ids):
                 w.writerow([sid, self.sources[i]] + [f"{self.scene_columns[c][i]:.6f}" for c in scene_cols]
                            + [f"{self.per_scene[m][k][i]:.6f}" for m, k in columns])
+
+
+def strict_json(data: object) -> str:
+    """``data`` as standard JSON: NaN and infinities (an empty speed band, an SE of one
+    scene) become null, which every JSON reader accepts."""
+    def clean(x: object) -> object:
+        if isinstance(x, float) and not np.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(data), indent=2, allow_nan=False)
 
 
 def model_method(forecaster: Forecaster) -> Method:
