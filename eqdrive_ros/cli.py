@@ -67,7 +67,7 @@ def _curve(args: argparse.Namespace) -> int:
 def _configure(args: argparse.Namespace) -> int:
     """Write a checkpoint with other inference settings (the goal selection's objective,
     pools, candidate cap): the node and every tool then use them. Weights unchanged."""
-    from eqdrive_ros.evaluate import parse_settings
+    from eqdrive_ros.overrides import parse_settings
     from eqdrive_ros.errors import UsageError
     from eqdrive_ros.inference import apply_inference_settings
     from eqdrive_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint

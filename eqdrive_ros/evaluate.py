@@ -32,6 +32,7 @@ import torch
 from eqdrive_ros.core.scene_builder import SceneConfig
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.errors import UsageError
+from eqdrive_ros.overrides import parse_settings
 from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
 from eqdrive_ros.evaluation.attribution import goal_recall
 from eqdrive_ros.evaluation.evaluator import default_methods, evaluate, model_method, out_of_fold
@@ -122,22 +123,6 @@ def _load_mlp_baseline(path: Path | None, default: Path, variant: str) -> MlpMod
         return load_mlp(path, variant)
     except (OSError, ValueError, RuntimeError) as exc:
         raise UsageError(f"cannot load the MLP baseline {path}: {exc}") from None
-
-
-def parse_settings(items: list[str]) -> dict[str, object]:
-    """``--set KEY=VALUE`` items -> {key: YAML value}."""
-    import yaml
-
-    out: dict[str, object] = {}
-    for item in items:
-        if "=" not in item:
-            raise UsageError(f"--set expects KEY=VALUE, got {item!r}")
-        key, raw = item.split("=", 1)
-        try:
-            out[key.strip()] = yaml.safe_load(raw)
-        except yaml.YAMLError as exc:
-            raise UsageError(f"--set {item}: not a value: {exc}") from None
-    return out
 
 
 def _run(args: argparse.Namespace) -> int:

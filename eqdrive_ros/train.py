@@ -27,6 +27,7 @@ import yaml
 from eqdrive_ros.inference import scene_config_for
 from eqdrive_ros.data.errors import DataError
 from eqdrive_ros.errors import UsageError
+from eqdrive_ros.overrides import parse_settings
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
@@ -127,13 +128,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _parse_override(item: str) -> tuple[str, Any]:
-    if "=" not in item:
-        raise UsageError(f"--set expects KEY=VALUE, got {item!r}")
-    key, raw = item.split("=", 1)
-    return key.strip(), yaml.safe_load(raw)
-
-
 def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainConfig]:
     settings: dict[str, Any] = load_yaml(args.config) if args.config else {}
     run = {k: settings.pop(k) for k in RUN_KEYS if k in settings}
@@ -144,7 +138,7 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)
     model = dict(settings.pop("model", {}) or {})
-    model.update(dict(_parse_override(s) for s in args.set))
+    model.update(parse_settings(args.set))
     try:
         EqDriveConfig.from_dict(model)
         cfg = TrainConfig(**settings, model=model)

@@ -151,22 +151,16 @@ def recover_mcap(path: Path) -> RecoveredMcap:
     walker = _Walker(rec)
     pos = len(MAGIC)
     rec.complete_bytes = pos
-    end = pos
     for op, body, end in walker.records(buf, pos):
+        if op == OP_FOOTER:
+            rec.whole, rec.complete_bytes = True, len(buf)
+            break
         try:
-            if op == OP_CHUNK:
-                if walker.chunk(body):
-                    rec.complete_bytes = end
-            elif walker.take(op, body):
-                rec.complete_bytes = end
-            elif op in (OP_FOOTER, OP_DATA_END):
-                if op == OP_FOOTER:
-                    rec.whole = True
-                    rec.complete_bytes = len(buf)
-                    break
-                rec.complete_bytes = end
+            held = walker.chunk(body) if op == OP_CHUNK else walker.take(op, body)
         except (struct.error, UnicodeDecodeError):
             break
+        if held or op == OP_DATA_END:
+            rec.complete_bytes = end
         pos = end
     if not rec.whole and pos + 9 <= len(buf) and buf[pos] == OP_CHUNK:  # the cut chunk: its messages so far
         try:
