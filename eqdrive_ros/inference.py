@@ -98,32 +98,55 @@ def rank_modes(traj: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 class Forecaster:
-    """A loaded model that turns SceneBatches into ranked Forecasts, in batches."""
+    """A loaded model that turns SceneBatches into ranked Forecasts, in batches.
 
-    def __init__(self, model: EqDrive, max_batch: int = 256):
+    ``backend`` (backends.py): ``torch`` or ``onnx`` (ONNX Runtime for the network, torch
+    for the goal selection); either predicts the focal slot only. A model that is not an
+    EqDrive (an ensemble) runs its full forward in torch."""
+
+    def __init__(self, model: torch.nn.Module, max_batch: int = 256, backend: str = "torch", threads: int = 1):
+        from eqdrive_ros.backends import make_backend
+
         self.model = model.eval()
         self.max_batch = max_batch
+        self.threads = threads
+        self.backend = make_backend(backend, model, threads) if isinstance(model, EqDrive) else None
 
     @classmethod
-    def from_checkpoint(cls, path: Path, max_batch: int = 256) -> "Forecaster":
+    def from_checkpoint(cls, path: Path, max_batch: int = 256, backend: str = "torch", threads: int = 1) -> "Forecaster":
         model, _ = load_checkpoint(path)
-        return cls(model, max_batch)
+        return cls(model, max_batch, backend, threads)
+
+    @property
+    def backend_name(self) -> str:
+        return self.backend.name if self.backend is not None else "torch"
 
     def with_settings(self, **overrides: object) -> "Forecaster":
         """This model with inference-only config fields changed (``INFERENCE_KEYS``: the goal
         selection's objective and pools), in place; returns self. Other keys are refused:
-        they would change what the weights mean."""
+        they would change what the weights mean. The ONNX graph depends on one of them,
+        ``goal_max_candidates``: changing it exports the graph anew (cached)."""
+        from eqdrive_ros.backends import make_backend
+
         apply_inference_settings(self.model, overrides)
+        if self.backend is not None and self.backend.name == "onnx" and "goal_max_candidates" in overrides:
+            self.backend = make_backend("onnx", self.model, self.threads)
         return self
+
+    def _focal(self, inputs: ModelInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.backend is not None:
+            return self.backend(inputs.agents, inputs.agent_mask, inputs.lanes, inputs.lane_mask)
+        out = run_model(self.model, inputs)
+        return out.traj[:, 0], out.probs
 
     @torch.inference_mode()
     def predict(self, batch: SceneBatch) -> Forecast:
         trajs, probs = [], []
         device = next(self.model.parameters()).device
         for start in range(0, len(batch), self.max_batch):
-            out = run_model(self.model, model_inputs(batch, slice(start, start + self.max_batch)).to(device))
-            trajs.append(out.traj[:, 0].float().cpu().numpy())  # focal slot: [b, H, T_out, 2]
-            probs.append(out.probs.float().cpu().numpy())
+            traj, prob = self._focal(model_inputs(batch, slice(start, start + self.max_batch)).to(device))
+            trajs.append(traj.float().cpu().numpy())  # focal slot: [b, H, T_out, 2]
+            probs.append(prob.float().cpu().numpy())
         h = self.model.cfg.num_modes
         t_out = self.model.cfg.t_out
         traj = np.concatenate(trajs) if trajs else np.zeros((0, h, t_out, 2), np.float32)

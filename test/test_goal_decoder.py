@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from eqdrive_ros.model import EqDrive, EqDriveConfig, eqdrive_loss
-from eqdrive_ros.model.goal_decoder import GoalOutput, grid_proposals, select_goals
+from eqdrive_ros.model.goal_decoder import GoalOutput, grid_proposals, neighbour_features, select_goals
 from eqdrive_ros.model.loss import goal_terms
 
 from test_model_behaviour import synthetic_batch
@@ -193,3 +193,32 @@ def test_goal_decoder_overfits_a_small_batch() -> None:
     assert min(losses[-10:]) < 0.5 * losses[0], (losses[0], losses[-10:])
     after = min_fde()
     assert after < 0.5 * before, (before, after)
+
+
+def test_neighbour_features_are_clamped_nearest_distances() -> None:
+    props = torch.tensor([[[0.0, 0.0], [10.0, 0.0], [30.0, 0.0]]])  # [1, 3, 2]
+    # two neighbours: (now, CV endpoint); the second is not seen now
+    nb = torch.tensor([[[[9.0, 0.0], [12.0, 0.0]], [[0.0, 1.0], [0.0, 1.0]]]])  # [1, 2, 2, 2]
+    valid = torch.tensor([[True, False]])
+    f = neighbour_features(props, nb, valid, range_units=5.0)  # [1, 3, 2]
+    expected = torch.tensor([[[1.0, 1.0], [1.0 / 5.0, 2.0 / 5.0], [1.0, 1.0]]])
+    assert torch.allclose(f, expected)
+    none = neighbour_features(props, nb[:, :0], valid[:, :0], range_units=5.0)
+    assert torch.equal(none, torch.ones(1, 3, 2))
+
+
+def test_the_scorer_reads_the_neighbour_features() -> None:
+    """With goal_neighbour_features the scores depend on the two extra inputs (zeroing their
+    weights changes them), and in random scenes some proposals have a neighbour in range."""
+    agents, mask, lanes, lane_mask = random_scene(seed=5)
+    model = make_model(torch.float64, goal_decoder=True, goal_neighbour_features=True)
+    seen = []
+    hook = model.goal_decoder.goal_in.register_forward_hook(lambda m, inp, out: seen.append(inp[0][..., 8:]))
+    with torch.no_grad():
+        a = model(agents, mask, lanes, lane_mask).goal.logits
+        hook.remove()
+        model.goal_decoder.goal_in.weight[:, 8:] = 0.0
+        b = model(agents, mask, lanes, lane_mask).goal.logits
+    assert any((f < 1.0).any().item() for f in seen), "no proposal had a neighbour within range"
+    fin = torch.isfinite(a)
+    assert (a[fin] - b[fin]).abs().max().item() > 1e-6

@@ -105,7 +105,8 @@ def check_nontrivial(model: EqDrive, scene) -> None:
 
 SCENES = {"generic": random_scene, "parked": parked_scene, "straight": straight_scene}
 # the focal decoders (model/lane_decoder.py, model/goal_decoder.py)
-DECODERS = {"lanes": {}, "goals": {"goal_decoder": True}}
+DECODERS = {"lanes": {}, "goals": {"goal_decoder": True},
+            "goals+neighbours": {"goal_decoder": True, "goal_neighbour_features": True}}
 
 
 @pytest.mark.parametrize("decoder", list(DECODERS))

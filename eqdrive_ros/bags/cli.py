@@ -91,7 +91,8 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     model = args.model or (Path(values["model_path"]) if values["model_path"] else default_model_path())
     if values["torch_threads"]:
         torch.set_num_threads(int(values["torch_threads"]))
-    forecaster = Forecaster.from_checkpoint(model)
+    forecaster = Forecaster.from_checkpoint(model, backend=values["backend"],
+                                            threads=max(int(values["torch_threads"]), 1))
     check_model(values, forecaster.model.cfg.t_in, model)
     core = PredictorCore(forecaster, core_config(values))
     t0 = time.perf_counter()

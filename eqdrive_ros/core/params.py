@@ -12,6 +12,7 @@ from typing import Any
 
 import yaml
 
+from eqdrive_ros.backends import BACKENDS, DEFAULT_BACKEND
 from eqdrive_ros.core.predictor_core import CoreConfig
 from eqdrive_ros.errors import UsageError
 
@@ -25,6 +26,7 @@ class Param:
     description: str
     low: float | None = None
     high: float | None = None
+    choices: tuple[str, ...] = ()  # the allowed values of a string parameter (empty: any)
 
 
 PARAMS = (
@@ -41,6 +43,9 @@ PARAMS = (
           "arriving and a timer cycle predicts the previous step); 0 = always the newest", 0.0, 1000.0),
     Param("cycle_on_input", True, "run the cycle as soon as a step's burst is complete (every track of the previous "
           "step reported) instead of at the next timer tick; the timer still runs at rate_hz when input stops"),
+    Param("backend", DEFAULT_BACKEND, "how the network runs: onnx (ONNX Runtime; the first start with a new model "
+          "exports it, ~30 s, cached under ~/.cache/eqdrive_ros/onnx) or torch (eager); the goal selection is torch in "
+          "both (bench/bench_model.py --backend compares them)", choices=BACKENDS),
     Param("torch_threads", 1, "torch CPU threads (0 = torch default); 1 leaves the other core to the tracker and the "
           "planner beside the node (measured by bench/bench_e2e.py)", 0, 256),
 )
@@ -64,6 +69,8 @@ def validate(values: dict[str, Any]) -> dict[str, Any]:
             raise UsageError(f"parameter {p.name}: expected {kind.__name__}, got {v!r}")
         if p.low is not None and not (p.low <= v <= p.high):
             raise UsageError(f"parameter {p.name}: {v} is outside [{p.low:g}, {p.high:g}]")
+        if p.choices and v not in p.choices:
+            raise UsageError(f"parameter {p.name}: {v!r} is not one of {', '.join(p.choices)}")
         out[p.name] = v
     return out
 

@@ -116,6 +116,11 @@ class EqDriveConfig:
     goal_select_r: float | None = None
     goal_select_moves: int = 32  # refinement moves a choice to one of this many likeliest proposals
     goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
+    # choice: each proposal also sees the neighbours (goal_decoder.py): its distance to the
+    # nearest neighbour now and to the nearest neighbour's constant-velocity 3 s endpoint,
+    # clamped at goal_neighbour_range_m (a stopped car ahead bounds where the focal agent can be)
+    goal_neighbour_features: bool = False
+    goal_neighbour_range_m: float = 10.0
     goal_target_sigma_m: float = 1.0  # Gaussian smoothing of the proposal target (metres)
     goal_offset_weight: float = 1.0  # loss weight of the refined proposals' distance to the endpoint
     goal_teacher_weight: float = 1.0  # loss weight of the completion at the true endpoint (ADE)
@@ -176,7 +181,7 @@ class EqDriveConfig:
             raise ValueError(f"EqDriveConfig.goal_select_r must be in [0, 1] or None, got {self.goal_select_r!r}")
         if self.goal_decoder and not self.use_map:
             raise ValueError("EqDriveConfig.goal_decoder needs use_map=True (its proposals are lane points)")
-        for name in ("goal_grid_step_m", "goal_cover_m", "goal_min_mass", "goal_target_sigma_m",
+        for name in ("goal_grid_step_m", "goal_cover_m", "goal_min_mass", "goal_target_sigma_m", "goal_neighbour_range_m",
                      "goal_select_temperature"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EqDriveConfig.{name} must be > 0, got {getattr(self, name)!r}")

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from .config import EqDriveConfig
 from .decoder import ModeDecoder
 from .feature_layer import FeatureLayer, LayerContext, pair_distances
-from .features import constant_velocity, dct_matrix, fill_tracks, speeds, turning_angles, velocities
+from .features import Tracks, constant_velocity, dct_matrix, fill_tracks, speeds, turning_angles, velocities
 from .frame import focal_heading, to_frame
 from .interaction import InteractionReasoning
 from .layers import GroupMLP, masked_mean_vectors, safe_norm
@@ -49,6 +49,18 @@ from .lane_attention import AgentLaneAttention
 from .lane_decoder import FocalLaneDecoder
 from .map_encoder import MapEncoder
 from .probability import ProbabilityHead
+
+
+@dataclass
+class FocalProposals:
+    """The focal agents' scored goal proposals and frame F (EqDrive.focal_proposals): the
+    part of an inference forward that model/export.py exports."""
+
+    logits: Tensor  # [B, N] proposal scores (-inf where invalid)
+    pos: Tensor  # [B, N, 2] refined proposals in F, model units
+    ctx: Tensor  # [B, E] scene context of the completion
+    vel: Tensor  # [B, 2] focal constant velocity in F, model units per step
+    heading: Tensor  # [B, 2] unit x axis of frame F
 
 
 @dataclass
@@ -94,18 +106,15 @@ class EqDrive(nn.Module):
         # the goal decoder's modes carry their own probabilities (the mass they cover)
         self.probability = None if cfg.goal_decoder else ProbabilityHead(cfg)
         self.profile_sections = False  # True: label forward stages for torch.profiler
+        self.branch_free = False  # True: no data-dependent Python branch (graph export, model/export.py)
 
     def _section(self, name: str):
         if self.profile_sections:
             return torch.profiler.record_function(f"eqdrive.{name}")
         return contextlib.nullcontext()
 
-    def forward(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor,
-                focal_future: Tensor | None = None) -> EqDriveOutput:
-        """agents [B, A, T, 2] metres, agent_mask [B, A, T] bool, lanes [B, L, K, 2] metres,
-        lane_mask [B, L] bool -> EqDriveOutput. ``focal_future`` [B, T_out, 2] (metres, training
-        only): the focal agent's true future, whose endpoint the goal decoder completes
-        (teacher forcing; non-finite values are zeroed); ignored by the other decoders."""
+    def _backbone(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor) -> "_Backbone":
+        """Steps 1-6 up to the shared feature layers (the per-mode heads are the caller's)."""
         cfg = self.cfg
         B, A, T, _ = agents.shape
         if T != cfg.t_in:
@@ -135,11 +144,11 @@ class EqDrive(nn.Module):
 
         with self._section("map"):  # 3. frame F (heading) and lane tokens (invariant)
             disp = tracks.displacement(cfg.heading_window)[0][:, :, 0].t() * s  # [B, 2] focal, metres
-            tokens = lanes_f = None
+            tokens = lanes_f = token_valid = None
             if self.map_encoder is not None:
                 # lanes in metres relative to the origin; garbage of invalid lanes -> 0
                 lanes_m = torch.where(lane_mask[:, :, None, None], lanes - origin[:, None, None], 0.0).to(dtype)
-                heading = focal_heading(disp, lanes_m, lane_mask, cfg)  # [B, 2]
+                heading = focal_heading(disp, lanes_m, lane_mask, cfg, self.branch_free)  # [B, 2]
                 lanes_f = to_frame(lanes_m, heading, 1.0 / s)  # [B, L, K, 2] frame F, model units
                 tokens, token_valid = self.map_encoder(lanes_f, lane_mask)  # [B, 1 + L, D], [B, 1 + L]
             else:
@@ -167,7 +176,7 @@ class EqDrive(nn.Module):
             g0_pairs = pair_distances(G0, cfg.eps_norm)  # reused by the first feature layer
             rel = self.interaction(h0, g0_pairs, V0, pair_mask)  # [B, A, A, K_rel]
 
-        with self._section("layers"):  # 6. feature learning: shared, then per-mode (batched)
+        with self._section("layers"):  # 6. feature learning: the shared layers
             ctx = LayerContext(V0=V0.unsqueeze(0), pair_mask=pair_mask[None, :, :, :, None], rel=rel,
                                agent_weight=agent_weight)
             h, G = h0.unsqueeze(0), G0.unsqueeze(0)  # [1, B, A, D], [1, 2, B, A, C]
@@ -175,43 +184,113 @@ class EqDrive(nn.Module):
             for layer in self.shared:
                 h, G = layer(h, G, ctx, pairs)
                 pairs = None
-            focal_h = h[0, :, 0]  # [B, D] (probability context)
-            g_shared = G[0, :, :, 0]  # [2, B, C] focal geometry after the shared layers
+        return _Backbone(origin=origin, tracks=tracks, agent_mask=agent_mask, lane_mask=lane_mask, heading=heading,
+                         lanes_f=lanes_f, tokens=tokens, token_valid=token_valid, m=m, centre=centre,
+                         agent_weight=agent_weight, layer_ctx=ctx, h=h, G=G)
+
+    def _focal_state(self, bb: "_Backbone") -> tuple[Tensor, Tensor, Tensor]:
+        """The focal agent in frame F after the shared layers: its geometry gs [B, 2C], its
+        constant-velocity extrapolation cv [2, B, A, T_out] (model units, every slot) and its
+        per-step velocity [B, 2] in F."""
+        cfg, T = self.cfg, self.cfg.t_in
+        c, sn = bb.heading.t()[:, :, None]  # [B, 1] each
+        g_shared = bb.G[0, :, :, 0]  # [2, B, C] focal geometry after the shared layers
+        sx, sy = g_shared[0], g_shared[1]  # [B, C]
+        gs = torch.cat([c * sx + sn * sy, c * sy - sn * sx], dim=-1)  # [B, 2C] in F
+        cv = constant_velocity(bb.tracks, cfg.t_out, cfg.cv_window)  # [2, B, A, T_out]
+        vel = cv[:, :, 0, 0] - bb.tracks.x[:, :, 0, T - 1]  # [2, B] focal per-step velocity
+        return gs, cv, to_frame(vel.t(), bb.heading)
+
+    def _propose(self, bb: "_Backbone", gs: Tensor, cv: Tensor, vel_f: Tensor) -> GoalOutput:
+        """The goal decoder's scored proposals for the focal agent (goal_decoder.py)."""
+        cfg, T = self.cfg, self.cfg.t_in
+        nbs = nb_valid = None
+        if cfg.goal_neighbour_features:  # the others' position now and CV endpoint, in F
+            ends = torch.stack([bb.tracks.x[:, :, 1:, T - 1], cv[:, :, 1:, -1]], dim=0)  # [2 (now, end), 2, B, A - 1]
+            nbs = to_frame(ends.permute(2, 3, 0, 1), bb.heading)  # [B, A - 1, 2, 2]
+            nb_valid = bb.agent_mask[:, 1:, T - 1]  # [B, A - 1] seen now
+        return self.goal_decoder.propose(gs, bb.h[0, :, 0], bb.m[:, 0], bb.lanes_f, bb.lane_mask, vel_f,
+                                         bb.tokens, nbs, nb_valid)
+
+    def focal_proposals(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor) -> FocalProposals:
+        """Inference, goal decoder only: the focal agent's scored proposals and frame F --
+        steps 1-6 without the per-mode heads (they predict the neighbour slots only) and
+        the goal decoder's scoring. Inputs as :meth:`forward`; what model/export.py exports."""
+        if self.goal_decoder is None:
+            raise ValueError("focal_proposals needs a goal-decoder model (EqDriveConfig.goal_decoder)")
+        bb = self._backbone(agents, agent_mask, lanes, lane_mask)
+        with self._section("decode"):
+            gs, cv, vel_f = self._focal_state(bb)
+            goal = self._propose(bb, gs, cv, vel_f)
+        return FocalProposals(logits=goal.logits, pos=goal.pos, ctx=goal.ctx, vel=vel_f, heading=bb.heading)
+
+    def focal_forecast(self, p: FocalProposals, origin: Tensor) -> tuple[Tensor, Tensor]:
+        """Goal selection and completion of :meth:`focal_proposals`' output; origin [B, 2] the
+        focal agents' last positions (input frame) -> focal trajectories [B, H, T_out, 2]
+        (metres, input frame, as ``forward().traj[:, 0]``) and probabilities [B, H]."""
+        with self._section("select"):
+            focal_f, mode_logits = self.goal_decoder.decode(p.logits, p.pos, p.ctx, p.vel)  # [H, B, T_out, 2]
+            c, sn = p.heading.t()[:, None, :, None]  # [1, B, 1] each
+            fx, fy = focal_f.unbind(-1)  # [H, B, T_out]
+            xy = torch.stack([c * fx - sn * fy, sn * fx + c * fy], dim=-1)  # [H, B, T_out, 2] model frame
+            traj = torch.addcmul(origin.to(xy.dtype)[:, None, None], xy.transpose(0, 1),
+                                 torch.full((), self.cfg.scale, dtype=xy.dtype))
+        return traj, F.softmax(mode_logits, dim=-1)
+
+    def forward_focal(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Inference: the focal slot only -> trajectories [B, H, T_out, 2] (metres, input
+        frame) and probabilities [B, H], exactly ``forward()``'s ``traj[:, 0]`` and ``probs``.
+        With the goal decoder the neighbour slots are not predicted at all (the node's path)."""
+        if self.goal_decoder is None:
+            out = self.forward(agents, agent_mask, lanes, lane_mask)
+            return out.traj[:, 0], out.probs
+        return self.focal_forecast(self.focal_proposals(agents, agent_mask, lanes, lane_mask), agents[:, 0, -1])
+
+    def forward(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor,
+                focal_future: Tensor | None = None) -> EqDriveOutput:
+        """agents [B, A, T, 2] metres, agent_mask [B, A, T] bool, lanes [B, L, K, 2] metres,
+        lane_mask [B, L] bool -> EqDriveOutput. ``focal_future`` [B, T_out, 2] (metres, training
+        only): the focal agent's true future, whose endpoint the goal decoder completes
+        (teacher forcing; non-finite values are zeroed); ignored by the other decoders."""
+        cfg = self.cfg
+        s = cfg.scale
+        bb = self._backbone(agents, agent_mask, lanes, lane_mask)
+        origin, heading, dtype = bb.origin, bb.heading, bb.G.dtype
+
+        with self._section("layers"):  # 6. per-mode feature layers (batched)
+            focal_h = bb.h[0, :, 0]  # [B, D] (probability context)
+            h, G = bb.h, bb.G
             for layer in self.heads:
-                h, G = layer(h, G, ctx)  # [H, B, A, D], [H, 2, B, A, C]
+                h, G = layer(h, G, bb.layer_ctx)  # [H, B, A, D], [H, 2, B, A, C]
 
         with self._section("decode"):  # 7. per-mode decoders -> model units relative to the origin
-            pred = self.decoder(G, agent_weight)  # [H, 2, B, A, T_out]
+            pred = self.decoder(G, bb.agent_weight)  # [H, 2, B, A, T_out]
             goal = None
             if self.lane_decoder is not None or self.goal_decoder is not None:  # the focal agent in frame F
                 c, sn = heading.t()[:, None, :, None]  # [1, B, 1] each
-                sx, sy = g_shared[0], g_shared[1]  # [B, C]
-                c1, s1 = c[0], sn[0]  # [B, 1]
-                gs = torch.cat([c1 * sx + s1 * sy, c1 * sy - s1 * sx], dim=-1)  # [B, 2C] in F
-                cv = constant_velocity(tracks, cfg.t_out, cfg.cv_window)  # [2, B, A, T_out]
-                vel = cv[:, :, 0, 0] - xf[:, :, 0, T - 1]  # [2, B] focal per-step velocity
+                gs, cv, vel_f = self._focal_state(bb)
                 if self.goal_decoder is not None:
-                    target = None
+                    goal = self._propose(bb, gs, cv, vel_f)
+                    focal_f, goal_logits = self.goal_decoder.decode(goal.logits, goal.pos, goal.ctx, vel_f)
                     if focal_future is not None:
                         rel = torch.nan_to_num((focal_future - origin[:, None]) / s, 0.0, 0.0, 0.0).to(dtype)
-                        target = to_frame(rel, heading)  # [B, T_out, 2] in F
-                    focal_f, goal_logits, goal = self.goal_decoder(
-                        gs, focal_h, m[:, 0], lanes_f, lane_mask, to_frame(vel.t(), heading), target, tokens)
+                        goal.target = to_frame(rel, heading)  # [B, T_out, 2] in F
+                        goal.teacher = self.goal_decoder.complete_to(goal.ctx, goal.target[:, -1], vel_f)
                 else:
                     gx, gy = G[:, 0, :, 0], G[:, 1, :, 0]  # [H, B, C] focal geometry
                     g = torch.cat([c * gx + sn * gy, c * gy - sn * gx], dim=-1)  # [H, B, 2C] in F (invariant)
-                    v0 = safe_norm(vel, cfg.eps_norm, dim=0)  # [B] per step
-                    focal_f = self.lane_decoder(g, gs, focal_h, m[:, 0], tokens, token_valid, lanes_f, v0)  # [H, B, T_out, 2]
+                    v0 = safe_norm(vel_f, cfg.eps_norm, dim=-1)  # [B] per step
+                    focal_f = self.lane_decoder(g, gs, focal_h, bb.m[:, 0], bb.tokens, bb.token_valid, bb.lanes_f, v0)
                 fx, fy = focal_f.unbind(-1)  # [H, B, T_out]
                 focal = torch.stack([c * fx - sn * fy, sn * fx + c * fy], dim=1)  # [H, 2, B, T_out] model frame
-                rest = pred[:, :, :, 1:] + cv[:, :, 1:] if cfg.cv_residual else pred[:, :, :, 1:] + centre[..., None, None]
+                rest = pred[:, :, :, 1:] + cv[:, :, 1:] if cfg.cv_residual else pred[:, :, :, 1:] + bb.centre[..., None, None]
                 if cfg.cv_residual and self.goal_decoder is None:  # the equivariant decoder's residual refines the focal agent too
                     focal = focal + pred[:, :, :, 0]
                 pred = torch.cat([focal.unsqueeze(3), rest], dim=3)
             elif cfg.cv_residual:
-                pred = pred + constant_velocity(tracks, cfg.t_out, cfg.cv_window)  # + CV [2, B, A, T_out]
+                pred = pred + constant_velocity(bb.tracks, cfg.t_out, cfg.cv_window)  # + CV [2, B, A, T_out]
             else:
-                pred = pred + centre[..., None, None]
+                pred = pred + bb.centre[..., None, None]
 
         with self._section("probability"):  # 8. probabilities (detached focal trajectories in F)
             logits = goal_logits if self.probability is None else self.probability(pred[:, :, :, 0], heading, focal_h)  # [B, H]
@@ -220,3 +299,23 @@ class EqDrive(nn.Module):
             traj = traj.permute(2, 3, 0, 4, 1).contiguous()
         return EqDriveOutput(traj=traj, logits=logits, probs=F.softmax(logits, dim=-1), goal=goal,
                              heading=heading if goal is not None else None)
+
+
+@dataclass
+class _Backbone:
+    """What steps 1-6 leave for the heads and the decoders (shapes in EqDrive's docstring)."""
+
+    origin: Tensor  # [B, 2] input dtype: the focal agents' last positions
+    tracks: Tracks  # filled tracks, model units relative to the origin
+    agent_mask: Tensor  # [B, A, T] bool (use_neighbours applied)
+    lane_mask: Tensor  # [B, L] bool
+    heading: Tensor  # [B, 2] unit x axis of frame F
+    lanes_f: Tensor | None  # [B, L, K, 2] lanes in F, model units
+    tokens: Tensor | None  # [B, 1 + L, D]
+    token_valid: Tensor | None  # [B, 1 + L]
+    m: Tensor | None  # [B, A, D] each agent's lane context
+    centre: Tensor  # [2, B]
+    agent_weight: Tensor  # [B, A]
+    layer_ctx: LayerContext
+    h: Tensor  # [1, B, A, D] after the shared layers
+    G: Tensor  # [1, 2, B, A, C]

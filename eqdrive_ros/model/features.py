@@ -41,7 +41,7 @@ class Tracks:
     def reference_step(self, window: int) -> Tensor:
         """Latest valid step ``<= last - window``, else the first valid step. [B, A] long."""
         j = (self.last - window).clamp(min=0)
-        pj = self.prev.gather(-1, j.unsqueeze(-1)).squeeze(-1)
+        pj = self.prev.gather(-1, j.unsqueeze(-1))[..., 0]
         ok = (self.last >= window) & (pj >= 0)
         return torch.where(ok, pj, self.first)
 
@@ -49,7 +49,7 @@ class Tracks:
         """Positions at per-track steps: steps [B, A] or [B, A, n] long -> [2, B, A(, n)]."""
         idx = steps if steps.dim() == 3 else steps.unsqueeze(-1)
         out = self.x.gather(-1, idx.unsqueeze(0).expand(2, -1, -1, -1))
-        return out if steps.dim() == 3 else out.squeeze(-1)
+        return out if steps.dim() == 3 else out[..., 0]
 
     def displacement(self, window: int) -> tuple[Tensor, Tensor, Tensor]:
         """Recent displacement x[last] - x[ref] over about ``window`` steps.
@@ -70,8 +70,10 @@ def fill_tracks(x: Tensor, mask: Tensor) -> Tracks:
     """
     T = x.shape[-1]
     idx = torch.arange(T, device=x.device)
-    prev = torch.where(mask, idx, -1).cummax(-1).values  # [B, A, T] last valid <= t
-    nxt = torch.where(mask, idx, T).flip(-1).cummin(-1).values.flip(-1)  # first valid >= t (T: none)
+    # running max / min over a [T, T] triangle (not cummax / cummin: ONNX has neither)
+    upto = idx[:, None] >= idx[None, :]  # [T (t), T (s)] s <= t
+    prev = torch.where(upto, torch.where(mask, idx, -1).unsqueeze(-2), -1).amax(-1)  # [B, A, T] last valid <= t
+    nxt = torch.where(upto.t(), torch.where(mask, idx, T).unsqueeze(-2), T).amin(-1)  # first valid >= t (T: none)
     p = torch.where(prev >= 0, prev, nxt).clamp_(max=T - 1)
     n = torch.where(nxt < T, nxt, p).clamp_(max=T - 1)
     alpha = (idx - p).to(x.dtype).div_((n - p).clamp(min=1).to(x.dtype))  # 0 when p == n

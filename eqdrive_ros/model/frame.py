@@ -45,11 +45,13 @@ def lane_tangent(lanes: Tensor, lane_mask: Tensor, cfg: EqDriveConfig) -> Tensor
 
 
 def focal_heading(displacement: Tensor, lanes: Tensor | None, lane_mask: Tensor | None,
-                  cfg: EqDriveConfig) -> Tensor:
+                  cfg: EqDriveConfig, branch_free: bool = False) -> Tensor:
     """Unit heading u [B, 2] of frame F.
 
     displacement: [B, 2] the focal agent's recent displacement in METRES;
     lanes / lane_mask as in :func:`lane_tangent` (metres) or None (no map).
+    ``branch_free``: the lane tangent of every row, not only of the slow agents that need
+    it (the same result; a graph without data-dependent branches, for the ONNX export).
     """
     d = displacement
     d_len = safe_norm(d, cfg.eps_norm, dim=-1, keepdim=True)  # [B, 1]
@@ -60,7 +62,7 @@ def focal_heading(displacement: Tensor, lanes: Tensor | None, lane_mask: Tensor 
         # the tangent only matters where w < 1 (slow focal agents): compute it there only
         # (lerp with w == 1 returns d_unit exactly, whatever t is)
         need = (w < 1.0).view(-1)  # [B]
-        if bool(need.all()):
+        if branch_free or bool(need.all()):
             t = lane_tangent(lanes, lane_mask, cfg)
         else:
             t = torch.zeros_like(d)

@@ -44,6 +44,19 @@ from .config import EqDriveConfig
 from .lane_pairing import LanePairing
 
 GOAL_FEATURES = 8  # per proposal: xy, tangent, arc length, xy - CV endpoint, is-lane
+NEIGHBOUR_FEATURES = 2  # with goal_neighbour_features: nearest neighbour now, nearest neighbour CV endpoint
+
+
+def neighbour_features(props: Tensor, nb: Tensor, nb_valid: Tensor, range_units: float) -> Tensor:
+    """props [R, P, 2] proposals, nb [R, S, 2, 2] the neighbours' (position now, constant-
+    velocity endpoint) in the same frame, nb_valid [R, S] bool -> [R, P, 2]: per proposal
+    the distance to the nearest valid neighbour position now and to the nearest valid
+    neighbour endpoint, clamped at ``range_units`` and divided by it (1 = no neighbour
+    within range, also with none at all). Distances: invariant under frame changes."""
+    d = (props[:, :, None, None] - nb[:, None]).norm(dim=-1)  # [R, P, S, 2]
+    d = d.masked_fill(~nb_valid[:, None, :, None], range_units)
+    near = d.amin(2) if d.shape[2] else props.new_full(props.shape[:2] + (2,), range_units)  # [R, P, 2]
+    return near.clamp(max=range_units) / range_units
 
 
 @dataclass
@@ -177,7 +190,8 @@ class GoalDecoder(nn.Module):
         self.pairing = LanePairing(cfg)
         n_ctx = 2 * C + 3 * D  # G in F, h, m, pooled pairs
         self.context = nn.Sequential(nn.Linear(n_ctx, E), nn.ReLU(), nn.Dropout(cfg.dropout), nn.Linear(E, E))
-        self.goal_in = nn.Linear(GOAL_FEATURES, E, bias=False)
+        n_feat = GOAL_FEATURES + (NEIGHBOUR_FEATURES if cfg.goal_neighbour_features else 0)
+        self.goal_in = nn.Linear(n_feat, E, bias=False)
         self.lane_in = nn.Linear(D, E, bias=False)
         # choice: also the candidate's lane token (map_encoder.py: it has seen the other candidates)
         self.token_in = nn.Linear(D, E, bias=False) if cfg.goal_lane_tokens else None
@@ -211,15 +225,41 @@ class GoalDecoder(nn.Module):
         return anchor + res.view(goal.shape[:-1] + (2, T)).transpose(-1, -2)
 
     def forward(self, g_shared: Tensor, h_focal: Tensor, m_focal: Tensor, lanes_f: Tensor, lane_valid: Tensor,
-                vel: Tensor, target: Tensor | None = None, tokens: Tensor | None = None
+                vel: Tensor, target: Tensor | None = None, tokens: Tensor | None = None,
+                neighbours: Tensor | None = None, neighbour_valid: Tensor | None = None
                 ) -> tuple[Tensor, Tensor, GoalOutput]:
-        """g_shared [B, 2C] focal G in F; h_focal, m_focal [B, D]; lanes_f [B, L, K, 2] in F
-        (invalid ones zeroed); lane_valid [B, L]; vel [B, 2] focal constant velocity in F
-        (model units per step); target [B, T, 2] the true future in F or None (training:
-        its endpoint is completed too); tokens [B, 1 + L, D] the lane tokens (read with
-        ``goal_lane_tokens``).
+        """:meth:`propose`, then :meth:`decode`; with ``target`` [B, T, 2] (the true future in
+        F, training) its endpoint is completed too (teacher forcing).
         Returns trajectories [H, B, T, 2] in F, mode logits [B, H] and the GoalOutput."""
-        cfg, H, T = self.cfg, self.H, self.T
+        goal = self.propose(g_shared, h_focal, m_focal, lanes_f, lane_valid, vel, tokens, neighbours, neighbour_valid)
+        traj, mode_logits = self.decode(goal.logits, goal.pos, goal.ctx, vel)
+        if target is not None:
+            goal.teacher = self.complete_to(goal.ctx, target[:, -1], vel)
+            goal.target = target
+        return traj, mode_logits, goal
+
+    def decode(self, logits: Tensor, pos: Tensor, ctx: Tensor, vel: Tensor) -> tuple[Tensor, Tensor]:
+        """Steps 3-4: logits [B, N] and refined proposals pos [B, N, 2] (:meth:`propose`), ctx
+        [B, E], vel [B, 2] -> trajectories [H, B, T, 2] in F and mode logits [B, H] (the log
+        of the mass each choice covers)."""
+        cfg, H = self.cfg, self.H
+        B = logits.shape[0]
+        prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
+        idx, mass = choose_goals(prob, pos, cfg, self.training)
+        goals = pos.gather(1, idx.unsqueeze(-1).expand(B, H, 2)).transpose(0, 1)  # [H, B, 2]
+        traj = self.complete_to(ctx, goals, vel)  # [H, B, T, 2]
+        return traj, torch.log(mass.clamp_min(cfg.goal_min_mass))
+
+    def propose(self, g_shared: Tensor, h_focal: Tensor, m_focal: Tensor, lanes_f: Tensor, lane_valid: Tensor,
+                vel: Tensor, tokens: Tensor | None = None, neighbours: Tensor | None = None,
+                neighbour_valid: Tensor | None = None) -> GoalOutput:
+        """Steps 1-2: g_shared [B, 2C] focal G in F; h_focal, m_focal [B, D]; lanes_f
+        [B, L, K, 2] in F (invalid ones zeroed); lane_valid [B, L]; vel [B, 2] focal
+        constant velocity in F (model units per step); tokens [B, 1 + L, D] the lane tokens
+        (read with ``goal_lane_tokens``); neighbours [B, S, 2, 2] the other agents' (position
+        now, constant-velocity endpoint) in F and neighbour_valid [B, S] (read with
+        ``goal_neighbour_features``) -> the scored proposals (GoalOutput without teacher)."""
+        cfg, T = self.cfg, self.T
         B = lanes_f.shape[0]
         cand, pooled = self.pairing(g_shared, h_focal, lanes_f, lane_valid)  # [B, L, D], [B, D]
         ctx = self.context(torch.cat([g_shared, h_focal, m_focal, pooled], dim=-1))  # [B, E]
@@ -233,7 +273,7 @@ class GoalDecoder(nn.Module):
         propose = lane_valid
         if not self.training and cfg.goal_max_candidates and L > cfg.goal_max_candidates:
             propose = lane_valid & (torch.arange(L, device=lane_valid.device) < cfg.goal_max_candidates)
-        r = propose.reshape(-1).nonzero().squeeze(1)  # [V]
+        r = propose.reshape(-1).nonzero()[:, 0]  # [V]
         b = r // L
         lanes_v = lanes_f.reshape(B * L, K, 2)[r]  # [V, K, 2]
         pts_v = lanes_v[:, self.lane_index]  # [V, P, 2]
@@ -245,6 +285,13 @@ class GoalDecoder(nn.Module):
         grid = self.grid.to(pts.dtype)  # [G, 2]
         feat_g = torch.cat([grid.expand(B, G, 2), pts.new_zeros(B, G, 3), grid - cv_end.unsqueeze(1),
                             pts.new_zeros(B, G, 1)], dim=-1)  # [B, G, 8]
+        if cfg.goal_neighbour_features:
+            if neighbours is None or neighbour_valid is None:
+                raise ValueError("goal_neighbour_features needs the neighbours")
+            rng = cfg.goal_neighbour_range_m / cfg.scale
+            feat_l = torch.cat([feat_l, neighbour_features(pts_v, neighbours[b], neighbour_valid[b], rng)], dim=-1)
+            feat_g = torch.cat([feat_g, neighbour_features(grid.expand(B, G, 2), neighbours, neighbour_valid, rng)],
+                               dim=-1)  # [V, P, 10], [B, G, 10]
         lane_e = self.lane_in(cand)  # [B, L, E]
         if self.token_in is not None:
             if tokens is None:
@@ -261,12 +308,4 @@ class GoalDecoder(nn.Module):
         refined = pos + torch.cat([off_l, out_g[..., 1:]], dim=1)
         valid = torch.cat([propose.unsqueeze(-1).expand(B, L, P).reshape(B, L * P),
                            lane_valid.new_ones(B, G)], dim=1)  # [B, N]
-        prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
-        idx, mass = choose_goals(prob, refined, cfg, self.training)
-        goals = refined.gather(1, idx.unsqueeze(-1).expand(B, H, 2)).transpose(0, 1)  # [H, B, 2]
-        traj = self.complete_to(ctx, goals, vel)  # [H, B, T, 2]
-        mode_logits = torch.log(mass.clamp_min(cfg.goal_min_mass))  # [B, H]
-        teacher = self.complete_to(ctx, target[:, -1], vel) if target is not None else None
-        return traj, mode_logits, GoalOutput(logits=logits, anchor=pos, pos=refined, valid=valid, teacher=teacher,
-                                             target=target, ctx=ctx, vel=vel)
-
+        return GoalOutput(logits=logits, anchor=pos, pos=refined, valid=valid, ctx=ctx, vel=vel)

@@ -27,7 +27,7 @@ def pair_candidates(pair: nn.Module, no_pair: Tensor, index: list[int], g_shared
     cand = pair(pair_in)  # [B, L, D]
     pooled = torch.where(lane_valid.unsqueeze(-1), cand, float("-inf")).amax(1) if L else \
         cand.new_full((B, cand.shape[-1]), float("-inf"))
-    pooled = torch.where(lane_valid.any(-1, keepdim=True), pooled, no_pair.expand(B, -1))  # [B, D]
+    pooled = torch.where(lane_valid.any(1, keepdim=True), pooled, no_pair.expand(B, -1))  # [B, D]
     return torch.where(lane_valid.unsqueeze(-1), cand, 0.0), pooled
 
 

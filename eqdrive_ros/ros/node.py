@@ -37,7 +37,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
-from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config
+from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config, validate
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.core.cycle_worker import CycleWorker
 from eqdrive_ros.core.lane_map import LaneMap
@@ -104,15 +104,22 @@ class PredictorNode(Node):
                 raise StartupError(f"parameter {p.name}: {exc}") from None
             values[p.name] = self.get_parameter(p.name).value
         self.params = values
+        try:
+            validate(values)  # what the descriptors cannot say (a string parameter's choices)
+        except UsageError as exc:
+            raise StartupError(str(exc)) from None
         if values["torch_threads"]:
             configure_cpu(int(values["torch_threads"]))  # threads + malloc tuned for a service
         else:
             tune_malloc()
         model_path = Path(values["model_path"]) if values["model_path"] else default_model_path()
         try:
-            forecaster = Forecaster.from_checkpoint(model_path)
+            forecaster = Forecaster.from_checkpoint(model_path, backend=values["backend"],
+                                                    threads=max(int(values["torch_threads"]), 1))
         except CheckpointError as exc:
             raise StartupError(f"cannot load the model: {exc}") from None
+        except UsageError as exc:
+            raise StartupError(str(exc)) from None
         try:
             check_model(values, forecaster.model.cfg.t_in, model_path)
         except UsageError as exc:

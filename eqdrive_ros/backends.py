@@ -1,0 +1,139 @@
+"""How a Forecaster runs the network: torch eager, or ONNX Runtime.
+
+Both answer the focal slot only (``EqDrive.forward_focal``: a goal-decoder model skips
+the per-mode heads, which predict the neighbour slots nobody publishes). ``onnx`` runs
+the focal-proposal graph (model/export.py) in ONNX Runtime and the goal selection and
+completion in torch -- the same selection code as ``torch``, so both choose the same
+goals (test_backends.py). The exported graph is cached under
+``$XDG_CACHE_HOME/eqdrive_ros/onnx`` (``~/.cache`` by default), keyed by the weights, the
+config and the torch version: the first start with a new model exports it (~20-40 s on
+this 2-core machine), every later one loads it in well under a second.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from eqdrive_ros.errors import UsageError
+from eqdrive_ros.model.eqdrive import EqDrive, FocalProposals
+from eqdrive_ros.model.export import ExportError
+
+LOG = logging.getLogger(__name__)
+
+BACKENDS = ("torch", "onnx")
+DEFAULT_BACKEND = "onnx"  # measured fastest (bench/bench_model.py --backend); torch where a model cannot export
+CACHE_ENV = "XDG_CACHE_HOME"
+
+
+class Backend(Protocol):
+    name: str
+
+    def __call__(self, agents: torch.Tensor, agent_mask: torch.Tensor, lanes: torch.Tensor,
+                 lane_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Model inputs -> focal trajectories [B, H, T_out, 2] (metres, input frame) and
+        probabilities [B, H]."""
+        ...
+
+
+class TorchBackend:
+    name = "torch"
+
+    def __init__(self, model: EqDrive) -> None:
+        self.model = model
+
+    def __call__(self, agents: torch.Tensor, agent_mask: torch.Tensor, lanes: torch.Tensor,
+                 lane_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if agents.shape[0] == 0:
+            return _no_forecast(self.model, agents)
+        return self.model.forward_focal(agents, agent_mask, lanes, lane_mask)
+
+
+def onnx_cache_dir() -> Path:
+    base = os.environ.get(CACHE_ENV) or str(Path.home() / ".cache")
+    return Path(base) / "eqdrive_ros" / "onnx"
+
+
+class OnnxBackend:
+    """The focal-proposal graph in ONNX Runtime (CPU), selection + completion in torch."""
+
+    name = "onnx"
+
+    def __init__(self, model: EqDrive, threads: int = 1, cache_dir: Path | None = None) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError as exc:
+            raise UsageError(f"backend onnx needs onnxruntime ({exc}); install requirements.txt "
+                             "or use backend torch") from None
+        from eqdrive_ros.model.export import export_onnx, graph_key  # torch.onnx: imported on first use
+
+        if model.goal_decoder is None:
+            raise UsageError("backend onnx needs a goal-decoder model; use backend torch for this one")
+        self.model = model.eval()
+        path = Path(cache_dir or onnx_cache_dir()) / f"focal-{graph_key(model)}.onnx"
+        if not path.is_file():
+            LOG.info("exporting the model to ONNX (once per model): %s", path)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                _quiet_exporter_logs()
+                export_onnx(model, path)
+        self.path = path
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = max(int(threads), 1)
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # idle threads sleep: the
+        opts.log_severity_level = 3  # other core belongs to the tracker and the planner
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def proposals(self, agents: torch.Tensor, agent_mask: torch.Tensor, lanes: torch.Tensor,
+                  lane_mask: torch.Tensor) -> FocalProposals:
+        feed = {"agents": _np(agents, np.float32), "agent_mask": _np(agent_mask, np.bool_),
+                "lanes": _np(lanes, np.float32), "lane_mask": _np(lane_mask, np.bool_)}
+        logits, pos, ctx, vel, heading = (torch.from_numpy(x) for x in self.session.run(None, feed))
+        return FocalProposals(logits=logits, pos=pos, ctx=ctx, vel=vel, heading=heading)
+
+    def __call__(self, agents: torch.Tensor, agent_mask: torch.Tensor, lanes: torch.Tensor,
+                 lane_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if agents.shape[0] == 0:
+            return _no_forecast(self.model, agents)
+        return self.model.focal_forecast(self.proposals(agents, agent_mask, lanes, lane_mask), agents[:, 0, -1])
+
+
+def make_backend(name: str, model: EqDrive, threads: int = 1, cache_dir: Path | None = None) -> Backend:
+    """``name`` in BACKENDS; ``onnx`` falls back to ``torch`` (with a warning) for a model
+    without the goal decoder."""
+    if name not in BACKENDS:
+        raise UsageError(f"unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")
+    if name == "onnx":
+        if model.goal_decoder is None:
+            LOG.warning("backend onnx: this model has no goal decoder; running it in torch")
+            return TorchBackend(model)
+        try:
+            return OnnxBackend(model, threads, cache_dir)
+        except ExportError as exc:  # a model this exporter cannot take: still a working node
+            LOG.warning("backend onnx: %s; running the model in torch", exc)
+            return TorchBackend(model)
+    return TorchBackend(model)
+
+
+def _no_forecast(model: EqDrive, agents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The answer to an empty batch: [0, H, T_out, 2] and [0, H]."""
+    cfg = model.cfg
+    return agents.new_zeros(0, cfg.num_modes, cfg.t_out, 2), agents.new_zeros(0, cfg.num_modes)
+
+
+def _np(x: torch.Tensor, dtype: type) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().cpu().numpy(), dtype=dtype)
+
+
+def _quiet_exporter_logs() -> None:
+    for name in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
+        logging.getLogger(name).setLevel(logging.ERROR)
