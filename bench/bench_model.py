@@ -4,7 +4,11 @@ Prints the parameter table, inference forward p50/p90 (ms) at several batch size
 ``torch.inference_mode()``, and the training step time (forward + backward + AdamW) at
 batch 64. Optionally a torch.profiler table of the B=64 inference forward.
 
+``--backend`` also times what the node runs (backends.py): the focal-only forward in
+torch and with ONNX Runtime, each beside the full forward in the same run (ratios).
+
     PYTHONPATH=. .venv/bin/python bench/bench_model.py [--threads 2] [--profile] [--paper]
+    PYTHONPATH=. .venv/bin/python bench/bench_model.py --threads 1 --batches 128 --backend both
 
 The architecture is the shipped model's (its checkpoint's config, random weights);
 ``--paper`` takes ``EqDriveConfig()`` instead, ``--set`` overrides either. A third of the
@@ -62,6 +66,37 @@ def pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
 
 
+def time_backends(model: EqDrive, args: argparse.Namespace) -> None:
+    """p50 of the full forward, the focal-only forward in torch and (with onnx) in ONNX
+    Runtime, interleaved per repeat so that all three see the same machine load."""
+    import tempfile
+
+    from eqdrive_ros.backends import make_backend
+
+    names = ["torch", "onnx"] if args.backend == "both" else [args.backend]
+    with tempfile.TemporaryDirectory() as scratch:
+        shipped = not args.paper and not args.set
+        backends = {n: make_backend(n, model, args.threads, None if shipped else scratch) for n in names}
+        print(f"\nfocal-only inference (what the node runs), p50 ms, interleaved repeats:")
+        print(f"{'B':>5} {'full fwd':>9} " + " ".join(f"{n + ' focal':>12}" for n in names) + "   ratios to full")
+        for B in args.batches:
+            batch = synthetic_batch(model.cfg, B)[:4]
+            fns = {"full": lambda: model(*batch), **{n: (lambda b=b: b(*batch)) for n, b in backends.items()}}
+            times: dict[str, list[float]] = {k: [] for k in fns}
+            with torch.inference_mode():
+                for fn in fns.values():
+                    for _ in range(3):
+                        fn()
+                for _ in range(args.repeats):
+                    for k, fn in fns.items():
+                        t0 = time.perf_counter()
+                        fn()
+                        times[k].append((time.perf_counter() - t0) * 1e3)
+            p50 = {k: statistics.median(v) for k, v in times.items()}
+            ratios = " ".join(f"{n} {p50[n] / p50['full']:.2f}" for n in names)
+            print(f"{B:>5} {p50['full']:>9.2f} " + " ".join(f"{p50[n]:>12.2f}" for n in names) + f"   {ratios}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
@@ -75,6 +110,9 @@ def main() -> None:
     ap.add_argument("--paper", action="store_true", help="EqDriveConfig() instead of the shipped model's config")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override an EqDriveConfig field (repeatable), e.g. --set decoder_layers=1")
+    ap.add_argument("--backend", choices=("torch", "onnx", "both"),
+                    help="also time the node's focal-only inference in this backend (both: torch and onnx)")
+    ap.add_argument("--no-train", action="store_true", help="skip the training-step timing")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.tune_malloc:
@@ -97,6 +135,13 @@ def main() -> None:
         print(f"architecture of {default_model_path()}")
     cfg = base.replace(**overrides)
     model = EqDrive(cfg)
+    if not args.paper:  # the shipped weights where the architecture is the shipped one (ONNX graph cache)
+        from eqdrive_ros.inference import apply_inference_settings
+        from eqdrive_ros.model.config import INFERENCE_KEYS
+
+        if all(k in INFERENCE_KEYS for k in overrides):
+            model = load_checkpoint(default_model_path())[0]
+            apply_inference_settings(model, overrides)
     n_params = sum(p.numel() for p in model.parameters())
     print(parameter_summary(model))
     print(f"\nparameters: {n_params:,} ({n_params / 1e6:.3f} M)  threads: {torch.get_num_threads()}")
@@ -110,6 +155,9 @@ def main() -> None:
             ts = timed(lambda: model(*batch[:4]), args.repeats, warmup=5)
         p50 = statistics.median(ts)
         print(f"{B:>5} {p50:>9.2f} {pct(ts, 0.9):>9.2f} {B / p50 * 1e3:>10.0f}")
+
+    if args.backend:
+        time_backends(model, args)
 
     if args.members > 1:  # an ensemble: members one after another + the pooled mode selection
         import numpy as np
@@ -130,6 +178,8 @@ def main() -> None:
         print(f"\nensemble of {args.members} at B=64 (forwards + pooled mode selection): p50 "
               f"{statistics.median(ts):.2f} ms, p90 {pct(ts, 0.9):.2f} ms")
 
+    if args.no_train:
+        return
     model.train()
     B = args.train_batch
     batch = synthetic_batch(cfg, B, seed=1)

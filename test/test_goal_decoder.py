@@ -222,3 +222,35 @@ def test_the_scorer_reads_the_neighbour_features() -> None:
     assert any((f < 1.0).any().item() for f in seen), "no proposal had a neighbour within range"
     fin = torch.isfinite(a)
     assert (a[fin] - b[fin]).abs().max().item() > 1e-6
+
+
+def test_reach_pruning_scores_only_reachable_proposals() -> None:
+    """goal_reach_m (inference): an unbounded reach gives the unpruned answer through the
+    pruned code path; a short one leaves -inf exactly beyond reach, keeps the proposal at
+    the agent, and training ignores it."""
+    from eqdrive_ros.inference import apply_inference_settings
+
+    model = make_model(torch.float64, goal_decoder=True)
+    scene = random_scene(seed=8)
+    with torch.no_grad():
+        ref_t, ref_p = model.forward_focal(*scene)
+        ref_logits = model.focal_proposals(*scene).logits
+        apply_inference_settings(model, {"goal_reach_m": 1e6})
+        t, p = model.forward_focal(*scene)
+        assert torch.allclose(t, ref_t, atol=1e-9) and torch.allclose(p, ref_p, atol=1e-12)
+        apply_inference_settings(model, {"goal_reach_m": 10.0, "goal_reach_speed_factor": 1.0})
+        props = model.focal_proposals(*scene)
+        goal = model(*scene).goal
+        reach_m = 10.0 + goal.vel.norm(dim=-1) * model.cfg.t_out * model.cfg.scale  # [B]
+        dist_m = goal.anchor.norm(dim=-1) * model.cfg.scale  # [B, N]
+        beyond = dist_m > reach_m[:, None] + 1e-9
+        assert beyond.any() and (dist_m <= reach_m[:, None] - 1e-9).any()
+        assert torch.isneginf(props.logits[beyond]).all()
+        inside = (dist_m <= reach_m[:, None] - 1e-9) & torch.isfinite(ref_logits)
+        assert torch.allclose(props.logits[inside], ref_logits[inside], atol=1e-9)
+        at_agent = (dist_m < 1e-9) & torch.isfinite(ref_logits)  # the grid point at the agent
+        assert torch.isfinite(props.logits[at_agent]).all() and at_agent.any(-1).all()
+        assert (model.forward_focal(*scene)[1].sum(-1) - 1).abs().max() < 1e-9
+    model.train()
+    out = model(*scene, focal_future=scene[0][:, 0, -30:])  # training: no pruning
+    assert torch.isfinite(out.goal.logits).sum() == torch.isfinite(ref_logits).sum()

@@ -16,7 +16,8 @@ from typing import Any, Mapping
 # Settings that change what a trained model answers but not its weights: a checkpoint can be
 # scored with other values (eqdrive-eval --set, the node's model parameters).
 INFERENCE_KEYS = ("goal_select_r", "goal_cover_m", "goal_select_refine", "goal_select_temperature",
-                  "goal_select_pool", "goal_select_moves", "goal_select_miss_cost_m", "goal_max_candidates")
+                  "goal_select_pool", "goal_select_moves", "goal_select_miss_cost_m", "goal_max_candidates",
+                  "goal_reach_m", "goal_reach_speed_factor")
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,10 @@ class EqDriveConfig:
     goal_hidden: int = 64  # width of the proposal-scoring and completion MLPs
     goal_lane_tokens: bool = False  # choice: proposals also read their candidate's lane token
     goal_max_candidates: int = 0  # inference only, > 0: only the first candidates propose goals (node cost)
+    # inference only, > 0: proposals farther from the agent than goal_reach_m + goal_reach_speed_factor
+    # * (its constant-velocity 3 s distance) are not scored (node cost: beyond physical reach)
+    goal_reach_m: float = 0.0
+    goal_reach_speed_factor: float = 1.5
     goal_lane_stride: int = 2  # every 2nd candidate point (2 m) from the projection on is a proposal
     goal_grid_x_min_m: float = -4.0  # fixed proposal grid in frame F (metres): x from ...
     goal_grid_x_max_m: float = 84.0  # ... to this (along the heading)
@@ -181,6 +186,8 @@ class EqDriveConfig:
             raise ValueError(f"EqDriveConfig.goal_select_r must be in [0, 1] or None, got {self.goal_select_r!r}")
         if self.goal_decoder and not self.use_map:
             raise ValueError("EqDriveConfig.goal_decoder needs use_map=True (its proposals are lane points)")
+        if self.goal_reach_m < 0 or self.goal_reach_speed_factor < 0:
+            raise ValueError("EqDriveConfig.goal_reach_m and goal_reach_speed_factor must be >= 0")
         for name in ("goal_grid_step_m", "goal_cover_m", "goal_min_mass", "goal_target_sigma_m", "goal_neighbour_range_m",
                      "goal_select_temperature"):
             if not getattr(self, name) > 0:

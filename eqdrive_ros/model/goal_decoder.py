@@ -174,6 +174,14 @@ def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, 
                         0 if training else cfg.goal_select_refine, cfg.selection_r(), cfg.goal_select_moves * members)
 
 
+def _scatter_rows(values: Tensor, keep: Tensor, width: int) -> Tensor:
+    """values [n, width] of the True entries of keep [R, P] (row-major) -> [R, P, width]:
+    score -inf and offsets 0 where keep is False."""
+    out = values.new_zeros(keep.shape + (width,))
+    out[..., 0] = float("-inf")
+    return out.index_put((keep,), values)
+
+
 class GoalDecoder(nn.Module):
     def __init__(self, cfg: EqDriveConfig) -> None:
         super().__init__()
@@ -213,6 +221,14 @@ class GoalDecoder(nn.Module):
         if torch.is_grad_enabled():
             return self.score(hid)
         return lin2(torch.relu_(lin1(torch.relu_(hid))))
+
+    def _score_kept(self, feat: Tensor, row: Tensor, keep: Tensor) -> Tensor:
+        """Scores of the kept proposals only: feat [R, P, F] features, row [R, E] the first
+        layer's per-row sum, keep [R, P] bool -> [n_kept, 3] (row-major order of keep)."""
+        flat = keep.reshape(-1).nonzero()[:, 0]  # [n]
+        P = keep.shape[1]
+        hid = self.goal_in(feat.reshape(-1, feat.shape[-1])[flat]).add_(row[flat // P])  # [n, E]
+        return self._score(hid)
 
     def complete_to(self, ctx: Tensor, goal: Tensor, vel: Tensor) -> Tensor:
         """ctx [..., B, E], goal [..., B, 2], vel [B, 2] (F, per step) -> [..., B, T, 2]."""
@@ -297,15 +313,30 @@ class GoalDecoder(nn.Module):
             if tokens is None:
                 raise ValueError("goal_lane_tokens needs the lane tokens")
             lane_e = lane_e + self.token_in(tokens[:, 1:])
-        hid_l = self.goal_in(feat_l).add_((lane_e.reshape(B * L, E)[r] + ctx[b]).unsqueeze(1))  # [V, P, E]
-        hid_g = self.goal_in(feat_g).add_((self.lane_in(self.grid_lane) + ctx).unsqueeze(1))  # [B, G, E]
-        out_l, out_g = self._score(hid_l), self._score(hid_g)  # [V, P, 3], [B, G, 3]
+        row_l = lane_e.reshape(B * L, E)[r] + ctx[b]  # [V, E] per candidate
+        row_g = self.lane_in(self.grid_lane) + ctx  # [B, E] per scene
+        pos = torch.cat([pts.reshape(B, L * P, 2), grid.expand(B, G, 2)], dim=1)  # [B, N, 2]
+        if not self.training and cfg.goal_reach_m > 0:
+            # beyond reach in 3 s: not scored (-inf, no offset); the grid point at the agent always stays
+            reach = (cfg.goal_reach_m / cfg.scale + cfg.goal_reach_speed_factor * cv_end.norm(dim=-1))  # [B]
+            keep_l = pts_v.square().sum(-1) <= reach[b, None].square()  # [V, P]
+            keep_g = grid.square().sum(-1) <= reach[:, None].square()  # [B, G]
+            out_l = _scatter_rows(self._score_kept(feat_l, row_l, keep_l), keep_l, 3)  # [V, P, 3]
+            out_g = _scatter_rows(self._score_kept(feat_g, row_g, keep_g), keep_g, 3)  # [B, G, 3]
+            reached = torch.cat([pts.new_zeros(B * L, P, dtype=torch.bool).index_put((r,), keep_l).view(B, L * P),
+                                 keep_g], dim=1)  # [B, N]
+        else:
+            hid_l = self.goal_in(feat_l).add_(row_l.unsqueeze(1))  # [V, P, E]
+            hid_g = self.goal_in(feat_g).add_(row_g.unsqueeze(1))  # [B, G, E]
+            out_l, out_g = self._score(hid_l), self._score(hid_g)  # [V, P, 3], [B, G, 3]
+            reached = None
         # back to [B, N] (N = L P + G; invalid candidates: -inf scores, no offset)
         logit_l = pts.new_full((B * L, P), float("-inf")).index_put((r,), out_l[..., 0]).view(B, L * P)
         off_l = pts.new_zeros(B * L, P, 2).index_put((r,), out_l[..., 1:]).view(B, L * P, 2)
         logits = torch.cat([logit_l, out_g[..., 0]], dim=1)  # [B, N]
-        pos = torch.cat([pts.reshape(B, L * P, 2), grid.expand(B, G, 2)], dim=1)  # [B, N, 2]
         refined = pos + torch.cat([off_l, out_g[..., 1:]], dim=1)
         valid = torch.cat([propose.unsqueeze(-1).expand(B, L, P).reshape(B, L * P),
                            lane_valid.new_ones(B, G)], dim=1)  # [B, N]
+        if reached is not None:
+            valid = valid & reached
         return GoalOutput(logits=logits, anchor=pos, pos=refined, valid=valid, ctx=ctx, vel=vel)
