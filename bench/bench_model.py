@@ -77,7 +77,7 @@ def time_backends(model: EqDrive, args: argparse.Namespace) -> None:
     with tempfile.TemporaryDirectory() as scratch:
         shipped = not args.paper and not args.set
         backends = {n: make_backend(n, model, args.threads, None if shipped else scratch) for n in names}
-        print(f"\nfocal-only inference (what the node runs), p50 ms, interleaved repeats:")
+        print("\nfocal-only inference (what the node runs), p50 ms, interleaved repeats:")
         print(f"{'B':>5} {'full fwd':>9} " + " ".join(f"{n + ' focal':>12}" for n in names) + "   ratios to full")
         for B in args.batches:
             batch = synthetic_batch(model.cfg, B)[:4]

@@ -8,7 +8,9 @@ Example (in a planner node)::
     def on_predictions(raw: bytes) -> None:
         pred = decode_predictions(raw)
         # pred.track_ids [A], pred.xy [A, H, 31, 2] (map frame, poses[0] = now),
-        # pred.probs [A, H] (rank 0 = most likely), pred.stamp_ns (prediction time t0)
+        # pred.probs [A, H] (rank 0 = most likely), pred.stamp_ns (prediction time t0),
+        # pred.kinds [A]: "model", or "cv" for an agent the node had no room for in the
+        # cycle (a constant-velocity forecast in every mode, probability 1 on rank 0)
         for i, tid in enumerate(pred.track_ids):
             best = pred.xy[i, 0]          # the most likely 3 s future of agent tid
 
@@ -23,11 +25,12 @@ names) — no ROS import needed here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from eqdrive_ros.core.forecast_kinds import CV, MODEL
 from eqdrive_ros.ros.decoders import DecodeError, MarkerFields, decode_marker_array
 
 MARKER_ADD = 0
@@ -46,6 +49,9 @@ class Predictions:
     track_ids: list[str]  # [A]
     xy: np.ndarray  # [A, H, P, 2] float64
     probs: np.ndarray  # [A, H]
+    # [A] "model" (the network) or "cv" (the cheap constant-velocity forecast of an agent
+    # the node had no room for in the cycle: all modes alike, probability 1 on rank 0)
+    kinds: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.track_ids)
@@ -61,6 +67,16 @@ def _fields(m: Any) -> MarkerFields:
     pts = np.array([(p.x, p.y, p.z) for p in m.points], dtype=np.float64).reshape(-1, 3)
     return MarkerFields(stamp_ns(m.header.stamp), m.header.frame_id, m.ns, int(m.id), int(m.type), int(m.action),
                         pts, m.text)
+
+
+def parse_marker_text(text: str) -> tuple[float, str]:
+    """A prediction marker's text -> (probability, kind): "0.123400" is a model forecast,
+    "1.000000 cv" a constant-velocity one (see ``eqdrive_ros.ros.encoders.marker_text``)."""
+    value, _, suffix = text.strip().partition(" ")
+    kind = {"": MODEL, CV: CV}.get(suffix.strip())
+    if kind is None:
+        raise ValueError(f"unknown forecast kind {suffix.strip()!r}")
+    return float(value), kind
 
 
 def decode_predictions(msg: Any) -> Predictions:
@@ -93,6 +109,7 @@ def decode_predictions(msg: Any) -> Predictions:
     points = len(strips[0].points)
     xy = np.zeros((len(ids), modes, points, 2))
     probs = np.zeros((len(ids), modes))
+    kinds: list[str] = []
     for a, tid in enumerate(ids):
         ranks = by_agent[tid]
         if sorted(ranks) != list(range(modes)):
@@ -103,7 +120,12 @@ def decode_predictions(msg: Any) -> Predictions:
                 raise PredictionFormatError(f"agent {tid!r} rank {h}: {len(m.points)} points, expected {points}")
             xy[a, h] = m.points[:, :2]
             try:
-                probs[a, h] = float(m.text)
+                probs[a, h], kind = parse_marker_text(m.text)
             except ValueError:
-                raise PredictionFormatError(f"agent {tid!r} rank {h}: text {m.text!r} is not a probability") from None
-    return Predictions(strips[0].stamp_ns, frame, ids, xy, probs)
+                raise PredictionFormatError(f"agent {tid!r} rank {h}: text {m.text!r} is not a probability "
+                                            "(optionally followed by ' cv')") from None
+            if h == 0:
+                kinds.append(kind)
+            elif kind != kinds[a]:
+                raise PredictionFormatError(f"agent {tid!r}: rank 0 is a {kinds[a]} forecast but rank {h} a {kind} one")
+    return Predictions(strips[0].stamp_ns, frame, ids, xy, probs, kinds)

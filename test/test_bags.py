@@ -403,3 +403,41 @@ def test_demo_bag_is_what_its_recipe_makes(shared_data: Path, tmp_path: Path) ->
     run("eqdrive-bag", "convert", scenes, "-o", tmp_path / "argoverse_demo", "--map",
         shared_data / "argoverse1" / "hd_map", "--concat", "--no-progress")
     _assert_same_bag(mcap_messages(tmp_path / "argoverse_demo"), mcap_messages(DEMO_BAG), ignore_source=True)
+
+
+def test_offline_replay_takes_an_ego_topic_if_the_bag_has_one(tmp_path: Path) -> None:
+    """A bag with ``~/input/ego`` (scene bags have none): the offline replay feeds it to the
+    core like the node does, so over max_agents the agents nearest the ego get the model."""
+    from eqdrive_ros.bags.offline import replay_offline
+    from eqdrive_ros.bags.reader import SceneBag
+    from eqdrive_ros.bags.topics import EGO, INPUT_TOPICS, PREDICTIONS
+    from eqdrive_ros.bags.writer import BagWriter
+    from eqdrive_ros.client import decode_predictions
+    from eqdrive_ros.core.predictor_core import CoreConfig, PredictorCore
+    from eqdrive_ros.inference import Forecaster
+    from eqdrive_ros.resources import default_model_path
+    from eqdrive_ros.ros.encoders import encode_clock, encode_odometry_track
+
+    bag, out = tmp_path / "ego", tmp_path / "out"
+    t0 = 1_000 * NS
+    with BagWriter(bag, (*INPUT_TOPICS, EGO)) as w:
+        for k in range(5):
+            t = t0 + k * NS // 10
+            (ego,) = encode_odometry_track(np.array([t]), "map", "base_link", np.array([[-5.0, 0.0]]), np.zeros(1),
+                                           np.ones(1))
+            w.write(EGO, t, ego)
+            w.write(EGO, t, ego[:20])  # truncated: counted, never a crash
+            for car in range(4):  # car3 reports last (the most recent); car0 is nearest the ego
+                xy = np.array([[100.0 * car + k, 0.0]])
+                (msg,) = encode_odometry_track(np.array([t]), "map", f"car{car}", xy, np.zeros(1), np.ones(1))
+                w.write(TRACKS, t, msg)
+            w.write(CLOCK, t, encode_clock(t))
+    core = PredictorCore(Forecaster.from_checkpoint(default_model_path()), CoreConfig(max_agents=2))
+    with SceneBag(bag) as b, BagWriter(out, [PREDICTIONS], recording=True) as rec:
+        stats = replay_offline(b, core, rec, progress=False)
+    assert stats.cycles == 5 and stats.dropped == {"malformed": 5}
+    assert stats.predicted_agents == 4 * 2 and stats.cheap_agents == 4 * 2  # from the 2nd step on
+    with SceneBag(out) as b:
+        last = decode_predictions([raw for _, _, raw in b.messages([PREDICTIONS])][-1])
+    model = {tid for tid, kind in zip(last.track_ids, last.kinds) if kind == "model"}
+    assert model == {"car0", "car1"} and sorted(last.track_ids) == ["car0", "car1", "car2", "car3"]

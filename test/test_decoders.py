@@ -109,3 +109,39 @@ def test_raw_predictions_decode_like_the_deserialized_message() -> None:
     assert decode_predictions(empty).track_ids == []
     with pytest.raises(PredictionFormatError):
         decode_predictions(raw[:100])
+
+
+def test_cv_kinds_round_trip_through_the_client() -> None:
+    """The node's encoder -> decode_predictions, raw and deserialized: per-agent kinds,
+    probabilities parsed from "1.000000 cv" / "0.000000 cv" texts."""
+    rng = np.random.default_rng(2)
+    ids = [IDS[k % len(IDS)] + str(k) for k in range(9)]
+    kinds = ["model"] * 5 + ["cv"] * 4
+    xy = rng.normal(size=(9, 6, 31, 2)) * 30 + 100
+    probs = -np.sort(-rng.dirichlet(np.ones(6), size=9), axis=1)
+    probs[5:] = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    raw = encode_prediction_markers(ids, xy, probs, 7 * NS, "map", kinds=kinds)
+    fast, slow = decode_predictions(raw), decode_predictions(deserialize_message(raw, MarkerArray))
+    assert fast.kinds == slow.kinds == kinds
+    assert fast.track_ids == slow.track_ids == ids
+    np.testing.assert_array_equal(fast.probs, slow.probs)
+    np.testing.assert_allclose(fast.probs, probs, atol=1e-6)
+    np.testing.assert_array_equal(fast.xy, xy)
+    model_only = decode_predictions(encode_prediction_markers(ids, xy, probs, 7 * NS, "map"))
+    assert model_only.kinds == ["model"] * 9  # today's messages: every agent a model forecast
+
+
+def test_client_rejects_unknown_or_mixed_kinds() -> None:
+    def message(texts: list[str]) -> MarkerArray:
+        arr = MarkerArray(markers=[Marker(action=Marker.DELETEALL)])
+        for h, text in enumerate(texts):
+            m = Marker(ns="car", id=h, type=Marker.LINE_STRIP, action=Marker.ADD, text=text)
+            m.points = [Point(x=1.0, y=2.0), Point(x=3.0, y=4.0)]
+            arr.markers.append(m)
+        return arr
+
+    assert decode_predictions(message(["1.000000 cv", "0.000000 cv"])).kinds == ["cv"]
+    with pytest.raises(PredictionFormatError, match="not a probability"):
+        decode_predictions(message(["0.5 lane", "0.5 lane"]))
+    with pytest.raises(PredictionFormatError, match="rank 0 is a model forecast but rank 1 a cv one"):
+        decode_predictions(message(["0.5", "0.5 cv"]))

@@ -121,3 +121,41 @@ def test_odometry_clock_string_and_line_strips_match_rclpy() -> None:
     assert [(m.ns, m.id, m.text) for m in msg.markers[1:]] == [("lanes", 0, "a"), ("lanes", 7, "bb")]
     np.testing.assert_array_equal([[p.x, p.y] for p in msg.markers[2].points], lanes[1])
     assert marker_array_stamp(raw) == 3 * NS + 1
+
+
+@pytest.mark.parametrize("frame", ["map", "odom_x"])
+def test_cv_markers_match_rclpy_bytes(frame: str) -> None:
+    """Agents with the constant-velocity forecast: text "<probability> cv" (a second body
+    layout beside the model's), every other field as for model forecasts."""
+    from eqdrive_ros.ros.encoders import marker_text
+
+    rng = np.random.default_rng(11)
+    ids = ["a", "ab", "abc", "abcd", "abcde", "é-9", "0123456"]
+    kinds = ["model", "cv", "model", "cv", "cv", "model", "cv"]
+    xy = rng.normal(500.0, 40.0, (len(ids), 6, 31, 2))
+    probs = rng.dirichlet(np.ones(6), len(ids))
+    for a, kind in enumerate(kinds):
+        if kind == "cv":
+            xy[a] = xy[a, :1]  # every mode the same path
+            probs[a] = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    stamp = 1_700_000_000 * NS + 3 * STEP
+    ours = encode_prediction_markers(ids, xy, probs, stamp, frame, kinds=kinds)
+    assert same_message(ours, reference_markers(ids, xy, probs, stamp, frame, kinds=kinds), MarkerArray)
+    back = deserialize_message(ours, MarkerArray).markers
+    assert [m.text for m in back[1 + 6 : 1 + 12]] == ["1.000000 cv"] + ["0.000000 cv"] * 5
+    assert back[1].text == f"{probs[0, 0]:.6f}" and back[1].color.a == pytest.approx(0.15 + 0.85 * probs[0, 0])
+    assert back[1 + 6].color.a == 1.0 and back[2 + 6].color.a == pytest.approx(0.15)  # alpha from the probability
+    assert marker_text(0.25, "model") == "0.250000" and marker_text(0.25, "cv") == "0.250000 cv"
+    with pytest.raises(ValueError, match="unknown forecast kind"):
+        marker_text(0.25, "lane")
+    with pytest.raises(ValueError, match="2 forecast kinds for 7 agents"):
+        encode_prediction_markers(ids, xy, probs, stamp, frame, kinds=["cv", "cv"])
+
+
+def test_model_only_markers_are_the_same_bytes_with_and_without_kinds() -> None:
+    rng = np.random.default_rng(3)
+    ids = ["car-1", "car-22", "x"]
+    xy = rng.normal(size=(3, 6, 31, 2))
+    probs = rng.dirichlet(np.ones(6), 3)
+    plain = encode_prediction_markers(ids, xy, probs, 5 * NS, "map")
+    assert plain == encode_prediction_markers(ids, xy, probs, 5 * NS, "map", kinds=["model"] * 3)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Point
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
@@ -39,6 +39,7 @@ class Client:
         self.h = harness
         self.tracks = n.create_publisher(Odometry, f"{prefix}/input/tracks", RELIABLE)
         self.lanes = n.create_publisher(MarkerArray, f"{prefix}/input/centerlines", LATCHED)
+        self.ego = n.create_publisher(Odometry, f"{prefix}/input/ego", RELIABLE)
         self.predictions: list[MarkerArray] = []
         self.paths: list[PathMsg] = []
         self.diagnostics: list[DiagnosticArray] = []
@@ -60,6 +61,16 @@ class Client:
         m.pose.pose.position.y = y
         m.pose.pose.orientation.w = 1.0
         self.tracks.publish(m)
+
+    def send_ego(self, t_ns: int, x: float, y: float, frame: str = "map") -> None:
+        m = Odometry()
+        m.header.frame_id = frame
+        m.header.stamp = Time(sec=t_ns // NS, nanosec=t_ns % NS)
+        m.child_frame_id = "base_link"
+        m.pose.pose.position.x = x
+        m.pose.pose.position.y = y
+        m.pose.pose.orientation.w = 1.0
+        self.ego.publish(m)
 
     def send_lanes(self, lanes: dict[int, list[tuple[float, float]]], frame: str = "map") -> None:
         arr = MarkerArray()
@@ -400,10 +411,64 @@ def test_more_agents_than_max_agents_are_capped_and_said_so(tiny_model: Path, tm
         assert client.h.spin_until(lambda: any(decode_predictions(p).stamp_ns == t0 for p in client.predictions),
                                    10.0)
         pred = next(decode_predictions(p) for p in client.predictions if decode_predictions(p).stamp_ns == t0)
-        assert len(pred.track_ids) == 2  # the 2 most recently seen of 4
+        assert len(pred.track_ids) == 4  # every agent is in the output ...
+        assert pred.kinds == ["model", "model", "cv", "cv"]  # ... the model took the 2 most recently seen
+        assert pred.track_ids[:2] == ["car2", "car3"]
 
         def said() -> bool:
             return bool(client.diagnostics) and "capped at max_agents=2" in client.diagnostics[-1].status[0].message
 
         assert client.h.spin_until(said, 5.0), client.last_diagnostics()
         assert client.last_diagnostics()["capped_agents_last_cycle"] == "2"
+
+
+def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp_path: Path) -> None:
+    """max_agents 3, 6 agents: the 3 nearest a published ego get the model's forecast, the
+    other 3 (the most recently seen, which the model would take without an ego) arrive
+    with the constant-velocity forecast, marked "cv" in the marker text."""
+    with node_in_namespace("ego", tiny_model, tmp_path / "ego.log", "max_agents:=3") as (proc, client):
+        client.wait_connected()
+        assert client.h.spin_until(lambda: client.ego.get_subscription_count() > 0, START_TIMEOUT)
+        cars = {f"car{i}": (60.0 * i, 0.0, 5.0, 0.0) for i in range(6)}  # car5 reports last each step
+        now, steps = _now_ns(), 20
+        for k in range(steps):  # the ego beside car0, published with every step
+            t = now - (steps - 1 - k) * NS // 10
+            client.send_ego(t, -10.0, 0.0)
+            if k == steps - 1:
+                client.send_ego(t, 400.0, 0.0, frame="odom")  # wrong frame: dropped, counted
+                client.send_ego(t, math.nan, 0.0)  # non-finite: dropped, counted
+            for tid, (x0, y0, vx, vy) in cars.items():
+                dt = (k - steps + 1) * 0.1
+                client.send(tid, t, x0 + vx * dt, y0 + vy * dt)
+            client.h.spin_for(0.02)
+        t0 = now
+
+        def at_t0() -> list:
+            return [m for m in client.predictions if decode_predictions(m).stamp_ns == t0]
+
+        assert client.h.spin_until(lambda: bool(at_t0()), 10.0), proc.output()
+        msg = at_t0()[-1]
+        pred = decode_predictions(msg)
+        kinds = dict(zip(pred.track_ids, pred.kinds))
+        assert {t for t, k in kinds.items() if k == "model"} == {"car0", "car1", "car2"}, kinds
+        assert {t for t, k in kinds.items() if k == "cv"} == {"car3", "car4", "car5"}, kinds
+        texts = {(m.ns, m.id): m.text for m in msg.markers[1:]}
+        assert texts[("car4", 0)] == "1.000000 cv" and texts[("car4", 3)] == "0.000000 cv"
+        assert not texts[("car0", 0)].endswith("cv") and float(texts[("car0", 0)]) > 0
+        i = pred.track_ids.index("car5")  # constant velocity: 5 m/s along x, 0.5 m a step
+        np.testing.assert_allclose(pred.xy[i, :, 10] - pred.xy[i, :, 0], np.tile([5.0, 0.0], (6, 1)), atol=1e-6)
+        np.testing.assert_array_equal(pred.probs[i], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+        def reported() -> bool:
+            d = client.last_diagnostics()
+            return d.get("ego") == "known" and d.get("cheap_agents_last_cycle") == "3"
+
+        assert client.h.spin_until(reported, 5.0), client.last_diagnostics()
+        d = client.last_diagnostics()
+        assert d["priority"] == "ego distance" and d["predicted_agents"] == "3"
+        assert float(d["cost_per_agent_ms"]) > 0 and d["cycle_budget_ms"] == "0"
+        assert int(d["dropped_wrong_frame"]) >= 1 and int(d["dropped_non_finite"]) >= 1
+        status = client.diagnostics[-1].status[0]
+        assert status.level == DiagnosticStatus.WARN and "constant-velocity" in status.message
+        assert "nearest the ego" in status.message
+        assert proc.alive()

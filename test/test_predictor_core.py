@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -44,9 +46,14 @@ def test_one_batched_forward_per_cycle(core: PredictorCore, monkeypatch: pytest.
 
 
 def test_max_agents_keeps_the_most_recent(core: PredictorCore) -> None:
+    """No ego: the model predicts the most recently seen; the others still come out, with
+    the constant-velocity forecast, after the model's agents."""
     t0 = _feed(core, 5)
     result = core.step(t0)
-    assert result.track_ids == ["a2", "a3", "a4"]
+    assert result.track_ids == ["a2", "a3", "a4", "a0", "a1"]
+    assert result.kinds == ["model", "model", "model", "cv", "cv"]
+    assert (result.model_agents, result.cheap_agents) == (3, 2)
+    assert result.selection.priority == "most recent" and not result.selection.ego_known
     assert core.truncated_agents == 2
 
 
@@ -163,3 +170,163 @@ def test_lane_map_built_outside_the_lock_is_used_only_if_no_lane_changed(core: P
     version, lanes = core.lanes_to_index()
     assert core.install_lane_map(version, LaneMap(lanes))
     assert core.lanes_to_index() is None and len(core.lane_map().lanes) == 2
+
+
+# --- agents that matter first: ego priority, cycle budget, constant-velocity rest ------------
+
+def _positions(core: PredictorCore, t0: int) -> dict[str, np.ndarray]:
+    """Each track's position at t0 (from _feed: agent a at x = 100·a + 2·k)."""
+    window = core.buffer.window(t0)
+    return {tid: window.xy[i, -1] for i, tid in enumerate(window.track_ids)}
+
+
+def test_ego_nearest_are_predicted_by_the_model(core: PredictorCore) -> None:
+    t0 = _feed(core, 5)  # a0 .. a4 at x = 38, 138, ..., 438 at t0; a4 the most recently seen
+    assert core.on_ego(t0 - NS // 10, 420.0, 3.0, "map")  # near a4, a3, a2 ...
+    assert core.on_ego(t0, 0.0, 0.0, "map")  # ... replaced by the newer ego: near a0, a1, a2
+    result = core.step(t0)
+    model = {tid for tid, k in zip(result.track_ids, result.kinds) if k == "model"}
+    cheap = {tid for tid, k in zip(result.track_ids, result.kinds) if k == "cv"}
+    assert model == {"a0", "a1", "a2"} and cheap == {"a3", "a4"}  # not the most recent a2..a4
+    assert result.track_ids == ["a0", "a1", "a2", "a3", "a4"]  # model first, each part in buffer order
+    assert result.selection.priority == "ego distance" and result.selection.ego_known
+    assert result.selection.capped == 2 and core.truncated_agents == 2
+
+
+def test_ego_distance_is_measured_at_t0(core: PredictorCore) -> None:
+    """Agents passing the ego: what counts is where they are at t0, not where they were."""
+    for k in range(20):
+        t = T0 + k * NS // 10
+        core.on_track("leaving", t, 10.0 * k, 0.0, "map")  # started at the ego, 190 m away at t0
+        core.on_track("coming", t, 300.0 - 10.0 * k, 5.0, "map")  # started far, 110 m at t0
+        core.on_track("parked", t, 150.0, -5.0, "map")
+        core.on_track("far", t, 900.0, 0.0, "map")
+    t0 = T0 + 19 * NS // 10
+    core.on_ego(t0, 0.0, 0.0, "map")
+    result = core.step(t0)
+    assert [tid for tid, k in zip(result.track_ids, result.kinds) if k == "model"] == ["leaving", "coming", "parked"]
+    assert result.track_ids[3:] == ["far"] and result.kinds[3:] == ["cv"]
+
+
+def test_stale_ego_is_ignored(core: PredictorCore) -> None:
+    t0 = _feed(core, 5)
+    assert core.on_ego(t0 - 3 * NS, 0.0, 0.0, "map")  # older than track_timeout_s (2 s) at t0
+    result = core.step(t0)
+    assert result.track_ids[:3] == ["a2", "a3", "a4"]  # the most recent rule, as without an ego
+    assert result.selection.priority == "most recent" and not result.selection.ego_known
+    assert core.ego_at(t0) is None and core.ego_at(t0 - 3 * NS).x == 0.0
+
+
+def test_bad_ego_is_dropped_and_counted(core: PredictorCore) -> None:
+    t0 = _feed(core, 5)
+    assert core.on_ego(t0, 0.0, 0.0, "map")
+    assert not core.on_ego(t0, 440.0, 0.0, "odom")  # would make a2..a4 the nearest
+    assert not core.on_ego(t0, math.nan, 0.0, "map")
+    assert not core.on_ego(t0, 440.0, math.inf, "map")
+    assert not core.on_ego(t0 - NS, 440.0, 0.0, "map")  # older than the ego kept
+    assert core.dropped == {"wrong_frame": 1, "non_finite": 2, "out_of_order": 1}
+    result = core.step(t0)
+    assert result.track_ids[:3] == ["a0", "a1", "a2"]  # still the good ego at the origin
+
+
+def test_clock_jump_back_forgets_the_ego(core: PredictorCore) -> None:
+    t0 = _feed(core, 2)
+    core.on_ego(t0, 0.0, 0.0, "map")
+    core.step(t0)
+    earlier = T0 - 60 * NS
+    core.step(earlier)
+    assert core.clock_resets == 1 and core.ego_at(earlier) is None
+    assert core.on_ego(earlier, 1.0, 1.0, "map")  # accepted after the reset
+
+
+def test_the_rest_get_constant_velocity_marked_cv(core: PredictorCore) -> None:
+    t0 = _feed(core, 5)
+    core.on_ego(t0, 0.0, 0.0, "map")
+    result = core.step(t0)
+    at = {tid: i for i, tid in enumerate(result.track_ids)}
+    pos = _positions(core, t0)
+    for tid in ("a3", "a4"):
+        i = at[tid]
+        assert result.kinds[i] == "cv"
+        # 2 m per 0.1 s step along x: poses[k] = position at t0 + 2·k, in every mode
+        expected = pos[tid] + np.stack([2.0 * np.arange(31), np.zeros(31)], axis=1)
+        for h in range(6):
+            np.testing.assert_allclose(result.xy[i, h], expected, atol=1e-9)
+        np.testing.assert_array_equal(result.probs[i], [1.0, 0, 0, 0, 0, 0])
+    assert result.xy.shape == (5, 6, 31, 2) and result.probs.shape == (5, 6)
+    assert "cv_ms" in result.timings_ms
+
+
+def test_a_stopped_or_jittery_history_gives_a_finite_cv_forecast(core: PredictorCore) -> None:
+    """Constant velocity of a track with gaps: the last valid steps, NaN never leaks."""
+    core.on_ego(T0, 0.0, 0.0, "map")
+    for k in range(20):
+        t = T0 + k * NS // 10
+        for a in range(3):
+            core.on_track(f"near{a}", t, float(a), 0.0, "map")
+        if k in (0, 17, 19):  # seen three times: a gap of 1.7 s, then 0.2 s
+            core.on_track("gappy", t, 500.0 + k, 0.0, "map")
+    result = core.step(T0 + 19 * NS // 10)
+    i = result.track_ids.index("gappy")
+    assert result.kinds[i] == "cv" and np.isfinite(result.xy[i]).all()
+    np.testing.assert_allclose(result.xy[i, 0, 1], [520.0, 0.0])  # 1 m per step (17 -> 19: 2 m in 2 steps)
+
+
+def test_cycle_budget_caps_the_count_with_the_moving_average() -> None:
+    from eqdrive_ros.core.predictor_core import COST_EMA_ALPHA
+
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    core = PredictorCore(Forecaster(model), CoreConfig(max_agents=8, cycle_budget_ms=10.0))
+    assert core.agent_limit() == (8, "max_agents")  # no cost measured yet: max_agents only
+    core.observe_cost(20.0, 4)  # 5 ms an agent -> 10 / 5 = 2 agents
+    assert core.cost_per_agent_ms == 5.0 and core.agent_limit() == (2, "cycle_budget_ms")
+    core.observe_cost(4.0, 2)  # 2 ms an agent: the average moves by COST_EMA_ALPHA
+    expected = (1 - COST_EMA_ALPHA) * 5.0 + COST_EMA_ALPHA * 2.0
+    assert core.cost_per_agent_ms == pytest.approx(expected)
+    assert core.agent_limit() == (math.floor(10.0 / expected), "cycle_budget_ms")
+    core.observe_cost(0.0, 0)  # a cycle without agents says nothing about the cost
+    assert core.cost_per_agent_ms == pytest.approx(expected)
+
+    t0 = _feed(core, 5)
+    core.on_ego(t0, 0.0, 0.0, "map")
+    limit = core.agent_limit()[0]
+    result = core.step(t0)
+    assert result.model_agents == limit and result.cheap_agents == 5 - limit
+    assert result.track_ids[:limit] == [f"a{a}" for a in range(limit)]  # the nearest the ego
+    assert result.selection.limited_by == "cycle_budget_ms" and result.selection.capped == 5 - limit
+    # the cycle's own timings went into the average: (scene + model) ms / agents by the model
+    t = result.timings_ms
+    measured = (t["scene_ms"] + t["model_ms"]) / limit
+    assert core.cost_per_agent_ms == pytest.approx((1 - COST_EMA_ALPHA) * expected + COST_EMA_ALPHA * measured)
+
+    core.observe_cost(1e6, 1)  # far over budget: still at least one agent by the model
+    assert core.agent_limit() == (1, "cycle_budget_ms")
+    cheap = PredictorCore(core.forecaster, CoreConfig(max_agents=2, cycle_budget_ms=1000.0))
+    cheap.observe_cost(1.0, 1)  # the budget would allow 1000: max_agents caps
+    assert cheap.agent_limit() == (2, "max_agents")
+
+
+def test_budget_off_never_caps_below_max_agents(core: PredictorCore) -> None:
+    core.observe_cost(1e6, 1)
+    assert core.cfg.cycle_budget_ms == 0 and core.agent_limit() == (3, "max_agents")
+
+
+def test_cv_forecasts_survive_the_cdr_round_trip(core: PredictorCore) -> None:
+    """CycleResult -> the node's CDR encoder -> the planner's client: kinds, points, probs."""
+    from eqdrive_ros.client import decode_predictions
+    from eqdrive_ros.ros.decoders import decode_marker_array
+    from eqdrive_ros.ros.encoders import encode_result
+
+    t0 = _feed(core, 5)
+    core.on_ego(t0, 0.0, 0.0, "map")
+    result = core.step(t0)
+    paths, raw = encode_result(result, t0, NS // 10, "map")
+    assert len(paths) == 5 * 6
+    pred = decode_predictions(raw)
+    assert pred.track_ids == result.track_ids and pred.kinds == result.kinds
+    np.testing.assert_array_equal(pred.xy, result.xy)
+    np.testing.assert_allclose(pred.probs, result.probs, atol=1e-6)
+    texts = {(m.ns, m.id): m.text for m in decode_marker_array(raw)[1:]}
+    assert texts[("a3", 0)] == "1.000000 cv" and texts[("a3", 5)] == "0.000000 cv"
+    assert texts[("a0", 0)] == f"{result.probs[0, 0]:.6f}"  # model forecasts: the probability alone

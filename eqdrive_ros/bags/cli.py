@@ -95,6 +95,9 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
                                             threads=max(int(values["torch_threads"]), 1))
     check_model(values, forecaster.model.cfg.t_in, model)
     core = PredictorCore(forecaster, core_config(values))
+    if values["cycle_budget_ms"] > 0:
+        LOG.warning("cycle_budget_ms=%g: which agents the model predicts depends on this machine's timing, so the "
+                    "replay is not deterministic; set cycle_budget_ms: 0.0 for scoring", values["cycle_budget_ms"])
     t0 = time.perf_counter()
     topics = [PREDICTIONS] + ([PATHS] if args.record_paths else [])
     with SceneBag(args.bag) as bag, BagWriter(record, topics, recording=True) as writer:
@@ -103,6 +106,9 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     took = time.perf_counter() - t0
     print(f"replayed {stats.messages:,} messages of {stats.scenes} scenes offline: {stats.cycles} cycles, "
           f"{stats.predicted_agents:,} agent predictions in {took:.1f} s; recorded into {record}")
+    if stats.cheap_agents:
+        print(f"{stats.cheap_agents:,} agent forecasts were constant velocity (more agents than max_agents / "
+              "cycle_budget_ms allow; marked 'cv')")
     if stats.dropped:
         print(f"dropped input by reason: {stats.dropped}", file=sys.stderr)
     return 0

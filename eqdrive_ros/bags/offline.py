@@ -5,6 +5,9 @@ PredictorCore (and the same message adapters) the node uses, a cycle runs at eve
 ``t`` of the 0.1 s grid after all messages stamped <= t, and its outputs (encoded by the
 node's encoders) are recorded into an MCAP. Deterministic and as fast as the CPU allows.
 
+An ego topic (``/eqdrive_predictor/input/ego``, nav_msgs/Odometry), if the bag has one,
+goes to ``PredictorCore.on_ego`` as in the node (scene bags have none).
+
 ``ticks="scored"`` runs only the cycles that are scored (each scene's observation end).
 The buffers see the same messages either way, so those cycles give the same result as
 with ``ticks="all"``; use it to score thousands of scenes.
@@ -20,7 +23,7 @@ from tqdm import tqdm
 
 from eqdrive_ros.bags.errors import BagError
 from eqdrive_ros.bags.reader import MalformedMessage, SceneBag, deserialize
-from eqdrive_ros.bags.topics import CENTERLINES, CLOCK, PATHS, PREDICTIONS, SCENE_INFO, TRACKS, SceneInfo
+from eqdrive_ros.bags.topics import CENTERLINES, CLOCK, EGO, PATHS, PREDICTIONS, SCENE_INFO, TRACKS, SceneInfo
 from eqdrive_ros.bags.writer import BagWriter
 from eqdrive_ros.core.predictor_core import PredictorCore
 from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
@@ -35,7 +38,8 @@ Ticks = Literal["all", "scored"]
 class ReplayStats:
     messages: int = 0
     cycles: int = 0
-    predicted_agents: int = 0
+    predicted_agents: int = 0  # by the model, summed over cycles
+    cheap_agents: int = 0  # constant-velocity forecasts (agents over the cap), summed over cycles
     scenes: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
 
@@ -78,21 +82,26 @@ def replay_offline(bag: SceneBag, core: PredictorCore, record: BagWriter | None,
             for p in paths:
                 record.write(PATHS, now, p)
         stats.cycles += 1
-        stats.predicted_agents += 0 if result is None else len(result.track_ids)
+        if result is not None:
+            stats.predicted_agents += result.model_agents
+            stats.cheap_agents += result.cheap_agents
         bar.update()
 
-    for topic, stamp, raw in bag.messages([TRACKS, CENTERLINES]):
+    for topic, stamp, raw in bag.messages([TRACKS, CENTERLINES, EGO]):
         while next_tick is not None and stamp > next_tick:
             run_cycle(next_tick)
             next_tick = next(pending, None)
         stats.messages += 1
-        if topic == TRACKS:
+        if topic in (TRACKS, EGO):
             try:
                 odo = decode_odometry(raw)
             except DecodeError:
                 core.drop("malformed")
                 continue
-            core.on_track(odo.child_frame_id, odo.stamp_ns, odo.x, odo.y, odo.frame_id)
+            if topic == TRACKS:
+                core.on_track(odo.child_frame_id, odo.stamp_ns, odo.x, odo.y, odo.frame_id)
+            else:
+                core.on_ego(odo.stamp_ns, odo.x, odo.y, odo.frame_id)
         else:
             try:
                 msg = deserialize(raw, "visualization_msgs/msg/MarkerArray")

@@ -16,6 +16,7 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 NODE_NAMESPACE = "/eqdrive_predictor"
 TRACKS = f"{NODE_NAMESPACE}/input/tracks"
 CENTERLINES = f"{NODE_NAMESPACE}/input/centerlines"
+EGO = f"{NODE_NAMESPACE}/input/ego"  # optional: scene bags have none (the offline replay uses it if present)
 PATHS = f"{NODE_NAMESPACE}/output/paths"
 PREDICTIONS = f"{NODE_NAMESPACE}/output/predictions"
 DIAGNOSTICS = "/diagnostics"
@@ -27,6 +28,7 @@ MSGTYPES = {
     SCENE_INFO: "std_msgs/msg/String",
     CENTERLINES: "visualization_msgs/msg/MarkerArray",
     TRACKS: "nav_msgs/msg/Odometry",
+    EGO: "nav_msgs/msg/Odometry",
     PATHS: "nav_msgs/msg/Path",
     PREDICTIONS: "visualization_msgs/msg/MarkerArray",
     DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
@@ -51,6 +53,7 @@ QOS = {
     SCENE_INFO: offered_qos(1, transient_local=True),  # latched, like a map
     CENTERLINES: offered_qos(1, transient_local=True),  # DESIGN §4: latched map
     TRACKS: offered_qos(200),  # bursts of one message per agent
+    EGO: offered_qos(10),
     PATHS: offered_qos(10),
     PREDICTIONS: offered_qos(10),
     DIAGNOSTICS: offered_qos(10),

@@ -36,7 +36,12 @@ PARAMS = (
     Param("history_steps", 20, "observed 0.1 s steps fed to the model (must match the model's t_in)", 2, 200),
     Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
     Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 2, 100_000),
-    Param("max_agents", 128, "agents predicted per cycle at most (the most recently seen first)", 1, 4096),
+    Param("max_agents", 128, "agents predicted by the model per cycle at most: the nearest to the ego "
+          "(~/input/ego) first, without an ego the most recently seen; the other agents seen at t0 get a "
+          "constant-velocity forecast, marked 'cv'", 1, 4096),
+    Param("cycle_budget_ms", 0.0, "0 = off; > 0: the model predicts at most budget / (moving average of the "
+          "scene + model ms per agent) agents a cycle (at least 1, at most max_agents), the nearest to the ego "
+          "first; the rest get the constant-velocity forecast", 0.0, 1000.0),
     Param("lane_search_radius_m", 20.0, "lanes farther than this from an agent are never its candidates", 1.0, 1000.0),
     Param("input_settle_ms", 20.0, "longest wait for a step's burst: a step is predicted once every track of the "
           "previous step reported at it, or its first observation is this old (until then its burst may still be "
@@ -106,7 +111,8 @@ def core_config(values: dict[str, Any]) -> CoreConfig:
     """The PredictorCore settings among the parameters."""
     return CoreConfig(frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
                       max_tracks=values["max_tracks"], max_agents=values["max_agents"],
-                      lane_search_radius_m=values["lane_search_radius_m"])
+                      lane_search_radius_m=values["lane_search_radius_m"],
+                      cycle_budget_ms=values["cycle_budget_ms"])
 
 
 def check_model(values: dict[str, Any], t_in: int, model_path: Path) -> None:

@@ -3,6 +3,11 @@
 The ROS node (eqdrive_ros.ros.node) only converts messages to these calls and the
 result to CDR bytes; the offline replay drives the very same object at exact sim-time
 ticks. Inputs are validated here and every rejection is counted by reason.
+
+Agents that matter first: when more agents are eligible at t0 than a cycle can predict
+(``max_agents``, and with ``cycle_budget_ms`` the budget over the measured cost per
+agent), the model predicts those nearest the ego (``on_ego``; the most recently seen
+without one) and the rest still get a cheap constant-velocity forecast, marked "cv".
 """
 
 from __future__ import annotations
@@ -15,6 +20,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from eqdrive_ros.baselines.constant_velocity import extrapolate_tracks
+from eqdrive_ros.core.forecast_kinds import CV, MODEL, PRIORITY_EGO, PRIORITY_RECENT
 from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
 from eqdrive_ros.core.scene_builder import AgentWindow, SceneBuilder
 from eqdrive_ros.core.track_buffer import BufferConfig, TrackBuffer
@@ -27,6 +34,10 @@ NS_PER_S = 1_000_000_000
 WARM_UP_LANE_GAP_M = 3.5
 WARM_UP_SPEED_MPS = 10.0
 BURST_QUIET_S = 0.002  # a complete step is ready once no observation of it came for this long
+COST_EMA_ALPHA = 0.2  # weight of the newest cycle in the moving average of the cost per predicted agent
+MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents than this
+LIMIT_MAX_AGENTS = "max_agents"  # what capped a cycle (CycleInput.limited_by)
+LIMIT_BUDGET = "cycle_budget_ms"
 
 
 @dataclass(frozen=True)
@@ -35,8 +46,35 @@ class CoreConfig:
     step_s: float = 0.1
     track_timeout_s: float = 2.0
     max_tracks: int = 512
-    max_agents: int = 128  # predicted per cycle (the most recently seen first)
+    max_agents: int = 128  # predicted by the model per cycle (nearest the ego first, else the most recently seen)
     lane_search_radius_m: float = 20.0
+    cycle_budget_ms: float = 0.0  # > 0: at most budget / (EMA of the cost per agent) agents by the model
+
+
+@dataclass(frozen=True)
+class EgoState:
+    """The newest ego odometry (map frame)."""
+
+    stamp_ns: int
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which eligible agents a cycle gives to the model, and why."""
+
+    priority: str  # PRIORITY_EGO or PRIORITY_RECENT: the rule that orders agents over the cap
+    ego_known: bool  # an ego stamped within track_timeout_s of t0
+    limit: int  # agents the model could take this cycle: min(max_agents, budget)
+    limited_by: str  # LIMIT_MAX_AGENTS or LIMIT_BUDGET: which of the two set ``limit``
+    eligible: int  # agents seen at t0 with enough history
+    cost_per_agent_ms: float | None  # the estimate ``limit`` used (None: no cycle measured yet)
+
+    @property
+    def capped(self) -> int:
+        """Eligible agents left to the cheap constant-velocity forecast."""
+        return max(self.eligible - self.limit, 0)
 
 
 @dataclass
@@ -46,9 +84,11 @@ class CycleInput:
 
     t0_ns: int
     window: AgentWindow
-    focal: list[int]
+    focal: np.ndarray  # indices into window: predicted by the model (buffer order)
     lane_map: LaneMap
     started_s: float  # perf_counter at the start of the cycle
+    cheap: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # the rest: constant velocity
+    selection: Selection | None = None
 
 
 @dataclass
@@ -59,7 +99,17 @@ class CycleResult:
     track_ids: list[str]  # [A]
     xy: np.ndarray  # [A, H, 1 + T_out, 2] float64 map frame
     probs: np.ndarray  # [A, H] descending per agent, rows sum to 1
+    kinds: list[str]  # [A] MODEL (the network; listed first) or CV (constant velocity: prob 1 on rank 0)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    selection: Selection | None = None
+
+    @property
+    def model_agents(self) -> int:
+        return sum(k == MODEL for k in self.kinds)
+
+    @property
+    def cheap_agents(self) -> int:
+        return sum(k == CV for k in self.kinds)
 
 
 class PredictorCore:
@@ -77,7 +127,9 @@ class PredictorCore:
         self.dropped: Counter[str] = Counter()
         self.last_t0_ns: int | None = None
         self.clock_resets = 0
-        self.truncated_agents = 0
+        self.truncated_agents = 0  # eligible agents left to the constant-velocity forecast, all cycles
+        self._ego: EgoState | None = None
+        self.cost_per_agent_ms: float | None = None  # EMA of (scene + model ms) / agents predicted by the model
         self.settled_cycles = 0  # cycles that predicted the previous step (newest still arriving)
         # The two newest distinct observation stamps, when (wall time) the newest's first
         # and last observations arrived, and which tracks seen at the previous step have
@@ -120,6 +172,49 @@ class PredictorCore:
         elif self._previous_ns is None or stamp_ns > self._previous_ns:
             self._previous_ns = stamp_ns
         return True
+
+    def on_ego(self, stamp_ns: int, x: float, y: float, frame_id: str) -> bool:
+        """The ego's position (optional input: it orders which agents the model predicts
+        when there are more than a cycle can take); False if rejected (counted by reason:
+        ``wrong_frame``, ``non_finite``, ``out_of_order`` for one older than the ego kept)."""
+        if frame_id != self.cfg.frame_id:
+            self.drop("wrong_frame")
+            return False
+        if not (math.isfinite(x) and math.isfinite(y)):
+            self.drop("non_finite")
+            return False
+        if self._ego is not None and stamp_ns < self._ego.stamp_ns:
+            self.drop("out_of_order")
+            return False
+        self._ego = EgoState(int(stamp_ns), float(x), float(y))
+        return True
+
+    def ego_at(self, t0_ns: int) -> EgoState | None:
+        """The ego if its stamp is within track_timeout_s of t0, else None (absent)."""
+        ego = self._ego
+        if ego is None or abs(t0_ns - ego.stamp_ns) > self.cfg.track_timeout_s * NS_PER_S:
+            return None
+        return ego
+
+    def observe_cost(self, model_ms: float, agents: int) -> None:
+        """Fold one cycle's scene + model time for ``agents`` agents into the moving
+        average of the cost per agent (what ``cycle_budget_ms`` is divided by)."""
+        if agents <= 0 or not math.isfinite(model_ms) or model_ms < 0:
+            return
+        cost = model_ms / agents
+        prev = self.cost_per_agent_ms
+        self.cost_per_agent_ms = cost if prev is None else (1 - COST_EMA_ALPHA) * prev + COST_EMA_ALPHA * cost
+
+    def agent_limit(self) -> tuple[int, str]:
+        """(agents the model can take this cycle, what set it): max_agents, or fewer when
+        the cycle budget over the estimated cost per agent allows fewer (at least 1)."""
+        limit, by = self.cfg.max_agents, LIMIT_MAX_AGENTS
+        cost = self.cost_per_agent_ms
+        if self.cfg.cycle_budget_ms > 0 and cost is not None and cost > 0:
+            budget = max(MIN_BUDGET_AGENTS, math.floor(self.cfg.cycle_budget_ms / cost))
+            if budget < limit:
+                limit, by = budget, LIMIT_BUDGET
+        return limit, by
 
     @property
     def newest_step_ns(self) -> int | None:
@@ -239,17 +334,22 @@ class PredictorCore:
             self.buffer.clear()
             self._latest_ns = self._previous_ns = None
             self._ids_latest, self._pending, self._had_previous = set(), set(), False
+            self._ego = None
             self.clock_resets += 1
         if self._latest_ns is not None and t0_ns < self._latest_ns:
             self.settled_cycles += 1
         self.last_t0_ns = t0_ns
         self.buffer.expire(t0_ns)
         window = self.buffer.window(t0_ns)
-        focal = window.eligible_focals(self.scene_cfg.min_valid_steps)
-        if len(focal) > self.cfg.max_agents:
-            self.truncated_agents += len(focal) - self.cfg.max_agents
-            focal = focal[-self.cfg.max_agents :]  # buffer order: most recently seen last
-        return CycleInput(t0_ns, window, focal, self.lane_map(), tick)
+        eligible = window.eligible_focals(self.scene_cfg.min_valid_steps)
+        ego = self.ego_at(t0_ns)
+        limit, limited_by = self.agent_limit()
+        selection = Selection(priority=PRIORITY_EGO if ego is not None else PRIORITY_RECENT,
+                              ego_known=ego is not None, limit=limit, limited_by=limited_by,
+                              eligible=len(eligible), cost_per_agent_ms=self.cost_per_agent_ms)
+        focal, cheap = select_agents(window, eligible, limit, ego)
+        self.truncated_agents += len(cheap)
+        return CycleInput(t0_ns, window, focal, self.lane_map(), tick, cheap=cheap, selection=selection)
 
     def compute(self, inp: CycleInput) -> CycleResult:
         """Scene and forward of a prepared cycle (touches no buffer: no lock needed)."""
@@ -260,10 +360,51 @@ class PredictorCore:
         traj = fc.traj  # [A, H, T_out, 2] float64 map frame
         current = np.broadcast_to(fc.origin[:, None, None, :], traj.shape[:2] + (1, 2))
         xy = np.concatenate([current, traj], axis=2)
-        return CycleResult(
-            stamp_ns=inp.t0_ns, track_ids=fc.focal_ids, xy=xy, probs=fc.probs.astype(np.float64),
-            timings_ms={"scene_ms": (built - inp.started_s) * 1e3, "model_ms": (predicted - built) * 1e3},
-        )
+        probs = fc.probs.astype(np.float64)
+        track_ids = list(fc.focal_ids)
+        kinds = [MODEL] * len(track_ids)
+        timings = {"scene_ms": (built - inp.started_s) * 1e3, "model_ms": (predicted - built) * 1e3}
+        self.observe_cost(timings["scene_ms"] + timings["model_ms"], len(track_ids))
+        if len(inp.cheap):
+            cheap_xy, cheap_probs = self.cheap_forecast(inp.window, inp.cheap)
+            xy = np.concatenate([xy, cheap_xy], axis=0)
+            probs = np.concatenate([probs, cheap_probs], axis=0)
+            track_ids += [inp.window.track_ids[i] for i in inp.cheap]
+            kinds += [CV] * len(inp.cheap)
+            timings["cv_ms"] = (time.perf_counter() - predicted) * 1e3
+        return CycleResult(stamp_ns=inp.t0_ns, track_ids=track_ids, xy=xy, probs=probs, kinds=kinds,
+                           timings_ms=timings, selection=inp.selection)
+
+    def cheap_forecast(self, window: AgentWindow, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Constant-velocity forecasts of ``window`` rows: ([N, H, 1 + T_out, 2] map frame,
+        every mode the same path; [N, H] probabilities 1 on rank 0, 0 on the others)."""
+        modes = self.forecaster.model.cfg.num_modes
+        pos, future = extrapolate_tracks(window.xy[rows], window.valid[rows], self.scene_cfg.t_out)
+        path = np.concatenate([pos[:, None], future], axis=1)  # [N, 1 + T_out, 2]
+        xy = np.repeat(path[:, None], modes, axis=1)
+        probs = np.zeros((len(rows), modes))
+        probs[:, 0] = 1.0
+        return xy, probs
+
+
+def select_agents(window: AgentWindow, eligible: np.ndarray, limit: int,
+                  ego: EgoState | None) -> tuple[np.ndarray, np.ndarray]:
+    """(for the model, for the cheap forecast): every eligible agent goes to the model when
+    they fit in ``limit``; else the ``limit`` nearest the ego at t0 (ties: the more recently
+    seen), or without an ego the most recently seen. Both keep buffer order (most recently
+    seen last)."""
+    eligible = np.asarray(eligible, dtype=np.int64)
+    if len(eligible) <= limit:
+        return eligible, np.zeros(0, dtype=np.int64)
+    if ego is None:
+        chosen = np.arange(len(eligible) - limit, len(eligible))
+    else:
+        d2 = ((window.xy[eligible, -1] - np.array([ego.x, ego.y])) ** 2).sum(axis=1)
+        recency = -np.arange(len(eligible))  # ties: the more recently seen first
+        chosen = np.lexsort((recency, d2))[:limit]
+    keep = np.zeros(len(eligible), dtype=bool)
+    keep[chosen] = True
+    return eligible[keep], eligible[~keep]
 
 
 def warm_up(forecaster: Forecaster, cfg: CoreConfig, agents: int) -> float:

@@ -12,13 +12,13 @@ Tests check every byte decodes, with rclpy's own deserializer, to the intended m
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
-
 import struct
+from dataclasses import dataclass
+from typing import Protocol, Sequence
 
 import numpy as np
 
+from eqdrive_ros.core.forecast_kinds import CV, KINDS, MODEL
 from eqdrive_ros.ros.cdr import HEADER_SIZE, CdrWriter
 
 NS_PER_S = 1_000_000_000
@@ -26,6 +26,7 @@ MARKER_LINE_STRIP = 4
 MARKER_ADD = 0
 MARKER_DELETEALL = 3
 MIN_SEGMENT_M = 1e-3  # shorter path segments carry the previous heading
+CV_TEXT_SUFFIX = " " + CV  # after the probability in the text of a cheap (constant-velocity) forecast's markers
 
 
 @dataclass(frozen=True)
@@ -154,6 +155,16 @@ def probability_text(p: float) -> str:
     return f"{p:.6f}"
 
 
+def marker_text(p: float, kind: str = MODEL) -> str:
+    """A prediction marker's text: the probability, then `` cv`` for an agent that got the
+    cheap constant-velocity forecast (a model forecast is the probability alone)."""
+    if kind == MODEL:
+        return probability_text(p)
+    if kind == CV:
+        return probability_text(p) + CV_TEXT_SUFFIX
+    raise ValueError(f"unknown forecast kind {kind!r}: expected one of {', '.join(KINDS)}")
+
+
 def marker_alpha(probs: np.ndarray, style: MarkerStyle) -> np.ndarray:
     """Colour alpha from probability: min_alpha + (1 - min_alpha)·p, p clipped to [0, 1]
     (a non-finite p draws at min_alpha)."""
@@ -161,47 +172,70 @@ def marker_alpha(probs: np.ndarray, style: MarkerStyle) -> np.ndarray:
     return style.min_alpha + (1.0 - style.min_alpha) * p
 
 
+def _agent_kinds(kinds: Sequence[str] | None, n_agents: int) -> list[str]:
+    if kinds is None:
+        return [MODEL] * n_agents
+    kinds = list(kinds)
+    if len(kinds) != n_agents:
+        raise ValueError(f"{len(kinds)} forecast kinds for {n_agents} agents")
+    return kinds
+
+
 def encode_prediction_markers(
     track_ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_ns: int, frame_id: str,
-    style: MarkerStyle | None = None,
+    style: MarkerStyle | None = None, kinds: Sequence[str] | None = None,
 ) -> bytes:
     """One visualization_msgs/MarkerArray: DELETEALL, then a LINE_STRIP per (agent, mode).
 
     xy: [A, H, n, 2] map frame (poses[0] = current pose); probs: [A, H], modes ranked.
-    ns = track id, id = rank, text = probability, alpha grows with probability.
+    ns = track id, id = rank, text = probability (:func:`marker_text`: `` cv`` appended
+    for the agents whose ``kinds`` entry is ``"cv"``; None = all model forecasts), alpha
+    grows with probability.
 
-    The bodies of all markers (pose onwards: colour, points, text) share one layout and are
-    written in one numpy pass; per marker only the short head (header, ns, id) is joined.
+    The bodies of all markers (pose onwards: colour, points, text) with the same text
+    length share one layout and are written in one numpy pass per layout; per marker only
+    the short head (header, ns, id) is joined.
     """
     style = style or MarkerStyle()
     xy = np.asarray(xy, dtype=np.float64)
     probs = np.asarray(probs, dtype=np.float64)
     n_agents, n_modes = probs.shape
     n_markers = n_agents * n_modes
+    agent_kinds = _agent_kinds(kinds, n_agents)
     w = CdrWriter()
     w.u32(1 + n_markers)
     _marker_head(w, stamp_ns, frame_id, "", 0, MARKER_DELETEALL)
     _marker_body(w, None, (0.0, 0.0, 0.0, 0.0), 0.0, 0, "")
     if n_markers == 0:
         return w.bytes()
-    texts = [probability_text(float(p)).encode("ascii") for p in probs.reshape(-1)]
-    if len({len(t) for t in texts}) != 1:  # e.g. a NaN: lay each marker out on its own
-        return _encode_markers_one_by_one(w, track_ids, xy, probs, stamp_ns, frame_id, style)
-    n_points, text_len = xy.shape[2], len(texts[0])
-    tw = CdrWriter()  # one body with placeholders, at an 8-aligned offset (0)
-    at = _marker_body(tw, np.zeros((n_points, 2)), (*style.rgb, 0.0), style.line_width_m,
-                      style.lifetime_ns, "x" * text_len)
-    size = at.size + (-at.size) % 4  # the next marker's head is 4-aligned
-    template = np.zeros(size, dtype=np.uint8)
-    template[: at.size] = np.frombuffer(tw.bytes(), dtype=np.uint8)[HEADER_SIZE:]
-    bodies = np.tile(template, (n_markers, 1))  # [M, size]
-    alpha = marker_alpha(probs.reshape(-1), style)
-    bodies[:, at.alpha : at.alpha + 4] = alpha.astype("<f4").view(np.uint8).reshape(n_markers, 4)
+    flat = probs.reshape(-1)
+    texts = [marker_text(float(flat[m]), agent_kinds[m // n_modes]).encode("utf-8") for m in range(n_markers)]
+    n_points = xy.shape[2]
+    alpha = marker_alpha(flat, style).astype("<f4")
     pts = np.zeros((n_markers, n_points, 3), dtype="<f8")
     pts[..., :2] = xy.reshape(n_markers, n_points, 2)
-    bodies[:, at.points : at.points + 24 * n_points] = pts.view(np.uint8).reshape(n_markers, -1)
-    bodies[:, at.text : at.text + text_len] = np.frombuffer(b"".join(texts), dtype=np.uint8).reshape(n_markers, -1)
-    body_bytes = bodies.tobytes()
+    lengths = np.fromiter((len(t) for t in texts), dtype=np.int64, count=n_markers)
+    # per marker: (bytes of its layout's bodies, start of its body there, padded size)
+    body_of: list[tuple[bytes, int, int]] = [(b"", 0, 0)] * n_markers
+    last_unpadded = 0
+    for text_len in np.unique(lengths):
+        rows = np.flatnonzero(lengths == text_len)
+        tw = CdrWriter()  # one body with placeholders, at an 8-aligned offset (0)
+        at = _marker_body(tw, np.zeros((n_points, 2)), (*style.rgb, 0.0), style.line_width_m,
+                          style.lifetime_ns, "x" * int(text_len))
+        size = at.size + (-at.size) % 4  # the next marker's head is 4-aligned
+        template = np.zeros(size, dtype=np.uint8)
+        template[: at.size] = np.frombuffer(tw.bytes(), dtype=np.uint8)[HEADER_SIZE:]
+        bodies = np.tile(template, (len(rows), 1))  # [M_layout, size]
+        bodies[:, at.alpha : at.alpha + 4] = alpha[rows].view(np.uint8).reshape(len(rows), 4)
+        bodies[:, at.points : at.points + 24 * n_points] = pts[rows].view(np.uint8).reshape(len(rows), -1)
+        bodies[:, at.text : at.text + int(text_len)] = np.frombuffer(
+            b"".join(texts[m] for m in rows), dtype=np.uint8).reshape(len(rows), -1)
+        body_bytes = bodies.tobytes()
+        for i, m in enumerate(rows):
+            body_of[m] = (body_bytes, i * size, size)
+        if rows[-1] == n_markers - 1:
+            last_unpadded = at.size
 
     head = CdrWriter()  # header bytes shared by all markers, written at a 4-aligned offset
     head.header(stamp_ns, frame_id)
@@ -215,26 +249,14 @@ def encode_prediction_markers(
         data = tid.encode("utf-8")
         ns_bytes = struct.pack("<I", len(data) + 1) + data + b"\x00" * (1 + (-(len(data) + 1)) % 4)
         for h in range(n_modes):
+            body_bytes, start, size = body_of[m]
             offset += len(header_bytes) + len(ns_bytes) + 12
             pad = b"\x00" * ((-offset) % 8)
             offset += len(pad) + size
-            out += (header_bytes, ns_bytes, mode_bytes[h], pad, body_bytes[m * size : (m + 1) * size])
+            out += (header_bytes, ns_bytes, mode_bytes[h], pad, body_bytes[start : start + size])
             m += 1
     joined = b"".join(out)
-    return joined[: len(joined) - (size - at.size)]  # the message ends at the last byte
-
-
-def _encode_markers_one_by_one(w: CdrWriter, track_ids: list[str], xy: np.ndarray, probs: np.ndarray,
-                               stamp_ns: int, frame_id: str, style: MarkerStyle) -> bytes:
-    r, g, b = style.rgb
-    for a, tid in enumerate(track_ids):
-        for h in range(probs.shape[1]):
-            p = float(probs[a, h])
-            alpha = float(marker_alpha(np.array([p]), style)[0])
-            _marker_head(w, stamp_ns, frame_id, tid, h, MARKER_ADD)
-            _marker_body(w, xy[a, h], (r, g, b, alpha), style.line_width_m, style.lifetime_ns,
-                         probability_text(p))
-    return w.bytes()
+    return joined[: len(joined) - (body_of[-1][2] - last_unpadded)]  # the message ends at the last byte
 
 
 class CycleResultLike(Protocol):
@@ -244,6 +266,7 @@ class CycleResultLike(Protocol):
     track_ids: list[str]
     xy: np.ndarray  # [A, H, n, 2] map frame, poses[0] = current
     probs: np.ndarray  # [A, H]
+    kinds: list[str]  # [A] "model" or "cv"
 
 
 def encode_result(result: CycleResultLike | None, now_ns: int, step_ns: int, frame_id: str,
@@ -255,7 +278,8 @@ def encode_result(result: CycleResultLike | None, now_ns: int, step_ns: int, fra
         return [], encode_prediction_markers([], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)), now_ns, frame_id)
     n_poses = result.xy.shape[2]
     paths = encode_paths(result.xy.reshape(-1, n_poses, 2), result.stamp_ns, step_ns, frame_id) if with_paths else []
-    return paths, encode_prediction_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, frame_id)
+    return paths, encode_prediction_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, frame_id,
+                                           kinds=result.kinds)
 
 
 def encode_odometry_track(stamps_ns: np.ndarray, frame_id: str, child_frame_id: str, xy: np.ndarray,

@@ -11,6 +11,8 @@ timer covers the rest (no input: empty results; a step that never completes).
 Topics (relative to the node, remappable with ``--ros-args -r``):
   ~/input/tracks        nav_msgs/Odometry, one per agent per observation (child_frame_id = track id)
   ~/input/centerlines   visualization_msgs/MarkerArray of LINE_STRIPs (latched, transient_local)
+  ~/input/ego           nav_msgs/Odometry of the ego (optional): over the cap, the agents nearest it are
+                        predicted by the model, the rest get a constant-velocity forecast ("cv")
   ~/output/paths        nav_msgs/Path per (agent, mode); agents in the order of the MarkerArray, ranks 0..H-1
   ~/output/predictions  visualization_msgs/MarkerArray: DELETEALL, then per (agent, mode) a LINE_STRIP
   /diagnostics          diagnostic_msgs/DiagnosticArray, once per second
@@ -40,8 +42,9 @@ from visualization_msgs.msg import MarkerArray
 from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config, validate
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.core.cycle_worker import CycleWorker
+from eqdrive_ros.core.forecast_kinds import PRIORITY_RECENT
 from eqdrive_ros.core.lane_map import LaneMap
-from eqdrive_ros.core.predictor_core import CycleInput, CycleResult, PredictorCore, warm_up
+from eqdrive_ros.core.predictor_core import LIMIT_BUDGET, CycleInput, CycleResult, PredictorCore, Selection, warm_up
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
@@ -53,6 +56,9 @@ from eqdrive_ros.ros.inputs import apply_centerlines
 
 
 TRACKS_QOS = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+# The ego: best effort, so a best-effort odometry publisher (common for sensors) matches
+# too; only the newest message matters.
+EGO_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
 LANES_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 OUTPUT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -64,11 +70,13 @@ WARM_UP_AGENTS = 128  # the start-up cycle's scene size at most (max_agents if s
 PATHS_HISTORY_CYCLES = 4  # cycles of Paths the writer keeps for a reader that lags behind
 
 
-def paths_qos(modes: int, max_agents: int) -> QoSProfile:
+def paths_qos(modes: int, agents_per_cycle: int) -> QoSProfile:
     """Reliable, and deep enough for several whole cycles of Paths (one per agent and
     mode): a shallower history is overwritten by the next bursts before a reader that
-    lags a little behind takes them (KEEP_LAST drops unacknowledged samples too)."""
-    return QoSProfile(depth=max(10, PATHS_HISTORY_CYCLES * modes * max_agents),
+    lags a little behind takes them (KEEP_LAST drops unacknowledged samples too).
+    ``agents_per_cycle``: the most agents a cycle outputs (the node passes max_tracks:
+    agents over max_agents are in the output too, with the constant-velocity forecast)."""
+    return QoSProfile(depth=max(10, PATHS_HISTORY_CYCLES * modes * agents_per_cycle),
                       reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
@@ -143,12 +151,15 @@ class PredictorNode(Node):
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._cycle_walls: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._last_timings: dict[str, float] = {}
-        self.last_agents = 0
+        self.last_agents = 0  # predicted by the model in the last published cycle
+        self.last_cheap = 0  # given the constant-velocity forecast in the last published cycle
         self.last_truncated = 0
+        self.last_selection: Selection | None = None
         modes = forecaster.model.cfg.num_modes
         self._tracks_sub = self.create_subscription(Odometry, "~/input/tracks", self._on_track, TRACKS_QOS, raw=True)
         self.create_subscription(MarkerArray, "~/input/centerlines", self._on_centerlines, LANES_QOS)
-        self.paths_pub = self.create_publisher(PathMsg, "~/output/paths", paths_qos(modes, cfg.max_agents))
+        self._ego_sub = self.create_subscription(Odometry, "~/input/ego", self._on_ego, EGO_QOS, raw=True)
+        self.paths_pub = self.create_publisher(PathMsg, "~/output/paths", paths_qos(modes, cfg.max_tracks))
         self.markers_pub = self.create_publisher(MarkerArray, "~/output/predictions", OUTPUT_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
         self.worker = CycleWorker(self._cycle)
@@ -195,6 +206,25 @@ class PredictorNode(Node):
             return False
         return self.core.on_track(odo.child_frame_id, odo.stamp_ns, odo.x, odo.y, odo.frame_id,
                                   received_s=time.monotonic())
+
+    def _on_ego(self, raw: bytes) -> None:
+        """The ego's serialized Odometry (and any queued behind it): its position orders
+        which agents the model predicts when a cycle cannot take them all."""
+        rejected = 0
+        with self._lock:
+            for message in (raw, *drain(self._ego_sub)):
+                rejected += not self._take_ego(message)
+        if rejected:
+            self._warn("ego", f"dropping ego messages: header.frame_id must be '{self.frame_id}' and the position "
+                              f"finite (counts by reason: {dict(self.core.dropped)})")
+
+    def _take_ego(self, raw: bytes) -> bool:
+        try:
+            odo = decode_odometry(raw)
+        except DecodeError:
+            self.core.drop("malformed")
+            return False
+        return self.core.on_ego(odo.stamp_ns, odo.x, odo.y, odo.frame_id)
 
     def _on_centerlines(self, msg: MarkerArray) -> None:
         with self._lock:
@@ -273,6 +303,7 @@ class PredictorNode(Node):
         before = self.core.truncated_agents
         prepared = self.core.prepare(t0)
         self.last_truncated = self.core.truncated_agents - before
+        self.last_selection = prepared.selection
         return prepared
 
     def _publish(self, result: CycleResult | None, now_ns: int) -> None:
@@ -283,7 +314,8 @@ class PredictorNode(Node):
             self.paths_pub.publish(p)
         self.markers_pub.publish(markers)
         done = time.perf_counter()
-        self.last_agents = 0 if result is None else len(result.track_ids)
+        self.last_agents = 0 if result is None else result.model_agents
+        self.last_cheap = 0 if result is None else result.cheap_agents
         if result is not None:
             self._last_timings = {**result.timings_ms, "serialize_ms": (serialized - t) * 1e3,
                                   "publish_ms": (done - serialized) * 1e3}
@@ -297,9 +329,17 @@ class PredictorNode(Node):
         problems = []
         if overrun:
             problems.append("skipping ticks: cycles overrun")
+        selection = self.last_selection
+        cost = self.core.cost_per_agent_ms
         if self.last_truncated:
-            problems.append(f"capped at max_agents={self.core.cfg.max_agents}: {self.last_truncated} agents not "
-                            "predicted in the last cycle")
+            if selection is not None and selection.limited_by == LIMIT_BUDGET:
+                cap = (f"capped by cycle_budget_ms={self.core.cfg.cycle_budget_ms:g} "
+                       f"(~{selection.cost_per_agent_ms or 0.0:.2f} ms an agent: {selection.limit} agents)")
+            else:
+                cap = f"capped at max_agents={self.core.cfg.max_agents}"
+            order = "nearest the ego" if selection is not None and selection.ego_known else "most recently seen"
+            problems.append(f"{cap}: {self.last_truncated} agents got the constant-velocity forecast (cv) in the "
+                            f"last cycle, the model predicted the {order}")
         if self.core.dropped:
             problems.append("dropping bad input")
         if self.worker.errors:
@@ -312,6 +352,11 @@ class PredictorNode(Node):
             "skipped_ticks": str(self.skipped_ticks), "failed_cycles": str(self.worker.errors),
             "warm_up_ms": f"{self.warm_up_ms:.1f}", "max_agents": str(self.core.cfg.max_agents),
             "capped_agents_last_cycle": str(self.last_truncated),
+            "cheap_agents_last_cycle": str(self.last_cheap),
+            "ego": "known" if selection is not None and selection.ego_known else "absent",
+            "priority": selection.priority if selection is not None else PRIORITY_RECENT,
+            "cycle_budget_ms": f"{self.core.cfg.cycle_budget_ms:g}",
+            "cost_per_agent_ms": "n/a" if cost is None else f"{cost:.3f}",
             "tracks": str(len(self.core.buffer)), "lanes": str(self.core.num_lanes),
             "predicted_agents": str(self.last_agents), "evicted_tracks": str(self.core.buffer.evicted),
             "clock_resets": str(self.core.clock_resets), "settled_cycles": str(self.core.settled_cycles),

@@ -13,7 +13,8 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.serialization import serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
-from eqdrive_ros.ros.encoders import MarkerStyle, path_yaws, probability_text
+from eqdrive_ros.core.forecast_kinds import MODEL
+from eqdrive_ros.ros.encoders import MarkerStyle, marker_text, path_yaws
 
 NS_PER_S = 1_000_000_000
 
@@ -39,9 +40,11 @@ def reference_paths(xy: np.ndarray, stamp_ns: int, step_ns: int, frame: str) -> 
 
 
 def reference_markers(ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_ns: int, frame: str,
-                      style: MarkerStyle | None = None) -> bytes:
-    """The prediction MarkerArray, as :func:`encode_prediction_markers` defines it."""
+                      style: MarkerStyle | None = None, kinds: list[str] | None = None) -> bytes:
+    """The prediction MarkerArray, as :func:`encode_prediction_markers` defines it
+    (``kinds``: "model" or "cv" per agent; None = all model)."""
     style = style or MarkerStyle()
+    kinds = kinds if kinds is not None else [MODEL] * len(ids)
     arr = MarkerArray()
     clear = Marker(action=Marker.DELETEALL, type=Marker.LINE_STRIP)  # stamped and framed like the rest
     clear.header.frame_id = frame
@@ -58,6 +61,6 @@ def reference_markers(ids: list[str], xy: np.ndarray, probs: np.ndarray, stamp_n
             p = float(probs[a, h])
             m.color.a = style.min_alpha + (1 - style.min_alpha) * (min(max(p, 0.0), 1.0) if p == p else 0.0)
             m.points = [Point(x=float(x), y=float(y)) for x, y in xy[a, h]]
-            m.text = probability_text(p)
+            m.text = marker_text(p, kinds[a])
             arr.markers.append(m)
     return serialize_message(arr)
