@@ -1,11 +1,17 @@
-"""Lane graph (successors given or from coincident endpoints) and lane candidate paths."""
+"""Lane graph (successors given or from coincident endpoints), lane candidate paths, and the
+lane-graph cache (results identical to searching from scratch)."""
 
 from __future__ import annotations
 
-import numpy as np
+import gc
 
-from eqdrive_ros.core.lane_candidates import CandidateConfig, lane_candidates, travel_headings
+import numpy as np
+import pytest
+
+from eqdrive_ros.core.lane_candidates import (CandidateConfig, LaneGraph, LaneGraphCache, lane_candidates,
+                                              search_start_paths, travel_headings)
 from eqdrive_ros.core.lane_map import LaneMap
+from eqdrive_ros.core.scene_builder import SceneBuilder, SceneConfig
 from eqdrive_ros.data.records import Centerline
 
 OFFSET = np.array([4000.0, -2000.0])  # city-frame magnitudes
@@ -120,3 +126,204 @@ def test_waiting_agent_keeps_the_direction_it_came_from() -> None:
     xy = np.stack([creep, 0 * t], -1)[None]
     h = travel_headings(xy, np.ones((1, 20), dtype=bool), 10, 1.0)
     np.testing.assert_allclose(h, [[1.0, 0.0]])
+
+
+# --- the lane-graph cache: identical to searching from scratch ------------------------------
+
+DRIVE_STEP_M = (0.5, 3.0)  # metres an agent moves per cycle (5-30 m/s at 10 Hz)
+LATERAL_NOISE_M = 0.3
+UNKNOWN_HEADING_EVERY = 5  # every 5th agent stands still as far as its heading goes
+REAL_SQUARE_CENTRE = np.array([2550.0, 1200.0])  # as bench/bench_node.py: busy Pittsburgh
+REAL_SQUARE_HALF_M = 250.0
+
+
+def _network(seed: int = 0) -> LaneMap:
+    """A generated road network with branches, merges, loops, dead ends and short lanes:
+    one lane per direction on every edge of a jittered 6 x 6 grid (1.5 m right of the
+    edge, bent in the middle, some edges cut into 2-4 pieces of 2-40 m); a lane's
+    successors (given) are the lanes leaving its end node except the U-turn, none at a
+    few dead ends."""
+    rng = np.random.default_rng(seed)
+    n = 6
+    nodes = {(i, j): OFFSET + 35.0 * np.array([i, j]) + rng.uniform(-8.0, 8.0, 2) for i in range(n) for j in range(n)}
+    edges = [(a, (a[0] + di, a[1] + dj)) for a in nodes for di, dj in ((1, 0), (0, 1)) if (a[0] + di, a[1] + dj) in nodes]
+    pieces: dict[tuple, list[tuple[str, np.ndarray]]] = {}  # directed edge -> its lanes, in order
+    for a, b in edges:
+        for u, v in ((a, b), (b, a)):
+            d = nodes[v] - nodes[u]
+            right = np.array([d[1], -d[0]]) / np.hypot(*d) * 1.5
+            mid = (nodes[u] + nodes[v]) / 2 + rng.uniform(-3.0, 3.0, 2)
+            line = np.array([nodes[u], mid, nodes[v]]) + right
+            cuts = np.sort(rng.uniform(0.05, 0.95, rng.integers(0, 4)))  # fractions of the edge
+            ts = np.concatenate([[0.0], cuts, [1.0]])
+            parts = []
+            for k in range(len(ts) - 1):
+                s = np.linspace(ts[k], ts[k + 1], 4)
+                xy = np.stack([np.interp(s, [0.0, 0.5, 1.0], line[:, c]) for c in range(2)], -1)
+                parts.append((f"{u}->{v}#{k}", xy))
+            pieces[(u, v)] = parts
+    lanes = []
+    for (u, v), parts in pieces.items():
+        for k, (lane_id, xy) in enumerate(parts):
+            if k + 1 < len(parts):
+                succ: tuple[str, ...] = (parts[k + 1][0],)
+            elif rng.uniform() < 0.05:
+                succ = ()  # a dead end
+            else:
+                succ = tuple(pieces[(v, w)][0][0] for (x, w) in pieces if x == v and w != u)
+            lanes.append(Centerline(lane_id, xy, succ))
+    return LaneMap(lanes)
+
+
+def _drive(lm: LaneMap, agents: int, cycles: int, seed: int = 0):
+    """(points [F, 2], headings [F, 2]) of agents driving along the lane graph, cycle by
+    cycle: 0.5-3 m a cycle, a random successor at every lane end (a random lane again at a
+    dead end), lateral noise on two of three agents, some headings unknown (zero)."""
+    rng = np.random.default_rng(seed)
+    lengths = lm.lane_lengths()
+    lane = rng.integers(0, len(lm), agents)
+    arc = rng.uniform(0.0, 1.0, agents) * lengths[lane]
+    step = rng.uniform(*DRIVE_STEP_M, agents)
+    noisy = (np.arange(agents) % 3 != 0)[:, None]
+    for _ in range(cycles):
+        tangent = lm.sample(lane, arc + 0.5) - lm.sample(lane, arc - 0.5)
+        heads = tangent / np.maximum(np.sqrt((tangent * tangent).sum(-1, keepdims=True)), 1e-9)
+        heads[::UNKNOWN_HEADING_EVERY] = 0.0
+        yield lm.sample(lane, arc) + noisy * rng.normal(0.0, LATERAL_NOISE_M, (agents, 2)), heads
+        arc = arc + step
+        for i in np.flatnonzero(arc > lengths[lane]):
+            while arc[i] > lengths[lane[i]]:
+                nxt = lm.successors[lane[i]]
+                if len(nxt) == 0:
+                    lane[i], arc[i] = rng.integers(0, len(lm)), 0.0
+                    break
+                arc[i] -= lengths[lane[i]]
+                lane[i] = int(nxt[rng.integers(0, len(nxt))])
+
+
+def _assert_cached_equals_fresh(lm: LaneMap, cfg: CandidateConfig, agents: int, cycles: int,
+                                cache: LaneGraphCache) -> int:
+    """Drive ``agents`` for ``cycles`` cycles, the cached candidates equal to fresh ones at
+    every cycle; returns the cache misses of the first cycle (when it was cold)."""
+    cold_misses = 0
+    for cycle, (points, heads) in enumerate(_drive(lm, agents, cycles)):
+        fresh, fresh_mask = lane_candidates(lm, points, heads, cfg)
+        paths, mask = lane_candidates(lm, points, heads, cfg, cache)
+        assert np.array_equal(mask, fresh_mask), f"cycle {cycle}"
+        assert np.array_equal(paths, fresh), f"cycle {cycle}"
+        cold_misses = cold_misses or cache.misses
+    return cold_misses
+
+
+def test_network_has_branches_merges_and_dead_ends() -> None:
+    lm = _network()
+    assert lm.num_successors.max() >= 3 and lm.num_predecessors.max() >= 3  # junctions both ways
+    assert (lm.num_successors == 0).any()
+    assert lm.lane_lengths().min() < 5.0 and lm.lane_lengths().max() > 30.0
+
+
+def test_cache_equals_fresh_search_while_agents_drive_through_junctions() -> None:
+    lm = _network()
+    cfg = SceneConfig().candidate_config()
+    cache = LaneGraphCache()
+    cold = _assert_cached_equals_fresh(lm, cfg, agents=96, cycles=60, cache=cache)
+    assert cache.hits > 2 * cache.misses  # the searches are reused (short lanes, many junctions: often left)...
+    assert cache.misses > 2 * cold  # ...and redone where an agent left a cell
+
+
+def test_cache_equals_fresh_search_on_a_real_map_square(shared_data) -> None:
+    hd_map = shared_data / "argoverse1" / "hd_map"
+    if not hd_map.is_dir():
+        pytest.skip(f"no Argoverse 1 HD map at {hd_map}")
+    from eqdrive_ros.data.map_store import MapStore
+
+    lanes = [c for c in MapStore(hd_map).centerlines("PIT")
+             if np.abs(c.xy - REAL_SQUARE_CENTRE).max() < REAL_SQUARE_HALF_M]
+    lm = LaneMap(lanes)
+    assert len(lm) > 300
+    cache = LaneGraphCache()
+    cold = _assert_cached_equals_fresh(lm, SceneConfig().candidate_config(), agents=128, cycles=40, cache=cache)
+    assert cache.hits > 4 * cache.misses and cache.misses > cold
+
+
+def test_memo_is_reused_only_inside_its_cells() -> None:
+    """A -> B -> {C, D} after P: the forward search from A flips where (50 - s0) + 30 = 79
+    (s0 = 1: B alone reaches 79 m, or C and D are needed), the backward one where s0 = 20
+    (P needed or not). Sweeping s0 across both edges, down to 1e-12 m off, every cached
+    search equals a fresh one."""
+    lanes = [Centerline("P", np.array([[-25.0, 0.0], [0.0, 0.0]]) + OFFSET),
+             Centerline("A", np.array([[0.0, 0.0], [50.0, 0.0]]) + OFFSET),
+             Centerline("B", np.array([[50.0, 0.0], [80.0, 0.0]]) + OFFSET),
+             Centerline("C", np.array([[80.0, 0.0], [140.0, 0.0]]) + OFFSET),
+             Centerline("D", np.array([[80.0, 0.0], [80.0, 60.0]]) + OFFSET)]
+    lm = LaneMap(lanes)
+    a = lm.lane_ids.index("A")
+    lengths = lm.lane_lengths()
+    cfg = SceneConfig().candidate_config()
+    graph = LaneGraph.of(lm)
+    before, after = (search_start_paths(graph, a, s, float(lengths[a]) - s, cfg) for s in (0.5, 1.5))
+    assert before.count == 1 and after.count == 2  # the cell edge at s0 = 1 is real
+    cache = LaneGraphCache()
+    offsets = [-0.5, -1e-5, -1e-6, -1e-7, -1e-9, -1e-12, 0.0, 1e-12, 1e-9, 1e-7, 1e-6, 1e-5, 0.5]
+    sweep = [edge + o for edge in (1.0, 20.0) for o in offsets]
+    for s0 in sweep + sweep[::-1]:
+        remaining = float(lengths[a]) - s0
+        got = cache.start_paths(lm, cfg, [a], [s0], [remaining])[0]
+        want = search_start_paths(graph, a, s0, remaining, cfg)
+        for field in ("seq", "off", "sizes"):
+            assert np.array_equal(getattr(got, field), getattr(want, field)), (s0, field)
+        points = (OFFSET + [s0, 0.0])[None]
+        fresh = lane_candidates(lm, points, EAST, cfg)
+        cached = lane_candidates(lm, points, EAST, cfg, cache)
+        assert all(np.array_equal(x, y) for x, y in zip(fresh, cached)), s0
+    assert cache.hits > 0 and len(cache) <= 6  # 3 cells of s0 (< 1, 1..20, > 20), each found once or twice
+
+
+def test_cache_is_dropped_when_the_lane_map_or_config_changes() -> None:
+    cache = LaneGraphCache()
+    cfg = CFG
+    point = (OFFSET + [40.0, 0.5])[None]
+    old = _junction()
+    paths, mask = lane_candidates(old, point, EAST, cfg, cache)
+    assert mask[0].sum() == 2 and cache.bound_to(old) and len(cache) == 1
+    new = _junction(a_successors=("C",))  # the same lane indices, A now only turns left
+    assert not cache.bound_to(new)
+    paths, mask = lane_candidates(new, point, EAST, cfg, cache)
+    fresh, fresh_mask = lane_candidates(new, point, EAST, cfg)
+    assert np.array_equal(mask, fresh_mask) and np.array_equal(paths, fresh) and mask[0].sum() == 1
+    assert cache.bound_to(new) and not cache.bound_to(old) and len(cache) == 1  # old memos gone
+    shorter = CandidateConfig(count=6, num_points=100, behind_m=20.0, ahead_m=5.0)
+    paths, mask = lane_candidates(new, point, EAST, shorter, cache)
+    fresh, fresh_mask = lane_candidates(new, point, EAST, shorter)
+    assert np.array_equal(mask, fresh_mask) and np.array_equal(paths, fresh)
+    del old, new
+    gc.collect()
+    again = _junction()  # may reuse a freed map's id: the weak reference tells them apart
+    assert not cache.bound_to(again)
+    cache.clear()
+    assert len(cache) == 0
+
+
+def test_cache_size_stays_bounded() -> None:
+    lm = _network(seed=1)
+    cfg = SceneConfig().candidate_config()
+    small = LaneGraphCache(max_entries=10)
+    sizes = []
+    for points, heads in _drive(lm, agents=64, cycles=30, seed=1):
+        paths, mask = lane_candidates(lm, points, heads, cfg, small)
+        fresh, fresh_mask = lane_candidates(lm, points, heads, cfg)
+        assert np.array_equal(mask, fresh_mask) and np.array_equal(paths, fresh)
+        sizes.append(len(small))
+    assert max(sizes) == 10  # full, never over
+    with pytest.raises(ValueError):
+        LaneGraphCache(max_entries=0)
+
+
+def test_scene_builder_caches_by_default_and_can_run_uncached() -> None:
+    lm = _network(seed=2)
+    cached, plain = SceneBuilder(), SceneBuilder(cache_entries=None)
+    assert cached.lane_cache is not None and plain.lane_cache is None
+    for points, heads in _drive(lm, agents=32, cycles=10, seed=2):
+        a, b = cached.lanes_for(lm, points, heads), plain.lanes_for(lm, points, heads)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert cached.lane_cache.hits > 0

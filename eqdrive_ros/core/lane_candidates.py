@@ -20,14 +20,20 @@ For one agent at position p with heading u (unit, or 0 when it is not moving):
    the horizon); the first ``count`` remain, in the order above.
 
 All choices use distances and angles only, so they rotate and translate with the scene.
-The graph search is per agent (a handful of lanes each); the geometry is one vectorised
-pass over every candidate of every agent.
+The graph search is per start lane (a handful of lanes each); the geometry is one
+vectorised pass over every candidate of every agent. A :class:`LaneGraphCache` memoises
+the graph searches of a static lane map across cycles (with results identical to a fresh
+search: see the class).
 """
 
 from __future__ import annotations
 
 import math
+import threading
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -36,6 +42,11 @@ from eqdrive_ros.core.lane_map import LaneMap
 TANGENT_STEP_M = 0.5  # half-width of the finite difference giving a lane's direction
 END_SLACK_M = 1e-6  # a projection this close to a lane end is "at" the end
 DUPLICATE_PROBE_STRIDE = 9  # duplicates are judged on every 9th point (12 of 100, both ends)
+# A memoised graph search is reused only this far inside the cells of its inputs (see
+# LaneGraphCache): far above the rounding of the compared length sums (~1e-13 m).
+CELL_MARGIN_M = 1e-6
+DEFAULT_CACHE_ENTRIES = 4096  # memoised start-lane searches per LaneGraphCache (~1 KB each)
+MAX_CELLS_PER_LANE = 32  # memoised searches kept per start lane (the oldest go first)
 
 
 @dataclass(frozen=True)
@@ -56,17 +67,61 @@ class CandidateConfig:
     duplicate_m: float = 0.5
 
 
-def _forward_chains(lane_map: LaneMap, start: int, remaining: float, need: float, max_paths: int,
-                    max_depth: int, lengths: np.ndarray) -> list[list[int]]:
+@dataclass(frozen=True)
+class Cell:
+    """An interval [lo, hi] of one input of a graph search within which every comparison
+    the search made keeps its outcome: the search gives the same result anywhere inside."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+
+    def holds(self, x: float, margin: float) -> bool:
+        """``x`` lies at least ``margin`` inside the cell."""
+        return self.lo + margin <= x <= self.hi - margin
+
+
+@dataclass(frozen=True)
+class LaneGraph:
+    """The lane graph as the searches read it: per lane its successors and predecessors
+    (lane indices, ascending) and its length. Either views of a LaneMap's arrays or the
+    same values as Python lists (faster to walk: what a LaneGraphCache holds)."""
+
+    successors: Sequence[Sequence[int]]  # [nL] each [n_succ]
+    predecessors: Sequence[Sequence[int]]  # [nL] each [n_pred]
+    lengths: Sequence[float]  # [nL] m
+
+    @staticmethod
+    def of(lane_map: LaneMap, as_lists: bool = False) -> "LaneGraph":
+        """The graph of ``lane_map`` (``as_lists``: converted once, for many searches)."""
+        if as_lists:
+            return LaneGraph([x.tolist() for x in lane_map.successors], [x.tolist() for x in lane_map.predecessors],
+                             lane_map.lane_lengths().tolist())
+        return LaneGraph(lane_map.successors, lane_map.predecessors, lane_map.lane_lengths())
+
+
+def _forward_chains(graph: LaneGraph, start: int, remaining: float, need: float, max_paths: int,
+                    max_depth: int) -> tuple[list[list[int]], Cell]:
     """Successor chains after ``start`` (lane indices, start excluded) that cover ``need`` m
-    given ``remaining`` m left on the start lane; depth-first, first successor first."""
+    given ``remaining`` m left on the start lane; depth-first, first successor first. Also
+    the cell of ``remaining`` in which the chains stay the same: every popped chain compares
+    covered = remaining + (its lanes' length) with ``need``, which flips at
+    remaining = need - (its lanes' length); nothing else depends on ``remaining``."""
+    successors, lengths = graph.successors, graph.lengths
     out: list[list[int]] = []
-    stack: list[tuple[list[int], float]] = [([], remaining)]
+    lo, hi = -math.inf, math.inf
+    stack: list[tuple[list[int], float, float]] = [([], remaining, 0.0)]  # (chain, covered, chain's length)
     while stack and len(out) < max_paths:
-        chain, covered = stack.pop()
+        chain, covered, run = stack.pop()
         last = chain[-1] if chain else start
-        nxt = lane_map.successors[last]
-        if covered >= need or len(chain) >= max_depth or len(nxt) == 0:
+        nxt = successors[last]
+        edge = need - run
+        reached = covered >= need
+        if reached:
+            if edge > lo:
+                lo = edge
+        elif edge < hi:
+            hi = edge
+        if reached or len(chain) >= max_depth or len(nxt) == 0:
             out.append(chain)
             continue
         seen = {start, *chain}
@@ -75,30 +130,215 @@ def _forward_chains(lane_map: LaneMap, start: int, remaining: float, need: float
             out.append(chain)
             continue
         for j in reversed(options):  # pushed in reverse: the first successor is explored first
-            stack.append((chain + [j], covered + float(lengths[j])))
-    return out
+            length = float(lengths[j])
+            stack.append((chain + [j], covered + length, run + length))
+    return out, Cell(lo, hi)
 
 
-def _backward_chain(lane_map: LaneMap, start: int, covered: float, need: float, max_depth: int,
-                    lengths: np.ndarray) -> list[int]:
-    """First-predecessor chain before ``start`` (nearest first) covering ``need`` m."""
+def _backward_chain(graph: LaneGraph, start: int, covered: float, need: float,
+                    max_depth: int) -> tuple[list[int], Cell]:
+    """First-predecessor chain before ``start`` (nearest first) covering ``need`` m, given
+    ``covered`` m (the projection's arc on ``start``); and the cell of ``covered`` in which
+    the chain stays the same (each test covered + (chain's length) < need flips at
+    covered = need - (chain's length))."""
+    predecessors, lengths = graph.predecessors, graph.lengths
     chain: list[int] = []
     seen = {start}
     cur = start
-    while covered < need and len(chain) < max_depth:
-        preds = [int(j) for j in lane_map.predecessors[cur] if int(j) not in seen]
+    lo, hi = -math.inf, math.inf
+    run = 0.0  # the chain's length
+    while True:
+        edge = need - run
+        short = covered < need
+        if short:
+            if edge < hi:
+                hi = edge
+        elif edge > lo:
+            lo = edge
+        if not (short and len(chain) < max_depth):
+            break
+        preds = [int(j) for j in predecessors[cur] if int(j) not in seen]
         if not preds:
             break
         cur = preds[0]
         seen.add(cur)
         chain.append(cur)
-        covered += float(lengths[cur])
-    return chain
+        length = float(lengths[cur])
+        covered += length
+        run += length
+    return chain, Cell(lo, hi)
 
 
-def start_lanes(lane_map: LaneMap, points: np.ndarray, headings: np.ndarray,
-                cfg: CandidateConfig) -> tuple[list[list[int]], list[list[float]]]:
-    """Start lanes and the projection arc on each, per point: ([F][n], [F][n])."""
+@dataclass(frozen=True, eq=False)
+class StartPaths:
+    """The graph search from one start lane: its n candidate paths as lane sequences,
+    concatenated. The same for every projection arc s0 on the lane in ``s0_cell`` (the
+    backward chain) whose arc left on the lane lies in ``remaining_cell`` (the forward
+    chains). Memoised and shared: the arrays are never written."""
+
+    lane: int  # the start lane
+    s0_cell: Cell
+    remaining_cell: Cell
+    seq: np.ndarray  # [N] int64 lane indices of candidate 0, then 1, ... (predecessors first)
+    off: np.ndarray  # [N] float64 arc from the start lane's start to each lane's start
+    sizes: np.ndarray  # [n] int64 lanes of each candidate (sum N)
+
+    @property
+    def count(self) -> int:
+        """n: candidate paths from this start lane."""
+        return len(self.sizes)
+
+
+def search_start_paths(graph: LaneGraph, lane: int, s0: float, remaining: float, cfg: CandidateConfig) -> StartPaths:
+    """The graph search from start lane ``lane`` for a projection at arc ``s0`` on it with
+    ``remaining`` m left."""
+    lengths = graph.lengths
+    back, s0_cell = _backward_chain(graph, lane, s0, cfg.behind_m, cfg.max_depth)
+    chains, remaining_cell = _forward_chains(graph, lane, remaining, cfg.ahead_m, cfg.max_paths_per_start,
+                                             cfg.max_depth)
+    back_offs, acc = [], 0.0
+    for j in back:  # nearest predecessor first: negative offsets
+        acc -= float(lengths[j])
+        back_offs.append(acc)
+    head_seq, head_off = back[::-1] + [lane], back_offs[::-1] + [0.0]
+    seq: list[int] = []
+    off: list[float] = []
+    sizes: list[int] = []
+    for chain in chains:
+        o, acc = [], float(lengths[lane])
+        for j in chain:
+            o.append(acc)
+            acc += float(lengths[j])
+        seq += head_seq + chain
+        off += head_off + o
+        sizes.append(len(head_seq) + len(chain))
+    return StartPaths(lane, s0_cell, remaining_cell, np.array(seq, dtype=np.int64), np.array(off, dtype=np.float64),
+                      np.array(sizes, dtype=np.int64))
+
+
+class LaneGraphCache:
+    """Memoised graph searches (:class:`StartPaths`) of ONE lane map and candidate config.
+
+    The lane map is static between map changes (a new LaneMap is built whenever a lane
+    changes) and an agent moves a few metres per cycle, so the same start lanes come back
+    cycle after cycle with nearby projections. A search's result is piecewise constant in
+    the projection: a memo is reused only where both its inputs (s0, remaining) lie
+    ``margin_m`` inside its cells (far above the rounding of the length sums compared), so
+    the result is exactly the one a fresh search gives. Up to ``MAX_CELLS_PER_LANE`` cells
+    are kept per start lane.
+
+    The cache is bound to one lane map (by identity, through a weak reference) and config:
+    a call with another drops every memo. At most ``max_entries`` memos are held (the least
+    recently used start lanes go first), so a long-running node's memory stays flat.
+    Thread-safe: one lock around each :meth:`start_paths` call.
+    """
+
+    def __init__(self, max_entries: int = DEFAULT_CACHE_ENTRIES, margin_m: float = CELL_MARGIN_M) -> None:
+        if max_entries < 1:
+            raise ValueError(f"max_entries must be >= 1, got {max_entries}")
+        self.max_entries = max_entries
+        self.margin_m = margin_m
+        self._cells_per_lane = min(MAX_CELLS_PER_LANE, max_entries)
+        self._lock = threading.Lock()
+        self._map: weakref.ref[LaneMap] | None = None
+        self._cfg: CandidateConfig | None = None
+        self._memo: OrderedDict[int, list[StartPaths]] = OrderedDict()  # start lane -> cells, newest first
+        self._graph: LaneGraph | None = None  # the bound map's graph, as lists
+        self._ends: tuple[np.ndarray, np.ndarray] | None = None  # the bound map's end_directions()
+        self._size = 0
+        self.hits = 0  # lookups answered by a memo, since construction
+        self.misses = 0  # lookups that searched
+
+    def __len__(self) -> int:
+        """Memoised searches held."""
+        return self._size
+
+    def bound_to(self, lane_map: LaneMap) -> bool:
+        """The memos held belong to ``lane_map``."""
+        return self._map is not None and self._map() is lane_map
+
+    def clear(self) -> None:
+        """Drop every memo (and the binding to a lane map)."""
+        with self._lock:
+            self._clear()
+
+    def _clear(self) -> None:
+        self._memo.clear()
+        self._size = 0
+        self._map = None
+        self._cfg = None
+        self._graph = None
+        self._ends = None
+
+    def end_directions(self, lane_map: LaneMap) -> tuple[np.ndarray, np.ndarray]:
+        """``lane_map.end_directions()`` ([nL, 2], [nL, 2]), computed once per bound map."""
+        with self._lock:
+            if self._ends is not None and self.bound_to(lane_map):
+                return self._ends
+            ends = lane_map.end_directions()
+            if self.bound_to(lane_map):
+                for d in ends:  # shared: never written
+                    d.flags.writeable = False
+                self._ends = ends
+            return ends
+
+    def start_paths(self, lane_map: LaneMap, cfg: CandidateConfig, lanes: Sequence[int], s0: Sequence[float],
+                    remaining: Sequence[float]) -> list[StartPaths]:
+        """The search of every start (``lanes`` [S], ``s0`` [S], ``remaining`` [S]): a memo
+        valid there, else a fresh search (memoised)."""
+        margin = self.margin_m
+        out: list[StartPaths] = []
+        with self._lock:
+            if not self.bound_to(lane_map) or self._cfg != cfg or self._graph is None:
+                self._clear()
+                self._map, self._cfg, self._graph = weakref.ref(lane_map), cfg, LaneGraph.of(lane_map, as_lists=True)
+            memo, graph = self._memo, self._graph
+            hits = 0
+            for lane, a, r in zip(lanes, s0, remaining):
+                found = None
+                cells = memo.get(lane)
+                if cells is not None:
+                    memo.move_to_end(lane)
+                    for entry in cells:
+                        if entry.s0_cell.holds(a, margin) and entry.remaining_cell.holds(r, margin):
+                            found = entry
+                            break
+                if found is None:
+                    found = search_start_paths(graph, lane, a, r, cfg)
+                    self._store(found)
+                else:
+                    hits += 1
+                out.append(found)
+            self.hits += hits
+            self.misses += len(out) - hits
+        return out
+
+    def _store(self, entry: StartPaths) -> None:
+        held = self._memo.pop(entry.lane, [])
+        # a search within margin_m of its cell's edge (not reusable there) may find that cell again
+        cells = [entry] + [e for e in held if (e.s0_cell, e.remaining_cell) != (entry.s0_cell, entry.remaining_cell)]
+        self._memo[entry.lane] = cells  # the most recently used lane
+        self._size += len(cells) - len(held)
+        if len(cells) > self._cells_per_lane:
+            cells.pop()
+            self._size -= 1
+        while self._size > self.max_entries:  # never the lane just stored: it holds <= max_entries
+            _, dropped = self._memo.popitem(last=False)
+            self._size -= len(dropped)
+
+
+@dataclass(frozen=True)
+class StartLanes:
+    """The start lanes of F points, flattened: point by point (ascending), best first."""
+
+    owner: np.ndarray  # [S] int64 point index, ascending
+    lane: np.ndarray  # [S] int64 lane index
+    arc: np.ndarray  # [S] float64 arc length of the point's projection on the lane
+
+
+def start_lanes(lane_map: LaneMap, points: np.ndarray, headings: np.ndarray, cfg: CandidateConfig) -> StartLanes:
+    """Start lanes and the projection arc on each of ``points`` [F, 2] travelling along
+    ``headings`` [F, 2] (see the module docstring), in one vectorised pass."""
     hits = lane_map.nearest_many(points, cfg.query_lanes, cfg.fallback_radius_m)  # [F, Q]
     mask = hits.mask
     lane = np.where(mask, hits.lane, 0)
@@ -115,28 +355,21 @@ def start_lanes(lane_map: LaneMap, points: np.ndarray, headings: np.ndarray,
     mask = mask & ~pinned
     compat &= ~pinned
     close = compat & (hits.distance <= cfg.start_radius_m)
-    lanes_out: list[list[int]] = []
-    arcs_out: list[list[float]] = []
-    for f in range(len(points)):
-        if close[f].any():
-            cols = np.flatnonzero(close[f])[: cfg.start_lanes]
-        elif compat[f].any():
-            cols = np.flatnonzero(compat[f])[:1]
-        elif mask[f].any():
-            cols = np.flatnonzero(mask[f])[:1]
-        else:
-            cols = np.zeros(0, dtype=np.int64)
-        lanes_out.append([int(hits.lane[f, c]) for c in cols])
-        arcs_out.append([float(hits.arc[f, c]) for c in cols])
-    return lanes_out, arcs_out
+    # per point: the first start_lanes close ones; else the first compatible one; else the first
+    has_close = close.any(axis=1)  # [F]
+    pool = np.where(has_close[:, None], close, np.where(compat.any(axis=1)[:, None], compat, mask))  # [F, Q]
+    take = np.where(has_close, cfg.start_lanes, 1)  # [F] taken from the pool
+    owner, col = np.nonzero(pool & (np.cumsum(pool, axis=1) <= take[:, None]))  # row-major: [S] each
+    return StartLanes(owner.astype(np.int64), hits.lane[owner, col], hits.arc[owner, col])
 
 
 def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.ndarray,
-                    cfg: CandidateConfig) -> tuple[np.ndarray, np.ndarray]:
+                    cfg: CandidateConfig, cache: LaneGraphCache | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Candidate paths of F agents: ([F, L, K, 2] float64 map frame, [F, L] bool mask).
 
     ``points`` [F, 2] float64 map frame; ``headings`` [F, 2] unit direction of travel, or
-    zero rows for agents whose direction is unknown (standing still).
+    zero rows for agents whose direction is unknown (standing still). ``cache``: memoised
+    graph searches of this lane map (the result is identical); None searches from scratch.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     headings = np.asarray(headings, dtype=np.float64).reshape(-1, 2)
@@ -146,51 +379,41 @@ def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.n
     if lane_map is None or len(lane_map) == 0 or n_f == 0 or L == 0:
         return out, mask
     lengths = lane_map.lane_lengths()
-    starts, arcs = start_lanes(lane_map, points, headings, cfg)
-    # 1. graph search per agent: every candidate as (agent, lane sequence, offset of each lane)
-    owner: list[int] = []
-    seqs: list[list[int]] = []
-    offs: list[list[float]] = []
-    anchor: list[float] = []  # arc of the projection from the start lane's start
-    for f in range(n_f):
-        for lane, s0 in zip(starts[f], arcs[f]):
-            remaining = float(lengths[lane]) - s0
-            back = _backward_chain(lane_map, lane, s0, cfg.behind_m, cfg.max_depth, lengths)
-            back_offs, acc = [], 0.0
-            for j in back:  # nearest predecessor first: negative offsets
-                acc -= float(lengths[j])
-                back_offs.append(acc)
-            for chain in _forward_chains(lane_map, lane, remaining, cfg.ahead_m, cfg.max_paths_per_start,
-                                         cfg.max_depth, lengths):
-                seq = back[::-1] + [lane] + chain
-                o, acc = [], float(lengths[lane])
-                for j in chain:
-                    o.append(acc)
-                    acc += float(lengths[j])
-                offs.append(back_offs[::-1] + [0.0] + o)
-                seqs.append(seq)
-                owner.append(f)
-                anchor.append(s0)
-    if not seqs:
+    starts = start_lanes(lane_map, points, headings, cfg)  # [S]
+    # 1. graph search per start lane: every candidate as (agent, lane sequence, offset of each lane)
+    lanes, s0 = starts.lane.tolist(), starts.arc.tolist()
+    remaining = (lengths[starts.lane] - starts.arc).tolist()  # [S] m left on the start lane
+    if cache is None:
+        graph = LaneGraph.of(lane_map)
+        found = [search_start_paths(graph, li, a, r, cfg) for li, a, r in zip(lanes, s0, remaining)]
+    else:
+        found = cache.start_paths(lane_map, cfg, lanes, s0, remaining)
+    per_start = np.array([p.count for p in found], dtype=np.int64)  # [S]
+    if per_start.sum() == 0:
         return out, mask
+    n_lanes = np.concatenate([p.sizes for p in found])  # [C] lanes of each candidate
+    flat_seq = np.concatenate([p.seq for p in found])  # [N]
+    flat_off = np.concatenate([p.off for p in found])  # [N]
+    owner_arr = np.repeat(starts.owner, per_start)  # [C] ascending
+    anchor = np.repeat(starts.arc, per_start)  # [C] arc of the projection from the start lane's start
     # 2. sample every candidate at K arc lengths in one pass
-    n_c, depth = len(seqs), max(len(q) for q in seqs)
-    seq_arr = np.zeros((n_c, depth), dtype=np.int64)  # [C, P] lane indices (padded: repeat last)
+    n_c, depth = len(n_lanes), int(n_lanes.max())
+    ends = np.cumsum(n_lanes)  # [C]
+    row = np.repeat(np.arange(n_c), n_lanes)  # [N] candidate of each flat entry
+    col = np.arange(len(flat_seq)) - np.repeat(ends - n_lanes, n_lanes)  # [N] its place in the sequence
+    seq_arr = np.repeat(flat_seq[ends - 1][:, None], depth, axis=1)  # [C, P] lane indices (padded: repeat last)
+    seq_arr[row, col] = flat_seq
     off_arr = np.full((n_c, depth), np.inf)  # [C, P] offset of each lane (padded: inf)
-    n_lanes = np.array([len(q) for q in seqs])  # [C]
-    for c, (q, o) in enumerate(zip(seqs, offs)):
-        seq_arr[c, : len(q)] = q
-        seq_arr[c, len(q):] = q[-1]
-        off_arr[c, : len(o)] = o
+    off_arr[row, col] = flat_off
     spacing = (cfg.behind_m + cfg.ahead_m) / max(K - 1, 1)
-    u = np.asarray(anchor)[:, None] - cfg.behind_m + spacing * np.arange(K)  # [C, K] arc from start lane start
+    u = anchor[:, None] - cfg.behind_m + spacing * np.arange(K)  # [C, K] arc from start lane start
     j = (u[:, :, None] >= off_arr[:, None, :]).sum(-1) - 1  # [C, K] which lane of the sequence
     j = np.clip(j, 0, n_lanes[:, None] - 1)
     lane_k = np.take_along_axis(seq_arr, j, axis=1)  # [C, K]
     local = u - np.take_along_axis(off_arr, j, axis=1)  # [C, K] arc on that lane (clamped by sample)
     paths = lane_map.sample(lane_k, local)  # [C, K, 2]
     # beyond a path's ends (the map stops, or a dead end): straight on along the end segment
-    first_dir, last_dir = lane_map.end_directions()
+    first_dir, last_dir = lane_map.end_directions() if cache is None else cache.end_directions(lane_map)
     first_lane, last_lane = seq_arr[:, 0], seq_arr[np.arange(n_c), n_lanes - 1]
     before = np.minimum(u - off_arr[:, :1], 0.0)  # [C, K] <= 0
     path_end = off_arr[np.arange(n_c), n_lanes - 1] + lengths[last_lane]  # [C]
@@ -198,7 +421,6 @@ def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.n
     paths += before[..., None] * first_dir[first_lane][:, None, :] + after[..., None] * last_dir[last_lane][:, None, :]
     # 3. drop every candidate within duplicate_m (at every checked point) of an earlier one
     # of the same agent, then keep each agent's first L: vectorised over the sorted owners
-    owner_arr = np.asarray(owner)  # [C] ascending
     probe = paths[:, ::DUPLICATE_PROBE_STRIDE]  # [C, K', 2]
     dup = np.zeros(n_c, dtype=bool)
     for k in range(1, n_c):

@@ -16,7 +16,8 @@ from typing import Sequence
 
 import numpy as np
 
-from eqdrive_ros.core.lane_candidates import CandidateConfig, lane_candidates, travel_headings
+from eqdrive_ros.core.lane_candidates import (DEFAULT_CACHE_ENTRIES, CandidateConfig, LaneGraphCache, lane_candidates,
+                                             travel_headings)
 from eqdrive_ros.core.lane_map import LaneMap
 from eqdrive_ros.data.records import Scene
 
@@ -149,10 +150,16 @@ def window_from_scene(scene: Scene, cfg: SceneConfig) -> AgentWindow:
 
 
 class SceneBuilder:
-    """Builds :class:`SceneBatch` es from an :class:`AgentWindow` and a :class:`LaneMap`."""
+    """Builds :class:`SceneBatch` es from an :class:`AgentWindow` and a :class:`LaneMap`.
 
-    def __init__(self, cfg: SceneConfig | None = None):
+    The lane graph searches of the lane map last built with are memoised across builds
+    (``lane_cache``: at most ``cache_entries`` searches, dropped when the lane map changes;
+    the scenes are identical to uncached ones). ``cache_entries=None``: no cache.
+    """
+
+    def __init__(self, cfg: SceneConfig | None = None, cache_entries: int | None = DEFAULT_CACHE_ENTRIES):
         self.cfg = cfg or SceneConfig()
+        self.lane_cache = None if cache_entries is None else LaneGraphCache(cache_entries)
 
     def select_agents(self, window: AgentWindow, focal: np.ndarray) -> np.ndarray:
         """Slots per focal: itself, then the nearest others present at t0. [F, A], -1 = pad."""
@@ -179,7 +186,8 @@ class SceneBuilder:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if headings is None:
             headings = np.zeros_like(points)
-        paths, mask = lane_candidates(lane_map, points, headings, self.cfg.candidate_config())  # float64
+        paths, mask = lane_candidates(lane_map, points, headings, self.cfg.candidate_config(),
+                                      self.lane_cache)  # float64
         paths -= points[:, None, None, :]  # centred while still float64
         lanes = np.where(mask[:, :, None, None], paths, 0.0).astype(np.float32)
         return lanes, mask
