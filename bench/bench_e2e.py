@@ -51,6 +51,7 @@ MODES = 6
 BASELINE_REV = "010890b"  # main before issue 12 (the node whose figures the issue reports)
 PLANNER_PATH_DEPTH = 5000
 PLANNER_MODES = ("paths", "paths-drain", "predictions")
+WARMUP_S = 3.0  # seconds of traffic before measuring
 
 
 # --- the tracker process --------------------------------------------------------
@@ -130,7 +131,11 @@ def run_tracker(args: argparse.Namespace) -> int:
 
 
 # --- the planner process --------------------------------------------------------
-def run_planner(args: argparse.Namespace) -> int:
+def planner_node(mode: str):
+    """The planner's node, its subscriptions made (call after ``rclpy.init()``): returns
+    ``(node, cycles, diagnostics)``, the last two filled as the node spins: ``cycles`` by
+    the predictions' header stamp (ns) -> {agents, paths, pred_ns, last_path_ns} (wall-clock
+    ns of the arrivals), ``diagnostics`` a list of (wall-clock ns, the node's key/values)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Path as PathMsg
@@ -164,13 +169,12 @@ def run_planner(args: argparse.Namespace) -> int:
             if s.name.startswith("eqdrive_predictor"):
                 diagnostics.append((time.time_ns(), {kv.key: kv.value for kv in s.values}))
 
-    rclpy.init()
     node = rclpy.create_node("bench_planner")
     node.create_subscription(MarkerArray, f"{NODE}/output/predictions", on_predictions,
                              QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=True)
-    if args.mode in ("paths", "paths-drain"):
+    if mode in ("paths", "paths-drain"):
         qos = QoSProfile(depth=PLANNER_PATH_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        if args.mode == "paths":
+        if mode == "paths":
             node.create_subscription(PathMsg, f"{NODE}/output/paths", on_path, qos, raw=True)
         else:  # the recipe of eqdrive_ros.ros.drain: a burst per executor wake-up
             def on_path_drained(raw: bytes) -> None:
@@ -180,6 +184,14 @@ def run_planner(args: argparse.Namespace) -> int:
 
             sub = node.create_subscription(PathMsg, f"{NODE}/output/paths", on_path_drained, qos, raw=True)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
+    return node, cycles, diagnostics
+
+
+def run_planner(args: argparse.Namespace) -> int:
+    import rclpy
+
+    rclpy.init()
+    node, cycles, diagnostics = planner_node(args.mode)
     stop = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     while not stop:
@@ -312,6 +324,29 @@ def busy_loop() -> int:
         x = (x * 1103515245 + 12345) % 2**31
 
 
+def cycle_stats(cycles: dict, lo: int, hi: int, mode: str,
+                expected_agents: int) -> tuple[list[float], list[int], int, int]:
+    """Over the planner's cycles stamped in [lo, hi) ns: the end-to-end latencies (ms) of the
+    complete ones, the Paths lost of each (modes with Paths; empty otherwise), how many had
+    agents missing, and how many were complete."""
+    latencies, lost, missing, complete = [], [], 0, 0
+    for key, c in cycles.items():
+        t0 = int(key)
+        if not lo <= t0 < hi or c["agents"] < 0:
+            continue
+        want = c["agents"] * MODES
+        done_ns = c["pred_ns"]
+        if mode != "predictions":
+            lost.append(max(0, want - int(c["paths"])))
+            done_ns = max(done_ns, c["last_path_ns"])
+        if c["agents"] < expected_agents:
+            missing += 1
+        if mode == "predictions" or int(c["paths"]) >= want:
+            complete += 1
+            latencies.append((done_ns - t0) / 1e6)
+    return latencies, lost, missing, complete
+
+
 def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, baseline: Path | None,
             work: Path) -> Row:
     tag = f"{variant}-{mode}-{agents}"
@@ -352,21 +387,7 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
     lo = first_ns + int(args.warmup * NS)
     hi = lo + int(args.seconds * NS)
     expected_agents = min(agents, args.max_agents)
-    latencies, lost, missing, complete = [], [], 0, 0
-    for key, c in data["cycles"].items():
-        t0 = int(key)
-        if not lo <= t0 < hi or c["agents"] < 0:
-            continue
-        want = c["agents"] * MODES
-        done_ns = c["pred_ns"]
-        if mode != "predictions":
-            lost.append(max(0, want - int(c["paths"])))
-            done_ns = max(done_ns, c["last_path_ns"])
-        if c["agents"] < expected_agents:
-            missing += 1
-        if mode == "predictions" or int(c["paths"]) >= want:
-            complete += 1
-            latencies.append((done_ns - t0) / 1e6)
+    latencies, lost, missing, complete = cycle_stats(data["cycles"], lo, hi, mode, expected_agents)
     diags = [d for t, d in data["diagnostics"] if lo <= t <= hi + NS]
     skipped = int(diags[-1]["skipped_ticks"]) - int(diags[0]["skipped_ticks"]) if len(diags) > 1 else -1
     truncated = int(diags[-1].get("truncated_agents", 0)) if diags else -1
@@ -452,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="what the planner subscribes to: every Path too (one callback per Path, or draining "
                          "each burst in one callback), or the predictions only")
     ap.add_argument("--seconds", type=float, default=6.0, help="measured seconds per row")
-    ap.add_argument("--warmup", type=float, default=3.0, help="seconds of traffic before measuring")
+    ap.add_argument("--warmup", type=float, default=WARMUP_S, help="seconds of traffic before measuring")
     ap.add_argument("--max-agents", type=int, default=128, help="the node's max_agents parameter")
     ap.add_argument("--model", type=Path, default=None, help="checkpoint (default: the shipped model)")
     ap.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision of the baseline node, or none")
