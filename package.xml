@@ -19,8 +19,11 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- map_server: Lanelet2 maps (a pip install gets the lanelet2 wheel from requirements.txt) -->
+  <exec_depend>lanelet2_python</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -33,6 +33,7 @@ CONSOLE_SCRIPTS = {
     "eqdrive-plot": "eqdrive_ros.plot:main",
     "eqdrive-bag": "eqdrive_ros.bags.cli:main",
     "predictor": "eqdrive_ros.ros.node:main",
+    "map_server": "eqdrive_ros.ros.map_server:main",
 }
 
 # Written into the wheel as <prefix>/lib/eqdrive_ros/<exe> (see module docstring).
