@@ -63,6 +63,16 @@ def test_slots_nearest_present_others_and_padding() -> None:
     assert np.all(b6.agents[0, 5] == 0.0)
 
 
+def test_neighbours_beyond_the_radius_are_no_slots() -> None:
+    """A car farther than neighbour_radius_m at t0 never becomes a neighbour slot (the
+    training scenes' neighbours lie within ~200 m); within it, nearest first as before."""
+    w = _window()
+    b6 = SceneBuilder(SceneConfig(num_agents=6, neighbour_radius_m=50.0)).build(w, [0, 3], None)
+    assert b6.agent_index[0].tolist() == [0, 1, 5, 2, -1, -1]  # "far" (~58 m) is left out
+    assert b6.agent_index[1].tolist() == [3, -1, -1, -1, -1, -1]  # nobody within 50 m of "far"
+    assert not b6.agent_mask[1, 1:].any()
+
+
 def test_centred_float32_with_masks() -> None:
     w = _window()
     b = SceneBuilder().build(w, [0], _lanes())

@@ -29,6 +29,10 @@ class SceneConfig:
     t_in: int = 20  # observed steps (2 s at 10 Hz)
     t_out: int = 30  # predicted steps (3 s)
     num_agents: int = 4  # A: focal + 3 neighbours
+    # neighbours farther than this at t0 are never slots: the training scenes' neighbours
+    # lie within 202 m (99.9 % within 106 m); a car kilometres away is no neighbour and,
+    # out of that distribution, wrecks the forecast (seen on a Lanelet2 map: 170 m off)
+    neighbour_radius_m: float = 150.0
     num_lanes: int = 10  # L
     lane_points: int = 100  # K
     lane_radius_m: float = 20.0  # lanes farther than this from the agent are never candidates
@@ -162,13 +166,14 @@ class SceneBuilder:
         self.lane_cache = None if cache_entries is None else LaneGraphCache(cache_entries)
 
     def select_agents(self, window: AgentWindow, focal: np.ndarray) -> np.ndarray:
-        """Slots per focal: itself, then the nearest others present at t0. [F, A], -1 = pad."""
+        """Slots per focal: itself, then the nearest others present at t0 within
+        ``neighbour_radius_m``. [F, A], -1 = pad."""
         cfg = self.cfg
         last = np.where(window.valid[:, -1:], window.xy[:, -1], np.inf)  # [N, 2]
         diff = last[focal][:, None, :] - last[None, :, :]  # [F, N, 2]
         with np.errstate(invalid="ignore"):
             dist = np.sqrt((diff * diff).sum(-1))  # [F, N], inf / nan for absent
-        dist[~np.isfinite(dist)] = np.inf
+        dist[~np.isfinite(dist) | (dist > cfg.neighbour_radius_m)] = np.inf
         dist[np.arange(len(focal)), focal] = -1.0  # the focal agent always goes first
         count = min(cfg.num_agents, dist.shape[1])
         order = np.argsort(dist, axis=1, kind="stable")[:, :count]  # [F, count]
