@@ -1,7 +1,8 @@
 # Parameters of the eqdrive_predictor node:
 #   ros2 run eqdrive_ros predictor --ros-args --params-file $(ros2 pkg prefix eqdrive_ros)/share/eqdrive_ros/config/predictor.yaml
 # "/**/eqdrive_predictor" matches the node in any namespace. All parameters are read-only
-# (restart the node to change them); out-of-range values stop the node with a message.
+# (restart the node to change them); out-of-range values stop the node with a message
+# (managed: true: make configure fail, the node stays unconfigured and says why).
 /**/eqdrive_predictor:
   ros__parameters:
     model_path: ""               # "" = the shipped share/eqdrive_ros/models/eqdrive_av1.pt
@@ -18,4 +19,5 @@
     cycle_on_input: true         # predict a step as soon as its burst is complete (else: at the next timer tick)
     backend: onnx                # onnx (ONNX Runtime; first start with a new model exports it, ~30 s, cached) | torch
     torch_threads: 1             # 0 = torch's default; 1 leaves a core to the tracker and planner
+    managed: false               # true = lifecycle node: starts unconfigured, `ros2 lifecycle set` configures/activates
     use_sim_time: false          # true when replaying bags that publish /clock

@@ -53,6 +53,10 @@ PARAMS = (
           "both (bench/bench_model.py --backend compares them)", choices=BACKENDS),
     Param("torch_threads", 1, "torch CPU threads (0 = torch default); 1 leaves the other core to the tracker and the "
           "planner beside the node (measured by bench/bench_e2e.py)", 0, 256),
+    Param("managed", False, "true = a ROS 2 managed (lifecycle) node: starts unconfigured; configure loads and warms "
+          "the model and subscribes, activate publishes, deactivate pauses the outputs (inputs keep buffering), "
+          "cleanup frees the model, shutdown exits; false = all of it at start-up (the node's role only: the offline "
+          "replay ignores it)"),
 )
 
 

@@ -16,27 +16,38 @@ Topics (relative to the node, remappable with ``--ros-args -r``):
   ~/output/paths        nav_msgs/Path per (agent, mode); agents in the order of the MarkerArray, ranks 0..H-1
   ~/output/predictions  visualization_msgs/MarkerArray: DELETEALL, then per (agent, mode) a LINE_STRIP
   /diagnostics          diagnostic_msgs/DiagnosticArray, once per second
+
+``managed:=true``: a lifecycle node (:class:`ManagedPredictorNode`) that does the same
+start-up in its configure / activate transitions (docs/node.md, "Managed (lifecycle) node").
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import sys
 import threading
 import time
+import traceback
 from collections import deque
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from lifecycle_msgs.srv import ChangeState
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from visualization_msgs.msg import MarkerArray
 
 from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config, validate
@@ -68,6 +79,7 @@ INPUT_MIN_GAP = 0.9  # input-triggered cycles: t0 at least this many periods aft
 TIMER_QUIET = 1.5  # the timer stands by while input-triggered cycles came within this many periods
 WARM_UP_AGENTS = 128  # the start-up cycle's scene size at most (max_agents if smaller)
 PATHS_HISTORY_CYCLES = 4  # cycles of Paths the writer keeps for a reader that lags behind
+SHUTDOWN_LINGER_S = 0.5  # after the lifecycle shutdown: keep answering so the reply gets out
 
 
 def paths_qos(modes: int, agents_per_cycle: int) -> QoSProfile:
@@ -81,7 +93,7 @@ def paths_qos(modes: int, agents_per_cycle: int) -> QoSProfile:
 
 
 class StartupError(Exception):
-    """The node cannot start (bad parameter, missing model); the message says why."""
+    """The node cannot start or configure (bad parameter, missing model); the message says why."""
 
 
 def _descriptor(p: Param) -> ParameterDescriptor:
@@ -101,21 +113,58 @@ def _descriptor(p: Param) -> ParameterDescriptor:
     return d
 
 
-class PredictorNode(Node):
-    def __init__(self, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
-        values = {}
+class _Predictor:
+    """The predictor itself, shared by :class:`PredictorNode` (a plain node: everything at
+    construction) and :class:`ManagedPredictorNode` (a lifecycle node: the same steps in its
+    transitions). Start-up is three steps: :meth:`_read_parameters` (declare + validate),
+    :meth:`_configure` (load and warm the model; subscriptions, publishers, timers, the cycle
+    thread) and :meth:`_activate` (publish); :meth:`_deactivate` pauses the outputs (inputs
+    keep buffering), :meth:`_release` undoes :meth:`_configure`. Mixed into an rclpy node."""
+
+    managed = False
+
+    def _init_predictor(self) -> None:
+        self.params: dict = {}
+        self.core: PredictorCore | None = None
+        self.worker: CycleWorker | None = None
+        self._owned: list[tuple[Callable[[object], object], object]] = []  # (destroy, entity) made by _configure
+        self._active = False  # outputs published (a cycle runs only then)
+        self._publish_lock = threading.Lock()  # _deactivate waits for a cycle's publishing to finish
+        self.finished = Future()  # done after the lifecycle shutdown transition: main() exits
+
+    def _read_parameters(self) -> dict:
+        """Declare the parameters not declared yet (read-only, with descriptors) and validate
+        them all; StartupError names the first bad one (it stays undeclared, so a later call
+        reports it again)."""
+        values, error = {}, None
         for p in PARAMS:
-            try:
-                self.declare_parameter(p.name, p.default, _descriptor(p))
-            except Exception as exc:  # rclpy raises several types for bad overrides
-                raise StartupError(f"parameter {p.name}: {exc}") from None
+            if not self.has_parameter(p.name):
+                try:
+                    self.declare_parameter(p.name, p.default, _descriptor(p))
+                except Exception as exc:  # rclpy raises several types for bad overrides
+                    error = error or f"parameter {p.name}: {exc}"
+                    continue
             values[p.name] = self.get_parameter(p.name).value
-        self.params = values
+        if error is not None:
+            raise StartupError(error)
         try:
             validate(values)  # what the descriptors cannot say (a string parameter's choices)
         except UsageError as exc:
             raise StartupError(str(exc)) from None
+        self.params = values
+        return values
+
+    def _configure(self, values: dict) -> None:
+        """Load and warm up the model, then create the subscriptions, publishers, timers and
+        the cycle thread (inputs buffer from here on; outputs wait for :meth:`_activate`).
+        All or nothing: on an error whatever was made is released again."""
+        try:
+            self._setup(values)
+        except BaseException:
+            self._release()
+            raise
+
+    def _setup(self, values: dict) -> None:
         if values["torch_threads"]:
             configure_cpu(int(values["torch_threads"]))  # threads + malloc tuned for a service
         else:
@@ -156,23 +205,61 @@ class PredictorNode(Node):
         self.last_truncated = 0
         self.last_selection: Selection | None = None
         modes = forecaster.model.cfg.num_modes
-        self._tracks_sub = self.create_subscription(Odometry, "~/input/tracks", self._on_track, TRACKS_QOS, raw=True)
-        self.create_subscription(MarkerArray, "~/input/centerlines", self._on_centerlines, LANES_QOS)
-        self._ego_sub = self.create_subscription(Odometry, "~/input/ego", self._on_ego, EGO_QOS, raw=True)
-        self.paths_pub = self.create_publisher(PathMsg, "~/output/paths", paths_qos(modes, cfg.max_tracks))
-        self.markers_pub = self.create_publisher(MarkerArray, "~/output/predictions", OUTPUT_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS)
         self.worker = CycleWorker(self._cycle)
-        self.timer = self.create_timer(self.period_s, self._on_tick)
-        self.diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+        self._tracks_sub = self._own(self.destroy_subscription, self.create_subscription(
+            Odometry, "~/input/tracks", self._on_track, TRACKS_QOS, raw=True))
+        self._own(self.destroy_subscription, self.create_subscription(
+            MarkerArray, "~/input/centerlines", self._on_centerlines, LANES_QOS))
+        self._ego_sub = self._own(self.destroy_subscription, self.create_subscription(
+            Odometry, "~/input/ego", self._on_ego, EGO_QOS, raw=True))
+        self.paths_pub = self._own(self._destroy_output_publisher, self._create_output_publisher(
+            PathMsg, "~/output/paths", paths_qos(modes, cfg.max_tracks)))
+        self.markers_pub = self._own(self._destroy_output_publisher, self._create_output_publisher(
+            MarkerArray, "~/output/predictions", OUTPUT_QOS))
+        self.diag_pub = self._own(self.destroy_publisher, self.create_publisher(
+            DiagnosticArray, "/diagnostics", OUTPUT_QOS))
+        self.timer = self._own(self.destroy_timer, self.create_timer(self.period_s, self._on_tick))
+        self.diag_timer = self._own(self.destroy_timer, self.create_timer(DIAGNOSTICS_PERIOD_S,
+                                                                          self._publish_diagnostics))
         self.get_logger().info(f"model {model_path} ({sum(p.numel() for p in forecaster.model.parameters()):,} "
                                f"parameters); frame '{self.frame_id}', {values['rate_hz']} Hz; warm-up cycle "
                                f"({min(cfg.max_agents, WARM_UP_AGENTS)} agents) {self.warm_up_ms:.0f} ms")
 
+    def _own(self, destroy: Callable[[object], object], entity):
+        """Remember an entity :meth:`_configure` made, for :meth:`_release`; returns it."""
+        self._owned.append((destroy, entity))
+        return entity
+
+    def _create_output_publisher(self, msg_type, topic: str, qos: QoSProfile):
+        return self.create_publisher(msg_type, topic, qos)
+
+    def _destroy_output_publisher(self, publisher) -> None:
+        self.destroy_publisher(publisher)
+
+    def _activate(self) -> None:
+        with self._publish_lock:
+            self._active = True
+
+    def _deactivate(self) -> None:
+        """Stop publishing; returns once a cycle that was publishing has finished (no cycle
+        is ever published in part). Inputs keep buffering."""
+        with self._publish_lock:
+            self._active = False
+
+    def _release(self) -> None:
+        """Undo :meth:`_configure`: stop the cycle thread, destroy the subscriptions,
+        publishers and timers, drop the model. Idempotent."""
+        self._deactivate()
+        if self.worker is not None:
+            self.worker.stop()
+            self.worker = None
+        owned, self._owned = self._owned, []
+        for destroy, entity in reversed(owned):
+            destroy(entity)
+        self.core = None
+
     def destroy_node(self) -> None:
-        worker = getattr(self, "worker", None)
-        if worker is not None:
-            worker.stop()
+        self._release()
         super().destroy_node()
 
     # --- inputs ------------------------------------------------------------------
@@ -187,6 +274,8 @@ class PredictorNode(Node):
     def _on_track(self, raw: bytes) -> None:
         """One serialized Odometry, then every other one already queued (one executor
         wake-up per burst instead of one per message)."""
+        if self.core is None:  # released (lifecycle cleanup) after the message was taken
+            return
         rejected = 0
         with self._lock:
             rejected += not self._take_track(raw)
@@ -210,6 +299,8 @@ class PredictorNode(Node):
     def _on_ego(self, raw: bytes) -> None:
         """The ego's serialized Odometry (and any queued behind it): its position orders
         which agents the model predicts when a cycle cannot take them all."""
+        if self.core is None:
+            return
         rejected = 0
         with self._lock:
             for message in (raw, *drain(self._ego_sub)):
@@ -227,6 +318,8 @@ class PredictorNode(Node):
         return self.core.on_ego(odo.stamp_ns, odo.x, odo.y, odo.frame_id)
 
     def _on_centerlines(self, msg: MarkerArray) -> None:
+        if self.core is None:
+            return
         with self._lock:
             problems = apply_centerlines(self.core, msg)
         for problem in problems:
@@ -236,7 +329,10 @@ class PredictorNode(Node):
     # --- the cycle ---------------------------------------------------------------
     def _on_tick(self) -> None:
         """Timer (executor thread): hand the cycle to the worker. A tick that finds the
-        previous tick's cycle still running (it overran the period) is skipped, never queued."""
+        previous tick's cycle still running (it overran the period) is skipped, never queued.
+        Inactive (lifecycle): no cycle, nothing is published."""
+        if not self._active or self.worker is None:
+            return
         reasons, running_s = self.worker.running()
         if "timer" in reasons or running_s >= self.period_s:
             self.skipped_ticks += 1
@@ -247,7 +343,8 @@ class PredictorNode(Node):
 
     def _cycle(self, reasons: frozenset[str]) -> None:
         """One cycle (worker thread): which step to predict, under the input lock; the
-        scene, the forward and publishing without it."""
+        scene, the forward and publishing without it. Inactive (lifecycle): only a new lane
+        map is indexed (ready for activation), no cycle runs."""
         with self._lock:
             stale = self.core.lanes_to_index()
         if stale is not None:  # outside the lock: inputs keep flowing while a big map is indexed
@@ -255,7 +352,7 @@ class PredictorNode(Node):
             lane_map = LaneMap(lanes)
             with self._lock:
                 self.core.install_lane_map(version, lane_map)
-        if reasons == {"lanes"}:
+        if reasons == {"lanes"} or not self._active:
             return
         start = time.perf_counter()
         now_ns = self.get_clock().now().nanoseconds
@@ -310,9 +407,12 @@ class PredictorNode(Node):
         t = time.perf_counter()
         paths, markers = encode_result(result, now_ns, self.step_ns, self.frame_id)
         serialized = time.perf_counter()
-        for p in paths:
-            self.paths_pub.publish(p)
-        self.markers_pub.publish(markers)
+        with self._publish_lock:  # a deactivation waits for a cycle's whole output
+            if not self._active:
+                return
+            for p in paths:
+                self.paths_pub.publish(p)
+            self.markers_pub.publish(markers)
         done = time.perf_counter()
         self.last_agents = 0 if result is None else result.model_agents
         self.last_cheap = 0 if result is None else result.cheap_agents
@@ -321,6 +421,8 @@ class PredictorNode(Node):
                                   "publish_ms": (done - serialized) * 1e3}
 
     def _publish_diagnostics(self) -> None:
+        if self.core is None:
+            return
         status = DiagnosticStatus(name=f"{NODE_NAME}: prediction cycle", hardware_id=NODE_NAME)
         lat = np.array(self._latencies) if self._latencies else np.zeros(1)
         walls = np.array(self._cycle_walls)
@@ -345,8 +447,11 @@ class PredictorNode(Node):
         if self.worker.errors:
             problems.append(f"{self.worker.errors} cycles failed (see the log)")
         status.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        if self.managed and not self._active:  # a lifecycle state, not a problem
+            problems.insert(0, "inactive: outputs paused, inputs buffering")
         status.message = "; ".join(problems) or "ok"
         values = {
+            **({"lifecycle_state": "active" if self._active else "inactive"} if self.managed else {}),
             "cycle_rate_hz": f"{rate:.2f}", "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
             "latency_ms_max": f"{lat.max():.2f}", "cycles": str(self.cycles), "input_cycles": str(self.input_cycles),
             "skipped_ticks": str(self.skipped_ticks), "failed_cycles": str(self.worker.errors),
@@ -370,14 +475,143 @@ class PredictorNode(Node):
         self.diag_pub.publish(msg)
 
 
+class PredictorNode(_Predictor, Node):
+    """The plain node (``managed:=false``, the default): reads its parameters, loads and
+    warms the model, subscribes and publishes, all at construction. A bad parameter or
+    model raises :class:`StartupError`."""
+
+    def __init__(self, **kwargs) -> None:
+        Node.__init__(self, NODE_NAME, **kwargs)
+        self._init_predictor()
+        self._configure(self._read_parameters())
+        self._activate()
+
+
+class ManagedPredictorNode(_Predictor, LifecycleNode):
+    """The managed node (``managed:=true``): an rclpy lifecycle node that starts
+    ``unconfigured``; ``~/change_state`` (``ros2 lifecycle set``) drives it:
+    configure = read the parameters, load and warm the model, subscribe (inputs buffer);
+    activate = publish; deactivate = stop publishing (inputs keep buffering);
+    cleanup = free the model and the subscriptions; shutdown = release and let main() exit.
+    A failing configure (bad parameter, missing model) logs one line and returns FAILURE:
+    the node stays ``unconfigured`` and keeps answering."""
+
+    managed = True
+
+    def __init__(self, **kwargs) -> None:
+        LifecycleNode.__init__(self, NODE_NAME, **kwargs)
+        self._guard_change_state()
+        self._init_predictor()
+        try:  # declared now so that `ros2 param` lists them while unconfigured
+            self._read_parameters()
+        except StartupError:
+            pass  # reported by configure, which declares and checks them again
+        self.get_logger().info("managed node, unconfigured: configure (ros2 lifecycle set "
+                               f"{self.get_fully_qualified_name()} configure) loads the model")
+
+    def _guard_change_state(self) -> None:
+        """This rclpy raises out of the executor, which ends the process, when ChangeState
+        names by id a transition the current state does not have (ros2/rclpy#1209, fixed
+        upstream by #1319): answer success=False then, as for an unknown label."""
+        service = getattr(self, "_service_change_state", None)
+        machine = getattr(self, "_state_machine", None)
+        if service is None or machine is None:
+            return
+        change_state = service.callback
+
+        def guarded(request: ChangeState.Request, response: ChangeState.Response) -> ChangeState.Response:
+            transition = request.transition
+            if not transition.label and transition.id not in {t[0] for t in machine.available_transitions}:
+                self.get_logger().warning(f"change_state: no transition {transition.id} from state "
+                                          f"'{machine.current_state[1]}'")
+                response.success = False
+                return response
+            return change_state(request, response)
+
+        service.callback = guarded
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._configure(self._read_parameters())
+        except StartupError as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        except Exception as exc:  # a bug: say where, but the node stays up (unconfigured)
+            self.get_logger().error(f"configure failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info("inactive: subscribed, inputs buffering; activate to publish")
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)  # enables the lifecycle publishers
+        if ret == TransitionCallbackReturn.SUCCESS:
+            self._activate()
+            self.get_logger().info("active: publishing")
+        return ret
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        self.get_logger().info("inactive: outputs paused, inputs buffering")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_cleanup(state)
+        self._release()
+        gc.collect()  # the model's tensors (and an ONNX session) go now, not at some later collection
+        self.get_logger().info("unconfigured: model and subscriptions released")
+        return ret
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_shutdown(state)
+        self._release()
+        self.get_logger().info(f"shutting down (from {state.label})")
+        if not self.finished.done():
+            self.finished.set_result(state.label)
+        return ret
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.get_logger().error(f"error in a transition from {state.label}: releasing, back to unconfigured")
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _create_output_publisher(self, msg_type, topic: str, qos: QoSProfile):
+        return self.create_lifecycle_publisher(msg_type, topic, qos)
+
+    def _destroy_output_publisher(self, publisher) -> None:
+        self.destroy_lifecycle_publisher(publisher)
+
+
+def managed_requested(context: Context | None = None) -> bool:
+    """The ``managed`` parameter, before the node exists (it decides the node's class).
+
+    Read by a probe node of the same name (and so the same remapped name and namespace):
+    rcl resolves its overrides exactly as it will the real node's (``-p managed:=true``,
+    ``-p eqdrive_predictor:managed:=true``, ``--params-file`` with ``/**`` keys), which a
+    hand-written pre-parse of the arguments would not. The probe has no parameter or type
+    description services, no rosout and no /clock subscription, and lives a few ms."""
+    (p,) = (p for p in PARAMS if p.name == "managed")
+    probe = Node(NODE_NAME, context=context, enable_rosout=False, start_parameter_services=False,
+                 parameter_overrides=[Parameter("start_type_description_service", value=False),
+                                      Parameter("use_sim_time", value=False)])
+    try:
+        return bool(probe.declare_parameter(p.name, p.default, _descriptor(p)).value)
+    except Exception as exc:
+        raise StartupError(f"parameter {p.name}: {exc}") from None
+    finally:
+        probe.destroy_node()
+
+
 def main(args: list[str] | None = None) -> int:
-    """Entry point of the ``predictor`` executable. Exit 0 on SIGINT, 1 on start-up errors."""
+    """Entry point of the ``predictor`` executable. Exit 0 on SIGINT and after the lifecycle
+    shutdown transition (``managed:=true``), 1 on start-up errors."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     try:
-        node = PredictorNode()
-        rclpy.spin(node)
+        node = ManagedPredictorNode() if managed_requested() else PredictorNode()
+        rclpy.spin_until_future_complete(node, node.finished)  # the plain node's never completes: spin
+        if node.finished.done():  # shut down by its lifecycle: let the ChangeState reply reach the caller
+            rclpy.spin_until_future_complete(node, Future(), timeout_sec=SHUTDOWN_LINGER_S)
     except StartupError as exc:
         print(f"[FATAL] [{NODE_NAME}]: {exc}", file=sys.stderr)
         return 1
