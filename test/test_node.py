@@ -434,7 +434,7 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
         for k in range(steps):  # the ego beside car0, published with every step
             t = now - (steps - 1 - k) * NS // 10
             client.send_ego(t, -10.0, 0.0)
-            if k == steps - 1:
+            if k in (5, 10, 15):  # a few times: the ego input is best effort
                 client.send_ego(t, 400.0, 0.0, frame="odom")  # wrong frame: dropped, counted
                 client.send_ego(t, math.nan, 0.0)  # non-finite: dropped, counted
             for tid, (x0, y0, vx, vy) in cars.items():
@@ -461,7 +461,8 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
 
         def reported() -> bool:
             d = client.last_diagnostics()
-            return d.get("ego") == "known" and d.get("cheap_agents_last_cycle") == "3"
+            return (d.get("ego") == "known" and d.get("cheap_agents_last_cycle") == "3"
+                    and "dropped_wrong_frame" in d and "dropped_non_finite" in d)
 
         assert client.h.spin_until(reported, 5.0), client.last_diagnostics()
         d = client.last_diagnostics()
