@@ -28,7 +28,9 @@ from eqdrive_ros.model.export import ExportError
 LOG = logging.getLogger(__name__)
 
 BACKENDS = ("torch", "onnx")
-DEFAULT_BACKEND = "onnx"  # measured fastest (bench/bench_model.py --backend); torch where a model cannot export
+# The node's default: measured fastest on this machine (bench/bench_model.py --backend, real
+# scenes at 128 agents, one thread: torch 52.6 ms, onnx 55.9 ms per cycle's forward)
+DEFAULT_BACKEND = "torch"
 CACHE_ENV = "XDG_CACHE_HOME"
 
 
