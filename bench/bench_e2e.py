@@ -293,9 +293,14 @@ class Row:
     cycle_max_ms: float  # the node's slowest cycle of the run (its first, cold ones included)
 
 
+BASELINE_MODEL = "models/eqdrive_av1.pt"  # the baseline node runs the model shipped at its revision
+
+
 def baseline_tree(rev: str, into: Path) -> Path:
-    """The eqdrive_ros package of git revision ``rev`` extracted under ``into``."""
-    data = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev, "eqdrive_ros"],
+    """The eqdrive_ros package and the shipped model of git revision ``rev`` extracted
+    under ``into`` (the node as it was, with its own model: a newer checkpoint may carry
+    settings the old code does not know)."""
+    data = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev, "eqdrive_ros", BASELINE_MODEL],
                           check=True, capture_output=True).stdout
     with tarfile.open(fileobj=io.BytesIO(data)) as tar:
         tar.extractall(into, filter="data")
@@ -351,7 +356,9 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
             work: Path) -> Row:
     tag = f"{variant}-{mode}-{agents}"
     load = [subprocess.Popen([sys.executable, str(BENCH), "busy"]) for _ in range(args.load)]
-    cmd, env = node_command(variant, baseline, args.model, args.max_agents, args.param)
+    model = baseline / BASELINE_MODEL if variant == "baseline" and baseline is not None and args.baseline_model \
+        else args.model
+    cmd, env = node_command(variant, baseline, model, args.max_agents, args.param)
     node_log = open(work / f"{tag}.node.log", "w")
     node = subprocess.Popen(cmd, stdout=node_log, stderr=subprocess.STDOUT, env=env)
     planner_out = work / f"{tag}.planner.json"
@@ -403,6 +410,7 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
 def run_bench(args: argparse.Namespace) -> int:
     from eqdrive_ros.resources import default_model_path
 
+    args.baseline_model = args.model is None  # the baseline runs its own revision's model unless --model is given
     args.model = args.model or default_model_path()
     variants = ["current"]
     with tempfile.TemporaryDirectory(prefix="eqdrive-e2e-") as tmp:
@@ -475,7 +483,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=6.0, help="measured seconds per row")
     ap.add_argument("--warmup", type=float, default=WARMUP_S, help="seconds of traffic before measuring")
     ap.add_argument("--max-agents", type=int, default=128, help="the node's max_agents parameter")
-    ap.add_argument("--model", type=Path, default=None, help="checkpoint (default: the shipped model)")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="checkpoint for both nodes (default: the shipped model, and the baseline its revision's)")
     ap.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision of the baseline node, or none")
     ap.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                     help="a node parameter for both variants (repeatable), e.g. torch_threads:=1")

@@ -2,12 +2,14 @@
 
 Both answer the focal slot only (``EqDrive.forward_focal``: a goal-decoder model skips
 the per-mode heads, which predict the neighbour slots nobody publishes). ``onnx`` runs
-the focal-proposal graph (model/export.py) in ONNX Runtime and the goal selection and
-completion in torch -- the same selection code as ``torch``, so both choose the same
-goals (test_backends.py). The exported graph is cached under
-``$XDG_CACHE_HOME/eqdrive_ros/onnx`` (``~/.cache`` by default), keyed by the weights, the
-config and the torch version: the first start with a new model exports it (~20-40 s on
-this 2-core machine), every later one loads it in well under a second.
+the whole focal inference -- proposals, goal selection, completion -- as one exported
+graph (model/export.py) in ONNX Runtime; it chooses the same goals as ``torch`` and its
+trajectories agree within 1e-3 m (test_backends.py). One call per batch leaves the
+Python interpreter to the node's input callbacks while it runs. The exported graph is
+cached under ``$XDG_CACHE_HOME/eqdrive_ros/onnx`` (``~/.cache`` by default), keyed by the
+weights, the config and the torch version: the first start with a new model (or new
+inference settings) exports it (~30 s on this 2-core machine), later ones load it in well
+under a second.
 """
 
 from __future__ import annotations
@@ -22,15 +24,16 @@ import numpy as np
 import torch
 
 from eqdrive_ros.errors import UsageError
-from eqdrive_ros.model.eqdrive import EqDrive, FocalProposals
+from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.export import ExportError
 
 LOG = logging.getLogger(__name__)
 
 BACKENDS = ("torch", "onnx")
-# The node's default: measured fastest on this machine (bench/bench_model.py --backend, real
-# scenes at 128 agents, one thread: torch 52.6 ms, onnx 55.9 ms per cycle's forward)
-DEFAULT_BACKEND = "torch"
+# The node's default: measured faster in the node (bench/bench_e2e.py, 128 agents, tracker
+# and planner beside it: 10.00 Hz, p99 153-157 ms with onnx; 9.25-9.62 Hz, p99 264-287 ms with
+# torch, whose many small operators compete with the input callbacks for the GIL)
+DEFAULT_BACKEND = "onnx"
 CACHE_ENV = "XDG_CACHE_HOME"
 
 
@@ -63,7 +66,7 @@ def onnx_cache_dir() -> Path:
 
 
 class OnnxBackend:
-    """The focal-proposal graph in ONNX Runtime (CPU), selection + completion in torch."""
+    """The focal inference (model/export.py) in ONNX Runtime on the CPU."""
 
     name = "onnx"
 
@@ -95,18 +98,14 @@ class OnnxBackend:
         opts.log_severity_level = 3  # other core belongs to the tracker and the planner
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
-    def proposals(self, agents: torch.Tensor, agent_mask: torch.Tensor, lanes: torch.Tensor,
-                  lane_mask: torch.Tensor) -> FocalProposals:
-        feed = {"agents": _np(agents, np.float32), "agent_mask": _np(agent_mask, np.bool_),
-                "lanes": _np(lanes, np.float32), "lane_mask": _np(lane_mask, np.bool_)}
-        logits, pos, ctx, vel, heading = (torch.from_numpy(x) for x in self.session.run(None, feed))
-        return FocalProposals(logits=logits, pos=pos, ctx=ctx, vel=vel, heading=heading)
-
     def __call__(self, agents: torch.Tensor, agent_mask: torch.Tensor, lanes: torch.Tensor,
                  lane_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if agents.shape[0] == 0:
             return _no_forecast(self.model, agents)
-        return self.model.focal_forecast(self.proposals(agents, agent_mask, lanes, lane_mask), agents[:, 0, -1])
+        feed = {"agents": _np(agents, np.float32), "agent_mask": _np(agent_mask, np.bool_),
+                "lanes": _np(lanes, np.float32), "lane_mask": _np(lane_mask, np.bool_)}
+        traj, probs = self.session.run(None, feed)
+        return torch.from_numpy(traj), torch.from_numpy(probs)
 
 
 def make_backend(name: str, model: EqDrive, threads: int = 1, cache_dir: Path | None = None) -> Backend:

@@ -124,12 +124,12 @@ class Forecaster:
     def with_settings(self, **overrides: object) -> "Forecaster":
         """This model with inference-only config fields changed (``INFERENCE_KEYS``: the goal
         selection's objective and pools), in place; returns self. Other keys are refused:
-        they would change what the weights mean. The ONNX graph depends on one of them,
-        ``goal_max_candidates``: changing it exports the graph anew (cached)."""
+        they would change what the weights mean. The ONNX graph has them baked in: with
+        backend onnx a change exports the graph anew (cached per settings)."""
         from eqdrive_ros.backends import make_backend
 
         apply_inference_settings(self.model, overrides)
-        if self.backend is not None and self.backend.name == "onnx" and "goal_max_candidates" in overrides:
+        if self.backend is not None and self.backend.name == "onnx" and overrides:
             self.backend = make_backend("onnx", self.model, self.threads)
         return self
 

@@ -48,9 +48,9 @@ PARAMS = (
           "arriving and a timer cycle predicts the previous step); 0 = always the newest", 0.0, 1000.0),
     Param("cycle_on_input", True, "run the cycle as soon as a step's burst is complete (every track of the previous "
           "step reported) instead of at the next timer tick; the timer still runs at rate_hz when input stops"),
-    Param("backend", DEFAULT_BACKEND, "how the network runs: torch (eager; measured fastest on the 2-core reference "
-          "machine) or onnx (ONNX Runtime; the first start with a new model exports it, ~30 s, cached under "
-          "~/.cache/eqdrive_ros/onnx); the goal selection is torch in both (bench/bench_model.py --backend compares them)", choices=BACKENDS),
+    Param("backend", DEFAULT_BACKEND, "how the network runs: onnx (ONNX Runtime, the whole focal inference as one graph; "
+          "measured faster in the node; the first start with a new model exports it, ~30 s, cached under "
+          "~/.cache/eqdrive_ros/onnx) or torch (eager); both choose the same goals", choices=BACKENDS),
     Param("torch_threads", 1, "torch CPU threads (0 = torch default); 1 leaves the other core to the tracker and the "
           "planner beside the node (measured by bench/bench_e2e.py)", 0, 256),
     Param("managed", False, "true = a ROS 2 managed (lifecycle) node: starts unconfigured; configure loads and warms "

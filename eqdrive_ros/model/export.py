@@ -1,12 +1,14 @@
-"""Export the focal-proposal network of a goal-decoder EqDrive to ONNX.
+"""Export the focal inference of a goal-decoder EqDrive to ONNX.
 
-What is exported is :meth:`EqDrive.focal_proposals`: steps 1-6 without the per-mode heads
-(they only predict the neighbour slots) and the goal decoder's proposal scoring -- every
-matrix product of an inference forward. The goal selection and the completion
-(:meth:`EqDrive.focal_forecast`: a few small loops over a [B, 64, 64] cost matrix and one
-MLP) stay in torch, so an ONNX backend chooses the goals with the very code the torch
-backend runs. The graph has one dynamic axis, the batch B; agents, lanes and lane points
-are the model's sizes (the SceneBuilder pads to them).
+What is exported is :meth:`EqDrive.forward_focal`: steps 1-6 without the per-mode heads
+(they only predict the neighbour slots), the goal decoder's proposal scoring, the goal
+selection (its loops have fixed trip counts: H modes, ``goal_select_refine`` rounds) and
+the completion -- scenes in, the focal agents' H trajectories and probabilities out. One
+ONNX Runtime call then runs a whole forward without the Python interpreter between
+operators, so the node's input callbacks do not slow it down (torch's many small
+operators each take the GIL back). The graph has one dynamic axis, the batch B; agents,
+lanes and lane points are the model's sizes (the SceneBuilder pads to them); every
+inference setting is baked in (the cache key, :func:`graph_key`, covers the config).
 
 The export is ``torch.onnx.export(dynamo=True)`` (torch.export: a data-dependent Python
 branch fails the export instead of being silently baked in; ``EqDrive.branch_free``
@@ -30,8 +32,9 @@ from .eqdrive import EqDrive
 LOG = logging.getLogger(__name__)
 
 INPUT_NAMES = ("agents", "agent_mask", "lanes", "lane_mask")
-OUTPUT_NAMES = ("logits", "pos", "ctx", "vel", "heading")  # the FocalProposals fields, in order
+OUTPUT_NAMES = ("traj", "probs")  # [B, H, T_out, 2] metres (input frame), [B, H]
 OPSET = 18
+GRAPH_FORMAT = 2  # what the graph computes (1: proposals only; 2: the whole focal inference); in the cache key
 EXAMPLE_BATCH = 8  # scenes in the example input of the export (B is dynamic)
 
 
@@ -39,17 +42,15 @@ class ExportError(RuntimeError):
     """The model cannot be exported (no goal decoder, or the ONNX tooling is missing)."""
 
 
-class FocalProposalGraph(nn.Module):
-    """:meth:`EqDrive.focal_proposals` as a module returning a tuple (what ONNX exports)."""
+class FocalForecastGraph(nn.Module):
+    """:meth:`EqDrive.forward_focal` as the module ONNX exports."""
 
     def __init__(self, model: EqDrive) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor
-                ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        p = self.model.focal_proposals(agents, agent_mask, lanes, lane_mask)
-        return p.logits, p.pos, p.ctx, p.vel, p.heading
+    def forward(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor) -> tuple[Tensor, Tensor]:
+        return self.model.forward_focal(agents, agent_mask, lanes, lane_mask)
 
 
 def example_inputs(model: EqDrive, batch: int = EXAMPLE_BATCH) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -75,8 +76,10 @@ def example_inputs(model: EqDrive, batch: int = EXAMPLE_BATCH) -> tuple[Tensor, 
 
 
 def graph_key(model: EqDrive) -> str:
-    """A hex digest of what the exported graph depends on: weights, config, torch version."""
+    """A hex digest of what the exported graph depends on: the graph format, weights,
+    config, torch version."""
     h = hashlib.sha256()
+    h.update(f"format {GRAPH_FORMAT} opset {OPSET}".encode())
     h.update(repr(model.cfg).encode())
     h.update(torch.__version__.encode())
     for name, tensor in sorted(model.state_dict().items()):
@@ -86,7 +89,7 @@ def graph_key(model: EqDrive) -> str:
 
 
 def export_onnx(model: EqDrive, path: Path) -> Path:
-    """Write ``model``'s focal-proposal graph to ``path`` (atomically). Returns ``path``."""
+    """Write ``model``'s focal-inference graph to ``path`` (atomically). Returns ``path``."""
     if model.goal_decoder is None:
         raise ExportError("only goal-decoder models export to ONNX (EqDriveConfig.goal_decoder)")
     missing = [name for name in ("onnx", "onnxscript") if importlib.util.find_spec(name) is None]
@@ -103,7 +106,7 @@ def export_onnx(model: EqDrive, path: Path) -> Path:
     os.close(fd)
     try:
         with torch.no_grad():
-            program = torch.onnx.export(FocalProposalGraph(model), example_inputs(model), dynamo=True,
+            program = torch.onnx.export(FocalForecastGraph(model), example_inputs(model), dynamo=True,
                                         opset_version=OPSET, input_names=list(INPUT_NAMES),
                                         output_names=list(OUTPUT_NAMES), dynamic_shapes=({0: batch},) * 4,
                                         verbose=False)

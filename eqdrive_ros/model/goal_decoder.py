@@ -90,6 +90,18 @@ def selection_cost(dist: Tensor, radius: float, r: float) -> Tensor:
     return dist * ((1.0 - r) / radius) + miss * r if r < 1.0 else miss
 
 
+def stable_descending_order(x: Tensor) -> Tensor:
+    """x [B, n] -> the indices [B, n] that sort each row descending, ties in index order
+    (as ``sort(descending=True, stable=True)``), from an [B, n, n] rank count: exact, and
+    an operator every ONNX opset has (no stable sort there). For small n (the H modes)."""
+    n = x.shape[1]
+    idx = torch.arange(n, device=x.device)
+    xi, xj = x.unsqueeze(2), x.unsqueeze(1)  # [B, n (i), 1], [B, 1, n (j)]
+    ahead = (xj > xi) | ((xj == xi) & (idx.view(1, 1, n) < idx.view(1, n, 1)))  # j goes before i
+    rank = ahead.sum(-1)  # [B, n] each row's position, a permutation
+    return torch.empty_like(rank).scatter_(1, rank, idx.expand_as(rank))
+
+
 def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
                  refine: int = 0, r: float = 1.0, moves: int = 32) -> tuple[Tensor, Tensor]:
     """Choose ``num`` goals: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num]
@@ -157,7 +169,8 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
             masses.append((left * reach).sum(-1))
             left = left * (1.0 - reach)
         mass = torch.stack(masses, dim=-1)
-        mass, order = mass.sort(dim=-1, descending=True, stable=True)
+        order = stable_descending_order(mass)  # [B, H']
+        mass = mass.gather(1, order)
         idx = top.gather(1, J.gather(1, order))
         if idx.shape[1] < num:  # fewer proposals than modes: repeat the last
             pad = num - idx.shape[1]

@@ -405,7 +405,9 @@ class _Predictor:
 
     def _publish(self, result: CycleResult | None, now_ns: int) -> None:
         t = time.perf_counter()
-        paths, markers = encode_result(result, now_ns, self.step_ns, self.frame_id)
+        # Paths only while someone takes them (6 per agent: most of the encoding and publishing)
+        with_paths = self.paths_pub.get_subscription_count() > 0
+        paths, markers = encode_result(result, now_ns, self.step_ns, self.frame_id, with_paths=with_paths)
         serialized = time.perf_counter()
         with self._publish_lock:  # a deactivation waits for a cycle's whole output
             if not self._active:
