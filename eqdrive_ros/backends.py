@@ -35,6 +35,7 @@ BACKENDS = ("torch", "onnx")
 # torch, whose many small operators compete with the input callbacks for the GIL)
 DEFAULT_BACKEND = "onnx"
 CACHE_ENV = "XDG_CACHE_HOME"
+FALLBACK_LOG_EVERY = 100  # after the first, every this many ONNX Runtime failures are logged
 
 
 class Backend(Protocol):
@@ -97,14 +98,24 @@ class OnnxBackend:
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # idle threads sleep: the
         opts.log_severity_level = 3  # other core belongs to the tracker and the planner
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.fallbacks = 0  # batches ONNX Runtime failed on, answered by torch instead
 
     def __call__(self, agents: torch.Tensor, agent_mask: torch.Tensor, lanes: torch.Tensor,
                  lane_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if agents.shape[0] == 0:
             return _no_forecast(self.model, agents)
+        if not bool(lane_mask.any()):  # no lane candidate at all: the graph's lane rows are empty
+            return self.model.forward_focal(agents, agent_mask, lanes, lane_mask)
         feed = {"agents": _np(agents, np.float32), "agent_mask": _np(agent_mask, np.bool_),
                 "lanes": _np(lanes, np.float32), "lane_mask": _np(lane_mask, np.bool_)}
-        traj, probs = self.session.run(None, feed)
+        try:
+            traj, probs = self.session.run(None, feed)
+        except Exception as exc:  # onnxruntime raises its own Fail types; a cycle must not die of one
+            self.fallbacks += 1
+            if self.fallbacks == 1 or self.fallbacks % FALLBACK_LOG_EVERY == 0:
+                LOG.warning("ONNX Runtime failed on a batch of %d scenes (%s); torch answered it (%d so far)",
+                            agents.shape[0], str(exc).splitlines()[0][:200], self.fallbacks)
+            return self.model.forward_focal(agents, agent_mask, lanes, lane_mask)
         return torch.from_numpy(traj), torch.from_numpy(probs)
 
 

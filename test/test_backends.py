@@ -101,6 +101,25 @@ def test_onnx_matches_torch_on_real_scenes(shipped, onnx_backend: OnnxBackend) -
     assert np.abs(a.probs - b.probs).max() < PROB_TOL
 
 
+def test_scenes_without_lanes_and_failing_batches(onnx_backend: OnnxBackend, shipped) -> None:
+    """No lane candidate in the whole batch (the graph's lane rows would be empty), and a
+    batch ONNX Runtime rejects: answered, by torch, never an exception."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from bench_model import synthetic_batch
+
+    agents, agent_mask, lanes, lane_mask = synthetic_batch(shipped.cfg, 5, seed=2)[:4]
+    no_lanes = torch.zeros_like(lane_mask)
+    with torch.inference_mode():
+        _compare(TorchBackend(shipped)(agents, agent_mask, lanes, no_lanes), onnx_backend(agents, agent_mask, lanes, no_lanes))
+        before = onnx_backend.fallbacks
+        bad = agents[:, :, :-1]  # one step short: the graph refuses it
+        with pytest.raises(ValueError, match="steps"):  # torch says why, as it would without onnx
+            onnx_backend(bad, agent_mask[:, :, :-1], lanes, lane_mask)
+    assert onnx_backend.fallbacks == before + 1
+
+
 def test_empty_batch(onnx_backend: OnnxBackend, shipped) -> None:
     cfg = shipped.cfg
     empty = (torch.zeros(0, cfg.num_agents, cfg.t_in, 2), torch.zeros(0, cfg.num_agents, cfg.t_in, dtype=torch.bool),
