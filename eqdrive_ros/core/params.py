@@ -6,7 +6,6 @@ offline bag replay (which reads the same ``--params-file`` YAML without ROS).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -15,18 +14,9 @@ import yaml
 from eqdrive_ros.backends import BACKENDS, DEFAULT_BACKEND
 from eqdrive_ros.core.predictor_core import CoreConfig
 from eqdrive_ros.errors import UsageError
+from eqdrive_ros.param_spec import Param
 
 NODE_NAME = "eqdrive_predictor"
-
-
-@dataclass(frozen=True)
-class Param:
-    name: str
-    default: object
-    description: str
-    low: float | None = None
-    high: float | None = None
-    choices: tuple[str, ...] = ()  # the allowed values of a string parameter (empty: any)
 
 
 PARAMS = (

@@ -20,23 +20,21 @@ Topics:
 
 from __future__ import annotations
 
-import logging
 import math
 import sys
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import rclpy
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
 from eqdrive_ros.maps import FORMAT_AUTO, FORMAT_CHOICES, LaneSelector, LoadOptions, MapError, ServedMap, load_lane_map
+from eqdrive_ros.param_spec import Param
 from eqdrive_ros.ros.encoders import encode_line_strips
+from eqdrive_ros.ros.executable import StartupError, descriptor, run_executable
 
 NODE_NAME = "eqdrive_map_server"
 DEFAULT_CENTERLINES_TOPIC = "/eqdrive_predictor/input/centerlines"  # the predictor's input with its defaults
@@ -49,47 +47,22 @@ LANES_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durabili
 EGO_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
 
 
-@dataclass(frozen=True)
-class ServerParam:
-    name: str
-    default: object
-    description: str
-    low: float | None = None
-    high: float | None = None
-    choices: tuple[str, ...] = ()
-
-
 PARAMS = (
-    ServerParam("map_path", "", "the lane map file (required): Lanelet2 .osm/.osm.gz, Argoverse 1 "
+    Param("map_path", "", "the lane map file (required): Lanelet2 .osm/.osm.gz, Argoverse 1 "
                 "<CITY>_lane_centerlines.geojson[.gz] or *vector_map*.xml, Argoverse 2 log_map_archive_*.json"),
-    ServerParam("format", FORMAT_AUTO, f"map format: {', '.join(FORMAT_CHOICES)} (auto: from the file)",
+    Param("format", FORMAT_AUTO, f"map format: {', '.join(FORMAT_CHOICES)} (auto: from the file)",
                 choices=FORMAT_CHOICES),
-    ServerParam("frame_id", "map", "frame of the published centerlines; the ego must be in it"),
-    ServerParam("origin_lat", math.nan, "Lanelet2 maps with lat/lon only: UTM projection origin latitude (degrees); "
+    Param("frame_id", "map", "frame of the published centerlines; the ego must be in it"),
+    Param("origin_lat", math.nan, "Lanelet2 maps with lat/lon only: UTM projection origin latitude (degrees); "
                 "nodes with Autoware local_x/local_y tags use those instead"),
-    ServerParam("origin_lon", math.nan, "Lanelet2 maps with lat/lon only: UTM projection origin longitude (degrees)"),
-    ServerParam("radius_m", 200.0, "with an ego on ~/input/ego: publish the lanes within this distance of it "
+    Param("origin_lon", math.nan, "Lanelet2 maps with lat/lon only: UTM projection origin longitude (degrees)"),
+    Param("radius_m", 200.0, "with an ego on ~/input/ego: publish the lanes within this distance of it "
                 "(0 = always the whole map, no ego input)", 0.0, MAX_DISTANCE_M),
-    ServerParam("republish_m", 0.0, "republish the lanes around the ego after it moved this far from where they "
+    Param("republish_m", 0.0, "republish the lanes around the ego after it moved this far from where they "
                 "were chosen (0 = radius_m / 4)", 0.0, MAX_DISTANCE_M),
-    ServerParam("centerlines_topic", DEFAULT_CENTERLINES_TOPIC, "where the centerlines go (the predictor's "
+    Param("centerlines_topic", DEFAULT_CENTERLINES_TOPIC, "where the centerlines go (the predictor's "
                 "~/input/centerlines)"),
 )
-
-
-class StartupError(Exception):
-    """The map server cannot start (bad parameter, unreadable map); the message says why."""
-
-
-def _descriptor(p: ServerParam) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=p.description, read_only=True)
-    if isinstance(p.default, float):
-        d.type = ParameterType.PARAMETER_DOUBLE
-        if p.low is not None:
-            d.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high), step=0.0)]
-    else:
-        d.type = ParameterType.PARAMETER_STRING
-    return d
 
 
 def republish_distance(radius_m: float, republish_m: float) -> float:
@@ -103,7 +76,7 @@ class MapServerNode(Node):
         values: dict[str, object] = {}
         for p in PARAMS:
             try:
-                self.declare_parameter(p.name, p.default, _descriptor(p))
+                self.declare_parameter(p.name, p.default, descriptor(p))
             except Exception as exc:  # rclpy raises several types for bad overrides
                 hint = " (write a decimal number, e.g. 49.0)" if isinstance(p.default, float) else ""
                 raise StartupError(f"parameter {p.name}: {exc}{hint}") from None
@@ -175,23 +148,7 @@ class MapServerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of the ``map_server`` executable. Exit 0 on SIGINT, 1 on start-up errors."""
-    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = None
-    try:
-        node = MapServerNode()
-        rclpy.spin(node)
-    except StartupError as exc:
-        print(f"[FATAL] [{NODE_NAME}]: {exc}", file=sys.stderr)
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    return run_executable(NODE_NAME, MapServerNode, rclpy.spin, args)
 
 
 if __name__ == "__main__":

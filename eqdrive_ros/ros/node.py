@@ -24,7 +24,6 @@ start-up in its configure / activate transitions (docs/node.md, "Managed (lifecy
 from __future__ import annotations
 
 import gc
-import logging
 import math
 import sys
 import threading
@@ -40,9 +39,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.srv import ChangeState
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -50,7 +47,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.task import Future
 from visualization_msgs.msg import MarkerArray
 
-from eqdrive_ros.core.params import NODE_NAME, PARAMS, Param, check_model, core_config, validate
+from eqdrive_ros.core.params import NODE_NAME, PARAMS, check_model, core_config, validate
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.core.cycle_worker import CycleWorker
 from eqdrive_ros.core.forecast_kinds import PRIORITY_RECENT
@@ -61,6 +58,7 @@ from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
 from eqdrive_ros.resources import default_model_path
 from eqdrive_ros.ros.encoders import encode_result
+from eqdrive_ros.ros.executable import StartupError, descriptor, run_executable
 from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
 from eqdrive_ros.ros.drain import drain
 from eqdrive_ros.ros.inputs import apply_centerlines
@@ -92,27 +90,6 @@ def paths_qos(modes: int, agents_per_cycle: int) -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
-class StartupError(Exception):
-    """The node cannot start or configure (bad parameter, missing model); the message says why."""
-
-
-def _descriptor(p: Param) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=p.description, read_only=True)
-    if isinstance(p.default, bool):
-        d.type = ParameterType.PARAMETER_BOOL
-    elif isinstance(p.default, int):
-        d.type = ParameterType.PARAMETER_INTEGER
-        if p.low is not None:
-            d.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=1)]
-    elif isinstance(p.default, float):
-        d.type = ParameterType.PARAMETER_DOUBLE
-        if p.low is not None:
-            d.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high), step=0.0)]
-    else:
-        d.type = ParameterType.PARAMETER_STRING
-    return d
-
-
 class _Predictor:
     """The predictor itself, shared by :class:`PredictorNode` (a plain node: everything at
     construction) and :class:`ManagedPredictorNode` (a lifecycle node: the same steps in its
@@ -140,7 +117,7 @@ class _Predictor:
         for p in PARAMS:
             if not self.has_parameter(p.name):
                 try:
-                    self.declare_parameter(p.name, p.default, _descriptor(p))
+                    self.declare_parameter(p.name, p.default, descriptor(p))
                 except Exception as exc:  # rclpy raises several types for bad overrides
                     error = error or f"parameter {p.name}: {exc}"
                     continue
@@ -596,35 +573,24 @@ def managed_requested(context: Context | None = None) -> bool:
                  parameter_overrides=[Parameter("start_type_description_service", value=False),
                                       Parameter("use_sim_time", value=False)])
     try:
-        return bool(probe.declare_parameter(p.name, p.default, _descriptor(p)).value)
+        return bool(probe.declare_parameter(p.name, p.default, descriptor(p)).value)
     except Exception as exc:
         raise StartupError(f"parameter {p.name}: {exc}") from None
     finally:
         probe.destroy_node()
 
 
+def _spin_predictor(node: "PredictorNode | ManagedPredictorNode") -> None:
+    rclpy.spin_until_future_complete(node, node.finished)  # the plain node's never completes: spin
+    if node.finished.done():  # shut down by its lifecycle: let the ChangeState reply reach the caller
+        rclpy.spin_until_future_complete(node, Future(), timeout_sec=SHUTDOWN_LINGER_S)
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point of the ``predictor`` executable. Exit 0 on SIGINT and after the lifecycle
     shutdown transition (``managed:=true``), 1 on start-up errors."""
-    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = None
-    try:
-        node = ManagedPredictorNode() if managed_requested() else PredictorNode()
-        rclpy.spin_until_future_complete(node, node.finished)  # the plain node's never completes: spin
-        if node.finished.done():  # shut down by its lifecycle: let the ChangeState reply reach the caller
-            rclpy.spin_until_future_complete(node, Future(), timeout_sec=SHUTDOWN_LINGER_S)
-    except StartupError as exc:
-        print(f"[FATAL] [{NODE_NAME}]: {exc}", file=sys.stderr)
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    return run_executable(NODE_NAME, lambda: ManagedPredictorNode() if managed_requested() else PredictorNode(),
+                          _spin_predictor, args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,64 @@
+"""What the package's ROS executables share: read-only parameter descriptors from a
+:class:`~eqdrive_ros.param_spec.Param` table, the start-up error, and ``main``'s
+init / spin / clean exit (0 on SIGINT, 1 with one ``[FATAL]`` line on a start-up error)."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Callable, TypeVar
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from eqdrive_ros.param_spec import Param
+
+LOG_FORMAT = "[%(levelname)s] [%(name)s]: %(message)s"
+N = TypeVar("N", bound=Node)
+
+
+class StartupError(Exception):
+    """The node cannot start or configure (bad parameter, missing model or map); the message says why."""
+
+
+def descriptor(p: Param) -> ParameterDescriptor:
+    """A read-only descriptor of ``p``: its type from the default, its range if any."""
+    d = ParameterDescriptor(description=p.description, read_only=True)
+    if isinstance(p.default, bool):
+        d.type = ParameterType.PARAMETER_BOOL
+    elif isinstance(p.default, int):
+        d.type = ParameterType.PARAMETER_INTEGER
+        if p.low is not None:
+            d.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=1)]
+    elif isinstance(p.default, float):
+        d.type = ParameterType.PARAMETER_DOUBLE
+        if p.low is not None:
+            d.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high), step=0.0)]
+    else:
+        d.type = ParameterType.PARAMETER_STRING
+    return d
+
+
+def run_executable(node_name: str, make_node: Callable[[], N], spin: Callable[[N], None],
+                   args: list[str] | None = None) -> int:
+    """``rclpy.init``, ``make_node()``, ``spin(node)``, then a clean shutdown. Returns the
+    exit code: 0 after SIGINT or the spin's end, 1 (one line on stderr) on StartupError."""
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    try:
+        node = make_node()
+        spin(node)
+    except StartupError as exc:
+        print(f"[FATAL] [{node_name}]: {exc}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
