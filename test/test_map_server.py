@@ -179,22 +179,31 @@ def test_ego_radius_and_republish(tmp_path: Path) -> None:
         assert harness.spin_until(lambda: bool(lanes.raw) and ego.get_subscription_count() > 0, 30.0), server.output()
         assert len(lanes.markers()) == 1 + len(served.lanes)  # no ego yet: the whole map
         a = served.lanes[0].xy[0]
-        ego.publish(_odometry(time.time_ns(), *a, child="base_link"))
-        assert harness.spin_until(lambda: len(lanes.raw) >= 2, 10.0), server.output()
+
+        def publish_until(xy: np.ndarray, done, timeout_s: float = 10.0, frame: str = "map") -> bool:
+            """The ego input is best effort: send again (the same pose) until ``done()``."""
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                ego.publish(_odometry(time.time_ns(), *xy, child="base_link", frame=frame))
+                if harness.spin_until(done, 0.3):
+                    return True
+            return False
+
+        assert publish_until(a, lambda: len(lanes.raw) >= 2), server.output()
         near_a = [served.lanes[i].lane_id for i in selector.within(*a, radius)]
         assert 0 < len(near_a) < len(served.lanes)
         assert list(_lanes_of(lanes.markers())) == near_a
         # Moved less than republish_m: nothing new; in another frame: dropped.
         heading = served.lanes[0].xy[-1] - a
         heading /= np.hypot(*heading)
-        ego.publish(_odometry(time.time_ns(), *(a + 10.0 * heading), child="base_link"))
-        ego.publish(_odometry(time.time_ns(), *(a + 90.0 * heading), child="base_link", frame="odom"))
-        harness.spin_for(1.5)
+        for _ in range(3):  # best effort: a few times each
+            ego.publish(_odometry(time.time_ns(), *(a + 10.0 * heading), child="base_link"))
+            ego.publish(_odometry(time.time_ns(), *(a + 90.0 * heading), child="base_link", frame="odom"))
+            harness.spin_for(0.5)
         assert len(lanes.raw) == 2
         # Moved farther than republish_m: the lanes around the new position replace the old.
         b = a + 60.0 * heading
-        ego.publish(_odometry(time.time_ns(), *b, child="base_link"))
-        assert harness.spin_until(lambda: len(lanes.raw) >= 3, 10.0), server.output()
+        assert publish_until(b, lambda: len(lanes.raw) >= 3), server.output()
         near_b = [served.lanes[i].lane_id for i in selector.within(*b, radius)]
         assert near_b != near_a and list(_lanes_of(lanes.markers())) == near_b
         # A late joiner gets the newest set (transient_local).
