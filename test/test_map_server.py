@@ -287,8 +287,11 @@ def test_argoverse1_map_server_gives_the_bags_lanes_and_predictions(scene_file: 
         ego = harness.node.create_publisher(Odometry, f"/av1_test{EGO}", RELIABLE)
         assert harness.spin_until(lambda: bool(lanes.raw) and ego.get_subscription_count() > 0, 60.0), server.output()
         whole = len(lanes.markers()) - 1
-        ego.publish(_odometry(info.observation_end_ns, *ego_xy, child="base_link"))
-        assert harness.spin_until(lambda: len(lanes.markers()) - 1 < whole, 20.0), server.output()
+        deadline = time.monotonic() + 20.0
+        while not (len(lanes.markers()) - 1 < whole) and time.monotonic() < deadline:  # best effort: resend
+            ego.publish(_odometry(info.observation_end_ns, *ego_xy, child="base_link"))
+            harness.spin_until(lambda: len(lanes.markers()) - 1 < whole, 0.5)
+        assert len(lanes.markers()) - 1 < whole, server.output()
         server_raw = lanes.raw[-1]
     finally:
         harness.close()
