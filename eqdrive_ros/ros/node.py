@@ -40,6 +40,7 @@ from lifecycle_msgs.srv import ChangeState
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -78,6 +79,7 @@ TIMER_QUIET = 1.5  # the timer stands by while input-triggered cycles came withi
 WARM_UP_AGENTS = 128  # the start-up cycle's scene size at most (max_agents if smaller)
 PATHS_HISTORY_CYCLES = 4  # cycles of Paths the writer keeps for a reader that lags behind
 SHUTDOWN_LINGER_S = 0.5  # after the lifecycle shutdown: keep answering so the reply gets out
+SPIN_SLICE_S = 0.25  # the executor's wait between checks of the lifecycle shutdown
 
 
 def paths_qos(modes: int, agents_per_cycle: int) -> QoSProfile:
@@ -581,9 +583,17 @@ def managed_requested(context: Context | None = None) -> bool:
 
 
 def _spin_predictor(node: "PredictorNode | ManagedPredictorNode") -> None:
-    rclpy.spin_until_future_complete(node, node.finished)  # the plain node's never completes: spin
-    if node.finished.done():  # shut down by its lifecycle: let the ChangeState reply reach the caller
-        rclpy.spin_until_future_complete(node, Future(), timeout_sec=SHUTDOWN_LINGER_S)
+    """Spin until SIGINT or, for the managed node, the lifecycle shutdown (then a little
+    longer, so the ChangeState reply gets out). Not ``spin_until_future_complete`` on a
+    future that never completes: it adds a done-callback to it on every wake-up (the plain
+    node's memory grew 0.3 MB a minute that way)."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    while rclpy.ok() and not node.finished.done():
+        executor.spin_once(timeout_sec=SPIN_SLICE_S)
+    deadline = time.monotonic() + SHUTDOWN_LINGER_S
+    while node.finished.done() and rclpy.ok() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=SPIN_SLICE_S / 5)
 
 
 def main(args: list[str] | None = None) -> int:
