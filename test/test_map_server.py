@@ -85,6 +85,17 @@ def _odometry(t_ns: int, x: float, y: float, child: str, frame: str = "map") -> 
     return m
 
 
+def _send_ego_until(harness: RosHarness, ego, xy: np.ndarray, done, timeout_s: float = 10.0,
+                    stamp_ns: int | None = None) -> bool:
+    """The map server's ego input is best effort: send the same pose again until ``done()``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ego.publish(_odometry(time.time_ns() if stamp_ns is None else stamp_ns, *xy, child="base_link"))
+        if harness.spin_until(done, 0.3):
+            return True
+    return False
+
+
 def test_executable_is_in_the_ament_lib_dir() -> None:
     assert os.access(MAP_SERVER, os.X_OK), "pip/dev install must provide <prefix>/lib/eqdrive_ros/map_server"
 
@@ -179,17 +190,7 @@ def test_ego_radius_and_republish(tmp_path: Path) -> None:
         assert harness.spin_until(lambda: bool(lanes.raw) and ego.get_subscription_count() > 0, 30.0), server.output()
         assert len(lanes.markers()) == 1 + len(served.lanes)  # no ego yet: the whole map
         a = served.lanes[0].xy[0]
-
-        def publish_until(xy: np.ndarray, done, timeout_s: float = 10.0, frame: str = "map") -> bool:
-            """The ego input is best effort: send again (the same pose) until ``done()``."""
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                ego.publish(_odometry(time.time_ns(), *xy, child="base_link", frame=frame))
-                if harness.spin_until(done, 0.3):
-                    return True
-            return False
-
-        assert publish_until(a, lambda: len(lanes.raw) >= 2), server.output()
+        assert _send_ego_until(harness, ego, a, lambda: len(lanes.raw) >= 2), server.output()
         near_a = [served.lanes[i].lane_id for i in selector.within(*a, radius)]
         assert 0 < len(near_a) < len(served.lanes)
         assert list(_lanes_of(lanes.markers())) == near_a
@@ -203,7 +204,7 @@ def test_ego_radius_and_republish(tmp_path: Path) -> None:
         assert len(lanes.raw) == 2
         # Moved farther than republish_m: the lanes around the new position replace the old.
         b = a + 60.0 * heading
-        assert publish_until(b, lambda: len(lanes.raw) >= 3), server.output()
+        assert _send_ego_until(harness, ego, b, lambda: len(lanes.raw) >= 3), server.output()
         near_b = [served.lanes[i].lane_id for i in selector.within(*b, radius)]
         assert near_b != near_a and list(_lanes_of(lanes.markers())) == near_b
         # A late joiner gets the newest set (transient_local).
@@ -287,11 +288,8 @@ def test_argoverse1_map_server_gives_the_bags_lanes_and_predictions(scene_file: 
         ego = harness.node.create_publisher(Odometry, f"/av1_test{EGO}", RELIABLE)
         assert harness.spin_until(lambda: bool(lanes.raw) and ego.get_subscription_count() > 0, 60.0), server.output()
         whole = len(lanes.markers()) - 1
-        deadline = time.monotonic() + 20.0
-        while not (len(lanes.markers()) - 1 < whole) and time.monotonic() < deadline:  # best effort: resend
-            ego.publish(_odometry(info.observation_end_ns, *ego_xy, child="base_link"))
-            harness.spin_until(lambda: len(lanes.markers()) - 1 < whole, 0.5)
-        assert len(lanes.markers()) - 1 < whole, server.output()
+        assert _send_ego_until(harness, ego, ego_xy, lambda: len(lanes.markers()) - 1 < whole, 20.0,
+                               stamp_ns=info.observation_end_ns), server.output()
         server_raw = lanes.raw[-1]
     finally:
         harness.close()
