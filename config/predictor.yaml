@@ -12,8 +12,9 @@
     track_timeout_s: 2.0         # forget tracks unseen this long [0.1, 60]
     max_tracks: 512              # bounded memory: more ids evict the least recently seen
     max_agents: 128              # agents predicted by the model per cycle (nearest the ego first, else most recently
-                                 # seen); the rest get a constant-velocity forecast marked "cv"
+                                 # seen); the rest get a recent model forecast marked "prev" or constant velocity "cv"
     cycle_budget_ms: 0.0         # 0 = off; > 0: fewer agents by the model if their measured cost exceeds it [0, 1000]
+    reuse_max_age_s: 0.5         # over the cap: half the model's slots rotate; left out = model forecast <= this old ("prev")
     lane_search_radius_m: 20.0   # lanes farther than this from an agent are never its candidates
     input_settle_ms: 20.0        # longest wait for a step's burst (until every track of the previous step reported)
     cycle_on_input: true         # predict a step as soon as its burst is complete (else: at the next timer tick)

@@ -9,8 +9,9 @@ Example (in a planner node)::
         pred = decode_predictions(raw)
         # pred.track_ids [A], pred.xy [A, H, 31, 2] (map frame, poses[0] = now),
         # pred.probs [A, H] (rank 0 = most likely), pred.stamp_ns (prediction time t0),
-        # pred.kinds [A]: "model", or "cv" for an agent the node had no room for in the
-        # cycle (a constant-velocity forecast in every mode, probability 1 on rank 0)
+        # pred.kinds [A]: "model"; for an agent the node had no room for in the cycle
+        # "prev" (its model forecast of a recent cycle, re-based to now) or "cv" (a
+        # constant-velocity forecast in every mode, probability 1 on rank 0)
         for i, tid in enumerate(pred.track_ids):
             best = pred.xy[i, 0]          # the most likely 3 s future of agent tid
 
@@ -30,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from eqdrive_ros.core.forecast_kinds import CV, MODEL
+from eqdrive_ros.core.forecast_kinds import KINDS, MODEL
 from eqdrive_ros.ros.decoders import DecodeError, MarkerFields, decode_marker_array
 
 MARKER_ADD = 0
@@ -49,8 +50,9 @@ class Predictions:
     track_ids: list[str]  # [A]
     xy: np.ndarray  # [A, H, P, 2] float64
     probs: np.ndarray  # [A, H]
-    # [A] "model" (the network) or "cv" (the cheap constant-velocity forecast of an agent
-    # the node had no room for in the cycle: all modes alike, probability 1 on rank 0)
+    # [A] "model" (the network, this cycle), "prev" (an agent the node had no room for in
+    # the cycle: its model forecast of a recent cycle, re-based to t0) or "cv" (the cheap
+    # constant-velocity forecast of such an agent: all modes alike, probability 1 on rank 0)
     kinds: list[str] = field(default_factory=list)
 
     def __len__(self) -> int:
@@ -71,10 +73,11 @@ def _fields(m: Any) -> MarkerFields:
 
 def parse_marker_text(text: str) -> tuple[float, str]:
     """A prediction marker's text -> (probability, kind): "0.123400" is a model forecast,
-    "1.000000 cv" a constant-velocity one (see ``eqdrive_ros.ros.encoders.marker_text``)."""
+    "0.123400 prev" a re-based recent one, "1.000000 cv" a constant-velocity one (see
+    ``eqdrive_ros.ros.encoders.marker_text``)."""
     value, _, suffix = text.strip().partition(" ")
-    kind = {"": MODEL, CV: CV}.get(suffix.strip())
-    if kind is None:
+    kind = suffix.strip() or MODEL
+    if kind not in KINDS:
         raise ValueError(f"unknown forecast kind {suffix.strip()!r}")
     return float(value), kind
 

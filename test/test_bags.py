@@ -432,11 +432,13 @@ def test_offline_replay_takes_an_ego_topic_if_the_bag_has_one(tmp_path: Path) ->
                 (msg,) = encode_odometry_track(np.array([t]), "map", f"car{car}", xy, np.zeros(1), np.ones(1))
                 w.write(TRACKS, t, msg)
             w.write(CLOCK, t, encode_clock(t))
-    core = PredictorCore(Forecaster.from_checkpoint(default_model_path()), CoreConfig(max_agents=2))
+    # no rotation (reuse_max_age_s 0): the model's two slots are the two nearest every cycle
+    core = PredictorCore(Forecaster.from_checkpoint(default_model_path()), CoreConfig(max_agents=2, reuse_max_age_s=0.0))
     with SceneBag(bag) as b, BagWriter(out, [PREDICTIONS], recording=True) as rec:
         stats = replay_offline(b, core, rec, progress=False)
     assert stats.cycles == 5 and stats.dropped == {"malformed": 5}
     assert stats.predicted_agents == 4 * 2 and stats.cheap_agents == 4 * 2  # from the 2nd step on
+    assert stats.reused_agents == 0
     with SceneBag(out) as b:
         last = decode_predictions([raw for _, _, raw in b.messages([PREDICTIONS])][-1])
     model = {tid for tid, kind in zip(last.track_ids, last.kinds) if kind == "model"}

@@ -5,6 +5,7 @@ test_model_behaviour.py."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -108,13 +109,25 @@ def test_goal_loss_terms() -> None:
     pos = anchor.clone()
     pos[0, 1] += torch.tensor([0.0, 0.5]) / s  # refined 0.5 m off the endpoint
     teacher = target + torch.tensor([0.0, 0.3]) / s  # 0.3 m off at every step
-    ce, off, teach = goal_terms(GoalOutput(logits, anchor, pos, valid, teacher, target), torch.ones(1), cfg)
-    assert ce.item() == pytest.approx(-math.log(math.e / (1 + math.e)), rel=1e-5)
-    assert off.item() == pytest.approx(0.5, rel=1e-4)
-    assert teach.item() == pytest.approx(0.3, rel=1e-4)
+    terms = goal_terms(GoalOutput(logits, anchor, pos, valid, teacher, target), torch.ones(1), cfg)
+    assert terms.ce.item() == pytest.approx(-math.log(math.e / (1 + math.e)), rel=1e-5)
+    assert terms.offset.item() == pytest.approx(0.5, rel=1e-4)
+    assert terms.teacher.item() == pytest.approx(0.3, rel=1e-4)
+    # both valid refined proposals lie within 2 m of the endpoint (1.0 and 0.5 m): all the mass hits
+    assert terms.hit.item() == pytest.approx(0.0, abs=1e-6)
+    # only proposal 0 hits within 1.1 m: -log p_0
+    far = pos.clone()
+    far[0, 1] += torch.tensor([0.0, 2.0]) / s  # proposal 1 refined 2.5 m off
+    hit1 = goal_terms(GoalOutput(logits, anchor, far, valid, teacher, target), torch.ones(1),
+                      EqDriveConfig(goal_decoder=True, goal_hit_radius_m=1.1)).hit
+    assert hit1.item() == pytest.approx(-math.log(1 / (1 + math.e)), rel=1e-5)
+    # no refined proposal hits: the scene adds nothing (no log of zero)
+    none = goal_terms(GoalOutput(logits, anchor, far, valid, teacher, target), torch.ones(1),
+                      EqDriveConfig(goal_decoder=True, goal_hit_radius_m=0.5)).hit
+    assert none.item() == 0.0
     # an unsupervised scene contributes nothing
-    ce0, off0, teach0 = goal_terms(GoalOutput(logits, anchor, pos, valid, teacher, target), torch.zeros(1), cfg)
-    assert ce0.item() == off0.item() == teach0.item() == 0.0
+    zero = goal_terms(GoalOutput(logits, anchor, pos, valid, teacher, target), torch.zeros(1), cfg)
+    assert zero.ce.item() == zero.offset.item() == zero.teacher.item() == zero.hit.item() == 0.0
     with pytest.raises(ValueError, match="true future"):
         goal_terms(GoalOutput(logits, anchor, pos, valid), torch.ones(1), cfg)
 
@@ -164,6 +177,23 @@ def test_goal_decoder_needs_the_map_and_the_future_in_training() -> None:
     parts.total.backward()
     assert torch.isfinite(parts.total)
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_the_hit_term_joins_the_loss_with_finite_gradients() -> None:
+    torch.manual_seed(3)
+    model = make_model(torch.float32, goal_decoder=True)
+    agents, mask, lanes, lane_mask, future, fmask = synthetic_batch(n=4)
+    model.train()
+    out = model(agents, mask, lanes, lane_mask, focal_future=future[:, 0])
+    base = eqdrive_loss(out, future, fmask, 0.5, cfg=model.cfg)
+    cfg = dataclasses.replace(model.cfg, goal_hit_weight=2.0)
+    with_hit = eqdrive_loss(out, future, fmask, 0.5, cfg=cfg)
+    hit = goal_terms(out.goal, fmask[:, 0].all(-1).float(), cfg).hit
+    assert hit.item() > 0.0  # random scores put much of their mass off the truth
+    assert with_hit.cls.item() == pytest.approx(base.cls.item() + 0.5 * 2.0 * hit.item(), rel=1e-5)
+    with_hit.total.backward()
+    grads = [p.grad for p in model.goal_decoder.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
 
 
 def test_goal_decoder_overfits_a_small_batch() -> None:

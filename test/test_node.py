@@ -405,7 +405,8 @@ def test_shipped_params_file_and_latched_lanes_for_a_late_node(tiny_model: Path,
 
 
 def test_more_agents_than_max_agents_are_capped_and_said_so(tiny_model: Path, tmp_path: Path) -> None:
-    with node_in_namespace("capped", tiny_model, tmp_path / "capped.log", "max_agents:=2") as (_, client):
+    with node_in_namespace("capped", tiny_model, tmp_path / "capped.log", "max_agents:=2",
+                           "reuse_max_age_s:=0.0") as (_, client):
         client.wait_connected()
         t0 = client.send_history(_now_ns(), {f"car{i}": (100.0 * i, 0.0, 5.0, 0.0) for i in range(4)})
         assert client.h.spin_until(lambda: any(decode_predictions(p).stamp_ns == t0 for p in client.predictions),
@@ -423,10 +424,12 @@ def test_more_agents_than_max_agents_are_capped_and_said_so(tiny_model: Path, tm
 
 
 def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp_path: Path) -> None:
-    """max_agents 3, 6 agents: the 3 nearest a published ego get the model's forecast, the
-    other 3 (the most recently seen, which the model would take without an ego) arrive
-    with the constant-velocity forecast, marked "cv" in the marker text."""
-    with node_in_namespace("ego", tiny_model, tmp_path / "ego.log", "max_agents:=3") as (proc, client):
+    """max_agents 3, 6 agents, no rotation (reuse_max_age_s 0): the 3 nearest a published
+    ego get the model's forecast, the other 3 (the most recently seen, which the model would
+    take without an ego) arrive with the constant-velocity forecast, marked "cv" in the
+    marker text."""
+    with node_in_namespace("ego", tiny_model, tmp_path / "ego.log", "max_agents:=3",
+                           "reuse_max_age_s:=0.0") as (proc, client):
         client.wait_connected()
         assert client.h.spin_until(lambda: client.ego.get_subscription_count() > 0, START_TIMEOUT)
         cars = {f"car{i}": (60.0 * i, 0.0, 5.0, 0.0) for i in range(6)}  # car5 reports last each step
@@ -472,4 +475,54 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
         status = client.diagnostics[-1].status[0]
         assert status.level == DiagnosticStatus.WARN and "constant-velocity" in status.message
         assert "nearest the ego" in status.message
+        assert proc.alive()
+
+
+def test_over_the_cap_the_slots_rotate_and_left_out_agents_get_their_recent_forecast(
+        tiny_model: Path, tmp_path: Path) -> None:
+    """The default (reuse_max_age_s 0.5), max_agents 3, 6 agents and an ego beside car0:
+    2 slots stay with the nearest (car0, car1), the third rotates through the others, and
+    an agent left out of a cycle gets its model forecast of a recent cycle, re-based to t0
+    and marked "prev" in the marker text; /diagnostics counts them."""
+    with node_in_namespace("rotate", tiny_model, tmp_path / "rotate.log", "max_agents:=3") as (proc, client):
+        client.wait_connected()
+        assert client.h.spin_until(lambda: client.ego.get_subscription_count() > 0, START_TIMEOUT)
+        cars = {f"car{i}": (60.0 * i, 0.0, 5.0, 0.0) for i in range(6)}
+        now, steps = _now_ns(), 20
+        for k in range(steps):
+            t = now - (steps - 1 - k) * NS // 10
+            client.send_ego(t, -10.0, 0.0)
+            for tid, (x0, y0, vx, vy) in cars.items():
+                dt = (k - steps + 1) * 0.1
+                client.send(tid, t, x0 + vx * dt, y0 + vy * dt)
+            client.h.spin_for(0.02)
+        t0 = now
+
+        def at_t0() -> list:
+            return [m for m in client.predictions if decode_predictions(m).stamp_ns == t0]
+
+        assert client.h.spin_until(lambda: bool(at_t0()), 10.0), proc.output()
+        msg = at_t0()[-1]
+        pred = decode_predictions(msg)
+        kinds = dict(zip(pred.track_ids, pred.kinds))
+        assert kinds["car0"] == kinds["car1"] == "model", kinds
+        others = [kinds[f"car{i}"] for i in range(2, 6)]
+        assert others.count("model") == 1 and set(others) <= {"model", "prev", "cv"}, kinds
+        assert "prev" in others, kinds  # the rotation has come round by the last of 20 steps
+        reused = next(tid for tid, k in kinds.items() if k == "prev")
+        texts = {(m.ns, m.id): m.text for m in msg.markers[1:]}
+        assert texts[(reused, 0)].endswith(" prev") and float(texts[(reused, 0)].split()[0]) > 0
+        i = pred.track_ids.index(reused)
+        x_now = cars[reused][0]  # where the agent is at t0: every mode starts there
+        np.testing.assert_allclose(pred.xy[i, :, 0], np.tile([x_now, 0.0], (6, 1)), atol=1e-3)
+        assert np.isclose(pred.probs[i].sum(), 1.0, atol=1e-4)
+
+        def reported() -> bool:
+            d = client.last_diagnostics()
+            return int(d.get("reused_forecasts", "0")) > 0 and d.get("ego") == "known"
+
+        assert client.h.spin_until(reported, 5.0), client.last_diagnostics()
+        d = client.last_diagnostics()
+        assert d["reuse_max_age_s"] == "0.5" and int(d["reused_agents_last_cycle"]) >= 1
+        assert "recent model forecast (prev)" in client.diagnostics[-1].status[0].message
         assert proc.alive()

@@ -330,3 +330,118 @@ def test_cv_forecasts_survive_the_cdr_round_trip(core: PredictorCore) -> None:
     texts = {(m.ns, m.id): m.text for m in decode_marker_array(raw)[1:]}
     assert texts[("a3", 0)] == "1.000000 cv" and texts[("a3", 5)] == "0.000000 cv"
     assert texts[("a0", 0)] == f"{result.probs[0, 0]:.6f}"  # model forecasts: the probability alone
+
+
+# --- over the cap: rotation and recent model forecasts ("prev") -----------------------------
+
+def test_rebase_drops_the_elapsed_steps_extends_and_starts_at_the_agent() -> None:
+    from eqdrive_ros.core.forecast_reuse import ModelForecast, rebase
+
+    step = NS // 10
+    k = np.arange(31, dtype=np.float64)
+    xy = np.stack([np.stack([2.0 * k, 0.5 * h * k], axis=1) for h in range(6)])  # [6, 31, 2]: 2 m/step, fan
+    f = ModelForecast(T0, xy, np.full(6, 1 / 6))
+    np.testing.assert_allclose(rebase(f, T0, step, xy[0, 0]), xy)  # the same cycle: unchanged
+    out = rebase(f, T0 + 2 * step, step, np.array([4.5, 0.25]))
+    assert out.shape == xy.shape
+    np.testing.assert_allclose(out[:, 0], np.broadcast_to([4.5, 0.25], (6, 2)))  # starts at the agent
+    # every mode keeps its own motion: poses 2 .. 30 of the old forecast, then 2 more at its last velocity
+    steps = out - out[:, :1]
+    np.testing.assert_allclose(steps[:, :29], xy[:, 2:] - xy[:, 2:3], atol=1e-12)
+    np.testing.assert_allclose(steps[:, 30] - steps[:, 29], xy[:, 30] - xy[:, 29], atol=1e-12)
+    np.testing.assert_allclose(steps[:, 29] - steps[:, 28], xy[:, 30] - xy[:, 29], atol=1e-12)
+    with pytest.raises(ValueError, match="earlier"):
+        rebase(f, T0 - step, step, xy[0, 0])
+
+
+def _rotation_core(reuse_s: float) -> PredictorCore:
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    return PredictorCore(Forecaster(model), CoreConfig(max_agents=3, reuse_max_age_s=reuse_s))
+
+
+def _kinds(result) -> dict[str, str]:
+    return dict(zip(result.track_ids, result.kinds))
+
+
+def test_over_the_cap_half_the_slots_rotate_and_the_rest_reuse_recent_forecasts() -> None:
+    """5 agents, 3 slots, ego at the origin (a0 nearest): 2 slots (ceil 3/2) always go to
+    the nearest a0, a1; the third rotates through a2, a3, a4 (never predicted first, then the
+    oldest forecast); a left-out agent with a model forecast gets it back, re-based ("prev")."""
+    core = _rotation_core(0.5)
+    t0 = _feed(core, 5, steps=24)
+    step = NS // 10
+    seen = []
+    for c, t in enumerate(range(t0 - 3 * step, t0 + 1, step)):
+        core.on_ego(t, 0.0, 0.0, "map")
+        result = core.step(t)
+        kinds = _kinds(result)
+        assert kinds["a0"] == kinds["a1"] == "model"
+        rotating = [tid for tid in ("a2", "a3", "a4") if kinds[tid] == "model"]
+        assert len(rotating) == 1
+        seen.append(rotating[0])
+        pos = _positions(core, t)
+        for i, tid in enumerate(result.track_ids):
+            assert np.isfinite(result.xy[i]).all()
+            np.testing.assert_allclose(result.xy[i, :, 0], np.broadcast_to(pos[tid], (6, 2)), atol=1e-9)
+        if c == 0:
+            assert [kinds[a] for a in ("a3", "a4")] == ["cv", "cv"]  # nothing to reuse yet
+        if c == 1:
+            assert (kinds["a2"], kinds["a4"]) == ("prev", "cv")
+        if c >= 2:
+            assert sorted(kinds.values()) == ["model"] * 3 + ["prev"] * 2
+    assert seen == ["a2", "a3", "a4", "a2"]  # round robin: the oldest forecast goes next
+    assert result.kinds == ["model"] * 3 + ["prev"] * 2  # model first, then prev, then cv
+    assert result.reused_agents == 2 and core.reused_forecasts == 1 + 2 + 2
+    assert result.track_ids[:3] == ["a0", "a1", "a2"]
+
+
+def test_a_reused_forecast_is_the_agents_own_previous_one_moved_on() -> None:
+    core = _rotation_core(0.5)
+    t0 = _feed(core, 5, steps=22)
+    step = NS // 10
+    core.on_ego(t0 - step, 0.0, 0.0, "map")
+    first = core.step(t0 - step)  # a2 by the model
+    i = first.track_ids.index("a2")
+    core.on_ego(t0, 0.0, 0.0, "map")
+    second = core.step(t0)  # a2 left out: its forecast of one step before, re-based
+    j = second.track_ids.index("a2")
+    assert (first.kinds[i], second.kinds[j]) == ("model", "prev")
+    np.testing.assert_array_equal(second.probs[j], first.probs[i])
+    old = first.xy[i]  # [6, 31, 2]
+    moved = old[:, 1:] - old[:, 1:2]  # relative to the pose the old forecast had for t0
+    np.testing.assert_allclose(second.xy[j, :, :30] - second.xy[j, :, :1], moved, atol=1e-9)
+
+
+def test_forecasts_older_than_the_limit_are_not_reused() -> None:
+    """reuse_max_age_s 0.1: only forecasts of the previous cycle come back; an agent whose
+    turn came two cycles ago gets constant velocity."""
+    core = _rotation_core(0.1)
+    t0 = _feed(core, 5, steps=23)
+    step = NS // 10
+    for t in range(t0 - 2 * step, t0 + 1, step):
+        core.on_ego(t, 0.0, 0.0, "map")
+        result = core.step(t)
+    kinds = _kinds(result)  # third cycle: a4 by the model, a3 one cycle old, a2 two cycles old
+    assert (kinds["a4"], kinds["a3"], kinds["a2"]) == ("model", "prev", "cv")
+
+
+def test_reuse_off_keeps_the_nearest_every_cycle() -> None:
+    core = _rotation_core(0.0)
+    t0 = _feed(core, 5, steps=22)
+    step = NS // 10
+    for t in (t0 - step, t0):
+        core.on_ego(t, 0.0, 0.0, "map")
+        result = core.step(t)
+        assert result.kinds == ["model"] * 3 + ["cv"] * 2
+        assert result.track_ids[:3] == ["a0", "a1", "a2"]
+    assert core.reused_forecasts == 0
+
+
+def test_a_clock_reset_forgets_the_forecasts() -> None:
+    core = _rotation_core(0.5)
+    t0 = _feed(core, 5)
+    core.on_ego(t0, 0.0, 0.0, "map")
+    core.step(t0)
+    core.step(T0 - 60 * NS)
+    assert core.clock_resets == 1 and not core._forecasts

@@ -106,9 +106,9 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     took = time.perf_counter() - t0
     print(f"replayed {stats.messages:,} messages of {stats.scenes} scenes offline: {stats.cycles} cycles, "
           f"{stats.predicted_agents:,} agent predictions in {took:.1f} s; recorded into {record}")
-    if stats.cheap_agents:
-        print(f"{stats.cheap_agents:,} agent forecasts were constant velocity (more agents than max_agents / "
-              "cycle_budget_ms allow; marked 'cv')")
+    if stats.reused_agents or stats.cheap_agents:
+        print(f"more agents than max_agents / cycle_budget_ms allow: {stats.reused_agents:,} agent forecasts were "
+              f"recent model forecasts (marked 'prev'), {stats.cheap_agents:,} constant velocity (marked 'cv')")
     if stats.dropped:
         print(f"dropped input by reason: {stats.dropped}", file=sys.stderr)
     return 0

@@ -40,6 +40,7 @@ class ReplayStats:
     cycles: int = 0
     predicted_agents: int = 0  # by the model, summed over cycles
     cheap_agents: int = 0  # constant-velocity forecasts (agents over the cap), summed over cycles
+    reused_agents: int = 0  # recent model forecasts re-based (agents over the cap), summed over cycles
     scenes: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
 
@@ -85,6 +86,7 @@ def replay_offline(bag: SceneBag, core: PredictorCore, record: BagWriter | None,
         if result is not None:
             stats.predicted_agents += result.model_agents
             stats.cheap_agents += result.cheap_agents
+            stats.reused_agents += result.reused_agents
         bar.update()
 
     for topic, stamp, raw in bag.messages([TRACKS, CENTERLINES, EGO]):

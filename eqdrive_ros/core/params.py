@@ -27,11 +27,16 @@ PARAMS = (
     Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
     Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 2, 100_000),
     Param("max_agents", 128, "agents predicted by the model per cycle at most: the nearest to the ego "
-          "(~/input/ego) first, without an ego the most recently seen; the other agents seen at t0 get a "
-          "constant-velocity forecast, marked 'cv'", 1, 4096),
+          "(~/input/ego) first, without an ego the most recently seen (half of the slots rotate through the "
+          "others with reuse_max_age_s > 0); the other agents seen at t0 get their recent model forecast "
+          "('prev') or a constant-velocity one ('cv')", 1, 4096),
     Param("cycle_budget_ms", 0.0, "0 = off; > 0: the model predicts at most budget / (moving average of the "
           "scene + model ms per agent) agents a cycle (at least 1, at most max_agents), the nearest to the ego "
-          "first; the rest get the constant-velocity forecast", 0.0, 1000.0),
+          "first; the rest as over max_agents", 0.0, 1000.0),
+    Param("reuse_max_age_s", 0.5, "0 = off (over the cap the nearest get the model, the rest constant velocity); "
+          "> 0: half of the model's slots go to the nearest, the other half rotate through the rest (oldest "
+          "forecast first), and an agent left out of a cycle gets its model forecast of at most this age, "
+          "re-based to t0 and marked 'prev' (else 'cv')", 0.0, 10.0),
     Param("lane_search_radius_m", 20.0, "lanes farther than this from an agent are never its candidates", 1.0, 1000.0),
     Param("input_settle_ms", 20.0, "longest wait for a step's burst: a step is predicted once every track of the "
           "previous step reported at it, or its first observation is this old (until then its burst may still be "
@@ -106,7 +111,7 @@ def core_config(values: dict[str, Any]) -> CoreConfig:
     return CoreConfig(frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
                       max_tracks=values["max_tracks"], max_agents=values["max_agents"],
                       lane_search_radius_m=values["lane_search_radius_m"],
-                      cycle_budget_ms=values["cycle_budget_ms"])
+                      cycle_budget_ms=values["cycle_budget_ms"], reuse_max_age_s=values["reuse_max_age_s"])
 
 
 def check_model(values: dict[str, Any], t_in: int, model_path: Path) -> None:

@@ -7,7 +7,11 @@ ticks. Inputs are validated here and every rejection is counted by reason.
 Agents that matter first: when more agents are eligible at t0 than a cycle can predict
 (``max_agents``, and with ``cycle_budget_ms`` the budget over the measured cost per
 agent), the model predicts those nearest the ego (``on_ego``; the most recently seen
-without one) and the rest still get a cheap constant-velocity forecast, marked "cv".
+without one). With ``reuse_max_age_s`` > 0 (the default) only half of the model's slots
+go to the nearest; the other half rotate through the rest, those whose model forecast is
+oldest first, and an agent left out of a cycle is answered with its own model forecast of
+a recent cycle re-based to t0 (forecast_reuse.py), marked "prev". The rest get a cheap
+constant-velocity forecast, marked "cv".
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from eqdrive_ros.baselines.constant_velocity import extrapolate_tracks
-from eqdrive_ros.core.forecast_kinds import CV, MODEL, PRIORITY_EGO, PRIORITY_RECENT
+from eqdrive_ros.core.forecast_kinds import CV, MODEL, PREVIOUS, PRIORITY_EGO, PRIORITY_RECENT
+from eqdrive_ros.core.forecast_reuse import ModelForecast, age_steps, rebase
 from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
 from eqdrive_ros.core.scene_builder import AgentWindow, SceneBuilder
 from eqdrive_ros.core.track_buffer import BufferConfig, TrackBuffer
@@ -38,6 +43,7 @@ COST_EMA_ALPHA = 0.2  # weight of the newest cycle in the moving average of the 
 MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents than this
 LIMIT_MAX_AGENTS = "max_agents"  # what capped a cycle (CycleInput.limited_by)
 LIMIT_BUDGET = "cycle_budget_ms"
+NEAREST_SHARE = 0.5  # with reuse: this share of the model's slots always goes to the nearest agents
 
 
 @dataclass(frozen=True)
@@ -49,6 +55,9 @@ class CoreConfig:
     max_agents: int = 128  # predicted by the model per cycle (nearest the ego first, else the most recently seen)
     lane_search_radius_m: float = 20.0
     cycle_budget_ms: float = 0.0  # > 0: at most budget / (EMA of the cost per agent) agents by the model
+    # > 0: over the cap, half of the model's slots rotate through the agents beyond the
+    # nearest, and an agent left out gets its model forecast of at most this age ("prev")
+    reuse_max_age_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -89,6 +98,8 @@ class CycleInput:
     started_s: float  # perf_counter at the start of the cycle
     cheap: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # the rest: constant velocity
     selection: Selection | None = None
+    reused: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # left out, recent forecast
+    previous: list[ModelForecast] = field(default_factory=list)  # [len(reused)] their model forecasts
 
 
 @dataclass
@@ -99,7 +110,7 @@ class CycleResult:
     track_ids: list[str]  # [A]
     xy: np.ndarray  # [A, H, 1 + T_out, 2] float64 map frame
     probs: np.ndarray  # [A, H] descending per agent, rows sum to 1
-    kinds: list[str]  # [A] MODEL (the network; listed first) or CV (constant velocity: prob 1 on rank 0)
+    kinds: list[str]  # [A] MODEL (the network; listed first), PREVIOUS (a recent model forecast, re-based), CV
     timings_ms: dict[str, float] = field(default_factory=dict)
     selection: Selection | None = None
 
@@ -110,6 +121,10 @@ class CycleResult:
     @property
     def cheap_agents(self) -> int:
         return sum(k == CV for k in self.kinds)
+
+    @property
+    def reused_agents(self) -> int:
+        return sum(k == PREVIOUS for k in self.kinds)
 
 
 class PredictorCore:
@@ -127,7 +142,9 @@ class PredictorCore:
         self.dropped: Counter[str] = Counter()
         self.last_t0_ns: int | None = None
         self.clock_resets = 0
-        self.truncated_agents = 0  # eligible agents left to the constant-velocity forecast, all cycles
+        self.truncated_agents = 0  # eligible agents the model did not predict in their cycle, all cycles
+        self.reused_forecasts = 0  # of those, answered with a recent model forecast ("prev"), all cycles
+        self._forecasts: dict[str, ModelForecast] = {}  # each track's newest model forecast
         self._ego: EgoState | None = None
         self.cost_per_agent_ms: float | None = None  # EMA of (scene + model ms) / agents predicted by the model
         self.settled_cycles = 0  # cycles that predicted the previous step (newest still arriving)
@@ -335,6 +352,7 @@ class PredictorCore:
             self._latest_ns = self._previous_ns = None
             self._ids_latest, self._pending, self._had_previous = set(), set(), False
             self._ego = None
+            self._forecasts.clear()
             self.clock_resets += 1
         if self._latest_ns is not None and t0_ns < self._latest_ns:
             self.settled_cycles += 1
@@ -347,9 +365,27 @@ class PredictorCore:
         selection = Selection(priority=PRIORITY_EGO if ego is not None else PRIORITY_RECENT,
                               ego_known=ego is not None, limit=limit, limited_by=limited_by,
                               eligible=len(eligible), cost_per_agent_ms=self.cost_per_agent_ms)
-        focal, cheap = select_agents(window, eligible, limit, ego)
-        self.truncated_agents += len(cheap)
-        return CycleInput(t0_ns, window, focal, self.lane_map(), tick, cheap=cheap, selection=selection)
+        step_ns = int(round(self.cfg.step_s * NS_PER_S))
+        ages = None
+        if self.cfg.reuse_max_age_s > 0:
+            kept = {window.track_ids[i] for i in eligible}
+            self._forecasts = {tid: f for tid, f in self._forecasts.items() if tid in kept}
+            ages = np.array([age_steps(f.t0_ns, t0_ns, step_ns) if (f := self._forecasts.get(window.track_ids[i]))
+                             else np.iinfo(np.int64).max for i in eligible], dtype=np.int64)
+        focal, rest = select_agents(window, eligible, limit, ego, ages)
+        self.truncated_agents += len(rest)
+        reused, previous, cheap = [], [], []
+        max_age = seconds_to_ns(self.cfg.reuse_max_age_s)
+        for i in rest:
+            f = self._forecasts.get(window.track_ids[i]) if ages is not None else None
+            if f is not None and 0 <= t0_ns - f.t0_ns <= max_age:
+                reused.append(i)
+                previous.append(f)
+            else:
+                cheap.append(i)
+        self.reused_forecasts += len(reused)
+        return CycleInput(t0_ns, window, focal, self.lane_map(), tick, cheap=np.array(cheap, dtype=np.int64),
+                          selection=selection, reused=np.array(reused, dtype=np.int64), previous=previous)
 
     def compute(self, inp: CycleInput) -> CycleResult:
         """Scene and forward of a prepared cycle (touches no buffer: no lock needed)."""
@@ -365,6 +401,17 @@ class PredictorCore:
         kinds = [MODEL] * len(track_ids)
         timings = {"scene_ms": (built - inp.started_s) * 1e3, "model_ms": (predicted - built) * 1e3}
         self.observe_cost(timings["scene_ms"] + timings["model_ms"], len(track_ids))
+        if self.cfg.reuse_max_age_s > 0:
+            for a, tid in enumerate(track_ids):
+                self._forecasts[tid] = ModelForecast(inp.t0_ns, xy[a].copy(), probs[a].copy())  # not views of xy
+        if len(inp.reused):
+            step_ns = int(round(self.cfg.step_s * NS_PER_S))
+            now = inp.window.xy[inp.reused, -1]  # [R, 2] where they are at t0
+            prev_xy = np.stack([rebase(f, inp.t0_ns, step_ns, p) for f, p in zip(inp.previous, now)])
+            xy = np.concatenate([xy, prev_xy], axis=0)
+            probs = np.concatenate([probs, np.stack([f.probs for f in inp.previous])], axis=0)
+            track_ids += [inp.window.track_ids[i] for i in inp.reused]
+            kinds += [PREVIOUS] * len(inp.reused)
         if len(inp.cheap):
             cheap_xy, cheap_probs = self.cheap_forecast(inp.window, inp.cheap)
             xy = np.concatenate([xy, cheap_xy], axis=0)
@@ -387,21 +434,31 @@ class PredictorCore:
         return xy, probs
 
 
-def select_agents(window: AgentWindow, eligible: np.ndarray, limit: int,
-                  ego: EgoState | None) -> tuple[np.ndarray, np.ndarray]:
-    """(for the model, for the cheap forecast): every eligible agent goes to the model when
-    they fit in ``limit``; else the ``limit`` nearest the ego at t0 (ties: the more recently
-    seen), or without an ego the most recently seen. Both keep buffer order (most recently
-    seen last)."""
+def select_agents(window: AgentWindow, eligible: np.ndarray, limit: int, ego: EgoState | None,
+                  ages: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(for the model, the rest): every eligible agent goes to the model when they fit in
+    ``limit``; else, in priority order -- nearest the ego at t0 (ties: the more recently
+    seen), or without an ego the most recently seen -- the first ``limit``. With ``ages``
+    [len(eligible)] (steps since each agent's last model forecast; int64 max = never) only
+    the first ceil(NEAREST_SHARE * limit) go by priority, the other slots to the oldest
+    forecasts (ties by priority): every agent comes round. Both keep buffer order (most
+    recently seen last)."""
     eligible = np.asarray(eligible, dtype=np.int64)
     if len(eligible) <= limit:
         return eligible, np.zeros(0, dtype=np.int64)
     if ego is None:
-        chosen = np.arange(len(eligible) - limit, len(eligible))
+        order = np.arange(len(eligible))[::-1]  # the most recently seen first
     else:
         d2 = ((window.xy[eligible, -1] - np.array([ego.x, ego.y])) ** 2).sum(axis=1)
         recency = -np.arange(len(eligible))  # ties: the more recently seen first
-        chosen = np.lexsort((recency, d2))[:limit]
+        order = np.lexsort((recency, d2))
+    if ages is None:
+        chosen = order[:limit]
+    else:
+        near = min(limit, math.ceil(NEAREST_SHARE * limit))
+        others = order[near:]  # in priority order
+        by_age = others[np.argsort(-np.asarray(ages)[others], kind="stable")]
+        chosen = np.concatenate([order[:near], by_age[:limit - near]])
     keep = np.zeros(len(eligible), dtype=bool)
     keep[chosen] = True
     return eligible[keep], eligible[~keep]

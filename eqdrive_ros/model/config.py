@@ -129,6 +129,11 @@ class EqDriveConfig:
     goal_target_sigma_m: float = 1.0  # Gaussian smoothing of the proposal target (metres)
     goal_offset_weight: float = 1.0  # loss weight of the refined proposals' distance to the endpoint
     goal_teacher_weight: float = 1.0  # loss weight of the completion at the true endpoint (ADE)
+    # choice, > 0: the proposal scores also learn -log(the probability mass whose refined
+    # proposals lie within goal_hit_radius_m of the true endpoint) -- the heatmap's own
+    # chance of a hit, what coverage selection and the miss rate count (model/loss.py)
+    goal_hit_weight: float = 0.0
+    goal_hit_radius_m: float = 2.0  # the miss threshold of the Argoverse benchmark
 
     # --- numerical constants -----------------------------------------------------
     eps_norm: float = 1e-8  # clamp of squared norms before sqrt (model units^2)
@@ -186,10 +191,12 @@ class EqDriveConfig:
             raise ValueError(f"EqDriveConfig.goal_select_r must be in [0, 1] or None, got {self.goal_select_r!r}")
         if self.goal_decoder and not self.use_map:
             raise ValueError("EqDriveConfig.goal_decoder needs use_map=True (its proposals are lane points)")
+        if self.goal_hit_weight < 0:
+            raise ValueError("EqDriveConfig.goal_hit_weight must be >= 0")
         if self.goal_reach_m < 0 or self.goal_reach_speed_factor < 0:
             raise ValueError("EqDriveConfig.goal_reach_m and goal_reach_speed_factor must be >= 0")
         for name in ("goal_grid_step_m", "goal_cover_m", "goal_min_mass", "goal_target_sigma_m", "goal_neighbour_range_m",
-                     "goal_select_temperature"):
+                     "goal_select_temperature", "goal_hit_radius_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EqDriveConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not self.goal_grid_x_min_m <= self.goal_grid_x_max_m or self.goal_grid_half_width_m < 0:

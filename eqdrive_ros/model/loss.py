@@ -12,7 +12,12 @@ terms join, on scenes with a supervised focal agent (metres): the proposal score
 the target q_j ~ exp(-d_j^2 / 2 sigma^2) of each proposal's distance to the true
 endpoint (cross-entropy, replacing the mode CE, weight 1 - beta); the refined proposals
 move towards it (sum_j q_j |pos_j - endpoint|) and the completion at the true endpoint
-follows the true future (ADE) -- both weighted inside the beta regression term.
+follows the true future (ADE) -- both weighted inside the beta regression term. With
+``goal_hit_weight`` > 0 the scores also learn the heatmap's chance of a hit,
+-log sum_j p_j [|refined_j - endpoint| <= goal_hit_radius_m] (weight
+``goal_hit_weight * (1 - beta)``; scenes where no refined proposal hits add nothing): what
+the coverage selection counts and the miss rate scores, where the Gaussian target only
+rewards the proposals nearest the endpoint.
 """
 
 from __future__ import annotations
@@ -41,9 +46,20 @@ class LossParts:
     supervised: Tensor | None = None  # [B, A] bool, slots that were supervised
 
 
-def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig) -> tuple[Tensor, Tensor, Tensor]:
-    """Proposal cross-entropy, offset and teacher-forced completion terms (metres), each a
-    mean over scenes weighted by ``focal_w`` [B]: scalars (ce, offset, teacher)."""
+@dataclass
+class GoalTerms:
+    """The goal decoder's loss terms, each a scalar mean over scenes weighted by the
+    supervised focal agents."""
+
+    ce: Tensor  # cross-entropy of the scores against the Gaussian-smoothed target
+    offset: Tensor  # metres: the refined proposals' target-weighted distance to the endpoint
+    teacher: Tensor  # metres: ADE of the completion at the true endpoint
+    hit: Tensor  # -log of the score mass whose refined proposals hit the endpoint
+
+
+def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig) -> GoalTerms:
+    """The goal decoder's loss terms (metres where they are distances), each a mean over
+    scenes weighted by ``focal_w`` [B]."""
     if goal.target is None or goal.teacher is None:
         raise ValueError("the goal decoder was run without the true future (pass focal_future= in training)")
     s = cfg.scale
@@ -56,8 +72,16 @@ def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig) -> tuple[T
     ce = -(q * logp).sum(-1)  # [B]
     off = (q * safe_norm(goal.pos - end[:, None], 1e-12, dim=-1)).sum(-1) * s  # [B]
     teach = safe_norm(goal.teacher - goal.target, 1e-12, dim=-1).mean(-1) * s  # [B]
+    # the heatmap's chance of a hit: its mass on refined proposals within the miss radius
+    # (the hit set is a constant of the scores; the offsets learn from ``off``)
+    near = (goal.pos.detach() - end[:, None]).square().sum(-1) * (s * s)  # [B, N] m^2
+    hits = goal.valid & (near <= cfg.goal_hit_radius_m ** 2)  # [B, N]
+    hit_logp = torch.logsumexp(torch.where(hits, logp, float("-inf")), dim=-1)  # [B]
+    any_hit = hits.any(-1)
+    hit = torch.where(any_hit, -hit_logp, 0.0)  # [B]
     n = focal_w.sum().clamp_min(1.0)
-    return (ce * focal_w).sum() / n, (off * focal_w).sum() / n, (teach * focal_w).sum() / n
+    ce, off, teach, hit = ((v * focal_w).sum() / n for v in (ce, off, teach, hit))
+    return GoalTerms(ce=ce, offset=off, teacher=teach, hit=hit)
 
 
 def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: float,
@@ -93,9 +117,11 @@ def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: 
     if out.goal is not None:
         if cfg is None:
             raise ValueError("eqdrive_loss needs the model config (cfg=) for the goal decoder's terms")
-        goal_ce, off, teach = goal_terms(out.goal, focal_w, cfg)
-        reg = reg + beta * (cfg.goal_offset_weight * off + cfg.goal_teacher_weight * teach)
-        cls = (1.0 - beta) * goal_ce
+        terms = goal_terms(out.goal, focal_w, cfg)
+        reg = reg + beta * (cfg.goal_offset_weight * terms.offset + cfg.goal_teacher_weight * terms.teacher)
+        cls = (1.0 - beta) * terms.ce
+        if cfg.goal_hit_weight > 0:
+            cls = cls + (1.0 - beta) * cfg.goal_hit_weight * terms.hit
         return LossParts(total=reg + cls, reg=reg, cls=cls, best_mode=best, supervised=supervised)
     ce = F.cross_entropy(out.logits, best[:, 0], reduction="none")  # [B]
     cls = (1.0 - beta) * (ce * focal_w).sum() / focal_w.sum().clamp_min(1.0)

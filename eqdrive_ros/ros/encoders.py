@@ -18,7 +18,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from eqdrive_ros.core.forecast_kinds import CV, KINDS, MODEL
+from eqdrive_ros.core.forecast_kinds import KINDS, MODEL
 from eqdrive_ros.ros.cdr import HEADER_SIZE, CdrWriter
 
 NS_PER_S = 1_000_000_000
@@ -26,7 +26,6 @@ MARKER_LINE_STRIP = 4
 MARKER_ADD = 0
 MARKER_DELETEALL = 3
 MIN_SEGMENT_M = 1e-3  # shorter path segments carry the previous heading
-CV_TEXT_SUFFIX = " " + CV  # after the probability in the text of a cheap (constant-velocity) forecast's markers
 
 
 @dataclass(frozen=True)
@@ -156,12 +155,13 @@ def probability_text(p: float) -> str:
 
 
 def marker_text(p: float, kind: str = MODEL) -> str:
-    """A prediction marker's text: the probability, then `` cv`` for an agent that got the
-    cheap constant-velocity forecast (a model forecast is the probability alone)."""
+    """A prediction marker's text: the probability, then the kind for an agent the cycle
+    had no room for -- `` prev`` (its recent model forecast, re-based) or `` cv`` (constant
+    velocity); a model forecast of this cycle is the probability alone."""
     if kind == MODEL:
         return probability_text(p)
-    if kind == CV:
-        return probability_text(p) + CV_TEXT_SUFFIX
+    if kind in KINDS:
+        return f"{probability_text(p)} {kind}"
     raise ValueError(f"unknown forecast kind {kind!r}: expected one of {', '.join(KINDS)}")
 
 

@@ -181,6 +181,7 @@ class _Predictor:
         self._last_timings: dict[str, float] = {}
         self.last_agents = 0  # predicted by the model in the last published cycle
         self.last_cheap = 0  # given the constant-velocity forecast in the last published cycle
+        self.last_reused = 0  # given their recent model forecast ("prev") in the last published cycle
         self.last_truncated = 0
         self.last_selection: Selection | None = None
         modes = forecaster.model.cfg.num_modes
@@ -397,6 +398,7 @@ class _Predictor:
         done = time.perf_counter()
         self.last_agents = 0 if result is None else result.model_agents
         self.last_cheap = 0 if result is None else result.cheap_agents
+        self.last_reused = 0 if result is None else result.reused_agents
         if result is not None:
             self._last_timings = {**result.timings_ms, "serialize_ms": (serialized - t) * 1e3,
                                   "publish_ms": (done - serialized) * 1e3}
@@ -421,8 +423,11 @@ class _Predictor:
             else:
                 cap = f"capped at max_agents={self.core.cfg.max_agents}"
             order = "nearest the ego" if selection is not None and selection.ego_known else "most recently seen"
-            problems.append(f"{cap}: {self.last_truncated} agents got the constant-velocity forecast (cv) in the "
-                            f"last cycle, the model predicted the {order}")
+            left = (f"{self.last_reused} their recent model forecast (prev), {self.last_cheap} the constant-velocity "
+                    "forecast (cv)")
+            share = (" (half of its slots rotating through the others)" if self.core.cfg.reuse_max_age_s > 0 else "")
+            problems.append(f"{cap}: {self.last_truncated} agents left out of the last cycle ({left}), the model "
+                            f"predicted the {order}{share}")
         if self.core.dropped:
             problems.append("dropping bad input")
         if self.worker.errors:
@@ -439,6 +444,9 @@ class _Predictor:
             "warm_up_ms": f"{self.warm_up_ms:.1f}", "max_agents": str(self.core.cfg.max_agents),
             "capped_agents_last_cycle": str(self.last_truncated),
             "cheap_agents_last_cycle": str(self.last_cheap),
+            "reused_agents_last_cycle": str(self.last_reused),
+            "reuse_max_age_s": f"{self.core.cfg.reuse_max_age_s:g}",
+            "reused_forecasts": str(self.core.reused_forecasts),
             "ego": "known" if selection is not None and selection.ego_known else "absent",
             "priority": selection.priority if selection is not None else PRIORITY_RECENT,
             "cycle_budget_ms": f"{self.core.cfg.cycle_budget_ms:g}",
