@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eqdrive_ros.core.forecast_kinds import KINDS
+
 BENCH = Path(__file__).resolve()
 ROOT = BENCH.parents[1]
 PREDICTOR = Path(sys.prefix) / "lib" / "eqdrive_ros" / "predictor"
@@ -158,6 +160,8 @@ def planner_node(mode: str):
         if len(pred):
             c = cycle(pred.stamp_ns)
             c["agents"], c["pred_ns"] = len(pred), now
+            for kind in KINDS:  # how each agent's forecast was made: model, prev (re-based), cv
+                c[kind] = pred.kinds.count(kind)
 
     def on_path(raw: bytes) -> None:
         c = cycle(stamp_of(raw))
@@ -291,6 +295,7 @@ class Row:
     tracker_late_steps: int
     node_timings: str  # the node's own /diagnostics: last cycle's stages (ms)
     cycle_max_ms: float  # the node's slowest cycle of the run (its first, cold ones included)
+    forecasts: str = ""  # agents per cycle by forecast kind (mean over the measured cycles)
 
 
 BASELINE_MODEL = "models/eqdrive_av1.pt"  # the baseline node runs the model shipped at its revision
@@ -401,10 +406,13 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
     stages = ("scene_ms", "model_ms", "serialize_ms", "publish_ms", "latency_ms_p50")
     timings = " ".join(f"{k[:-3]} {float(diags[-1][k]):.0f}" for k in stages if diags and k in diags[-1])
     lat = np.array(latencies) if latencies else np.array([np.nan])
+    measured = [c for key, c in data["cycles"].items() if lo <= int(key) < hi and c["agents"] >= 0]
+    forecasts = " / ".join(f"{kind} {np.mean([c.get(kind, 0) for c in measured]):.0f}" for kind in KINDS
+                           if measured and any(c.get(kind, 0) for c in measured))
     return Row(variant, mode, agents, complete / args.seconds, float(np.percentile(lat, 50)),
                float(np.percentile(lat, 99)), float(np.mean(lost)) if lost else 0.0, missing, len(data["cycles"]),
                skipped, truncated, share[0], share[1], share[2], late, timings,
-               max((float(d["latency_ms_max"]) for _, d in data["diagnostics"]), default=float("nan")))
+               max((float(d["latency_ms_max"]) for _, d in data["diagnostics"]), default=float("nan")), forecasts)
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -430,16 +438,18 @@ def run_bench(args: argparse.Namespace) -> int:
                     rows.append(row)
                     print(f"  {variant:8s} {mode:11s} {agents:4d} agents: {row.rate_hz:5.2f} Hz, latency p50 "
                           f"{row.latency_p50_ms:.0f} / p99 {row.latency_p99_ms:.0f} ms, lost {row.paths_lost_per_cycle:.1f}"
-                          f" Paths/cycle, node CPU {row.cpu_node:.2f}; node diagnostics (ms): {row.node_timings}", flush=True)
+                          f" Paths/cycle, node CPU {row.cpu_node:.2f}; node diagnostics (ms): {row.node_timings}; "
+                          f"agents per cycle: {row.forecasts or 'n/a'}", flush=True)
         print()
         print("| node | planner takes | agents | rate at planner (Hz) | latency p50 / p99 (ms) | Paths lost per cycle "
-              "| cycles missing agents | skipped ticks | slowest cycle (ms) | CPU node / planner / tracker |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+              "| cycles missing agents | skipped ticks | slowest cycle (ms) | CPU node / planner / tracker "
+              "| forecasts per cycle |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             lost = f"{r.paths_lost_per_cycle:.1f} of {min(r.agents, args.max_agents) * MODES}" if r.mode != "predictions" else "-"
             print(f"| {r.variant} | {r.mode} | {r.agents} | {r.rate_hz:.2f} | {r.latency_p50_ms:.0f} / "
                   f"{r.latency_p99_ms:.0f} | {lost} | {r.cycles_missing_agents} | {r.skipped_ticks} | {r.cycle_max_ms:.0f} | "
-                  f"{r.cpu_node:.2f} / {r.cpu_planner:.2f} / {r.cpu_tracker:.2f} |")
+                  f"{r.cpu_node:.2f} / {r.cpu_planner:.2f} / {r.cpu_tracker:.2f} | {r.forecasts or '-'} |")
         if args.json:
             Path(args.json).write_text(json.dumps([r.__dict__ for r in rows], indent=1))
     if args.history_check:

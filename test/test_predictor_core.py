@@ -335,7 +335,7 @@ def test_cv_forecasts_survive_the_cdr_round_trip(core: PredictorCore) -> None:
 # --- over the cap: rotation and recent model forecasts ("prev") -----------------------------
 
 def test_rebase_drops_the_elapsed_steps_extends_and_starts_at_the_agent() -> None:
-    from eqdrive_ros.core.forecast_reuse import ModelForecast, rebase
+    from eqdrive_ros.core.forecast_reuse import ModelForecast, rebase, rebase_many
 
     step = NS // 10
     k = np.arange(31, dtype=np.float64)
@@ -352,6 +352,12 @@ def test_rebase_drops_the_elapsed_steps_extends_and_starts_at_the_agent() -> Non
     np.testing.assert_allclose(steps[:, 29] - steps[:, 28], xy[:, 30] - xy[:, 29], atol=1e-12)
     with pytest.raises(ValueError, match="earlier"):
         rebase(f, T0 - step, step, xy[0, 0])
+    # many at once (what a cycle runs): the same as one by one, ages differing
+    g = ModelForecast(T0 + step, xy[::-1].copy(), np.full(6, 1 / 6))
+    pos = np.array([[1.0, 2.0], [3.0, -1.0]])
+    both = rebase_many([f, g], T0 + 3 * step, step, pos)
+    np.testing.assert_allclose(both[0], rebase(f, T0 + 3 * step, step, pos[0]))
+    np.testing.assert_allclose(both[1], rebase(g, T0 + 3 * step, step, pos[1]))
 
 
 def _rotation_core(reuse_s: float) -> PredictorCore:

@@ -34,13 +34,20 @@ def rebase(forecast: ModelForecast, t0_ns: int, step_ns: int, position: np.ndarr
     """``forecast`` as poses at t0_ns + k steps, k = 0 .. T_out, starting at ``position``
     [2] (the agent at t0): [H, 1 + T_out, 2]. A forecast of t0_ns itself comes back
     unchanged; one older than its horizon is its last pose extended at its last velocity."""
-    xy = forecast.xy
-    n = xy.shape[1] - 1  # T_out
-    d = age_steps(forecast.t0_ns, t0_ns, step_ns)
-    if d < 0:
-        raise ValueError(f"a forecast of t0 {forecast.t0_ns} cannot answer for the earlier {t0_ns}")
-    vel = xy[:, -1] - xy[:, -2]  # [H, 2] per step, at the horizon
-    k = np.arange(d, d + n + 1)  # [1 + T_out] indices into the old poses, past the horizon beyond n
+    return rebase_many([forecast], t0_ns, step_ns, np.asarray(position, dtype=np.float64)[None])[0]
+
+
+def rebase_many(forecasts: list[ModelForecast], t0_ns: int, step_ns: int, positions: np.ndarray) -> np.ndarray:
+    """:func:`rebase` of R forecasts at once (one cycle's left-out agents): positions
+    [R, 2] -> [R, H, 1 + T_out, 2]."""
+    xy = np.stack([f.xy for f in forecasts])  # [R, H, 1 + T_out, 2]
+    n = xy.shape[2] - 1  # T_out
+    d = np.array([age_steps(f.t0_ns, t0_ns, step_ns) for f in forecasts])  # [R]
+    if (d < 0).any():
+        raise ValueError(f"a forecast of a t0 after {t0_ns} cannot answer for it (an earlier cycle)")
+    vel = xy[:, :, -1] - xy[:, :, -2]  # [R, H, 2] per step, at the horizon
+    k = d[:, None] + np.arange(n + 1)  # [R, 1 + T_out] indices into the old poses, past the horizon beyond n
     inside = np.minimum(k, n)
-    out = xy[:, inside] + (k - inside)[None, :, None] * vel[:, None]  # [H, 1 + T_out, 2]
-    return out + (np.asarray(position, dtype=np.float64) - out[:, :1])
+    out = np.take_along_axis(xy, inside[:, None, :, None], axis=2)  # [R, H, 1 + T_out, 2]
+    out = out + (k - inside)[:, None, :, None] * vel[:, :, None]
+    return out + (np.asarray(positions, dtype=np.float64)[:, None, None] - out[:, :, :1])

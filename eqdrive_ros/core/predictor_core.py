@@ -26,7 +26,7 @@ import numpy as np
 
 from eqdrive_ros.baselines.constant_velocity import extrapolate_tracks
 from eqdrive_ros.core.forecast_kinds import CV, MODEL, PREVIOUS, PRIORITY_EGO, PRIORITY_RECENT
-from eqdrive_ros.core.forecast_reuse import ModelForecast, age_steps, rebase
+from eqdrive_ros.core.forecast_reuse import ModelForecast, age_steps, rebase_many
 from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
 from eqdrive_ros.core.scene_builder import AgentWindow, SceneBuilder
 from eqdrive_ros.core.track_buffer import BufferConfig, TrackBuffer
@@ -407,7 +407,7 @@ class PredictorCore:
         if len(inp.reused):
             step_ns = int(round(self.cfg.step_s * NS_PER_S))
             now = inp.window.xy[inp.reused, -1]  # [R, 2] where they are at t0
-            prev_xy = np.stack([rebase(f, inp.t0_ns, step_ns, p) for f, p in zip(inp.previous, now)])
+            prev_xy = rebase_many(inp.previous, inp.t0_ns, step_ns, now)  # [R, H, 1 + T_out, 2]
             xy = np.concatenate([xy, prev_xy], axis=0)
             probs = np.concatenate([probs, np.stack([f.probs for f in inp.previous])], axis=0)
             track_ids += [inp.window.track_ids[i] for i in inp.reused]
