@@ -423,6 +423,31 @@ def test_more_agents_than_max_agents_are_capped_and_said_so(tiny_model: Path, tm
         assert client.last_diagnostics()["capped_agents_last_cycle"] == "2"
 
 
+def _six_cars_beside_an_ego(client: "Client", proc: NodeProcess, cars: dict, bad_egos: bool = False,
+                            steps: int = 20):
+    """2 s of ``cars`` (id -> x0, y0, vx, vy at t0) and an ego beside car0 published with
+    every step (``bad_egos``: a few in the wrong frame and non-finite too, best effort);
+    returns the node's predictions message of t0 (the last step)."""
+    assert client.h.spin_until(lambda: client.ego.get_subscription_count() > 0, START_TIMEOUT)
+    now = _now_ns()
+    for k in range(steps):
+        t = now - (steps - 1 - k) * NS // 10
+        client.send_ego(t, -10.0, 0.0)
+        if bad_egos and k in (5, 10, 15):
+            client.send_ego(t, 400.0, 0.0, frame="odom")  # wrong frame: dropped, counted
+            client.send_ego(t, math.nan, 0.0)  # non-finite: dropped, counted
+        for tid, (x0, y0, vx, vy) in cars.items():
+            dt = (k - steps + 1) * 0.1
+            client.send(tid, t, x0 + vx * dt, y0 + vy * dt)
+        client.h.spin_for(0.02)
+
+    def at_t0() -> list:
+        return [m for m in client.predictions if decode_predictions(m).stamp_ns == now]
+
+    assert client.h.spin_until(lambda: bool(at_t0()), 10.0), proc.output()
+    return at_t0()[-1]
+
+
 def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp_path: Path) -> None:
     """max_agents 3, 6 agents, no rotation (reuse_max_age_s 0): the 3 nearest a published
     ego get the model's forecast, the other 3 (the most recently seen, which the model would
@@ -431,26 +456,8 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
     with node_in_namespace("ego", tiny_model, tmp_path / "ego.log", "max_agents:=3",
                            "reuse_max_age_s:=0.0") as (proc, client):
         client.wait_connected()
-        assert client.h.spin_until(lambda: client.ego.get_subscription_count() > 0, START_TIMEOUT)
         cars = {f"car{i}": (60.0 * i, 0.0, 5.0, 0.0) for i in range(6)}  # car5 reports last each step
-        now, steps = _now_ns(), 20
-        for k in range(steps):  # the ego beside car0, published with every step
-            t = now - (steps - 1 - k) * NS // 10
-            client.send_ego(t, -10.0, 0.0)
-            if k in (5, 10, 15):  # a few times: the ego input is best effort
-                client.send_ego(t, 400.0, 0.0, frame="odom")  # wrong frame: dropped, counted
-                client.send_ego(t, math.nan, 0.0)  # non-finite: dropped, counted
-            for tid, (x0, y0, vx, vy) in cars.items():
-                dt = (k - steps + 1) * 0.1
-                client.send(tid, t, x0 + vx * dt, y0 + vy * dt)
-            client.h.spin_for(0.02)
-        t0 = now
-
-        def at_t0() -> list:
-            return [m for m in client.predictions if decode_predictions(m).stamp_ns == t0]
-
-        assert client.h.spin_until(lambda: bool(at_t0()), 10.0), proc.output()
-        msg = at_t0()[-1]
+        msg = _six_cars_beside_an_ego(client, proc, cars, bad_egos=True)
         pred = decode_predictions(msg)
         kinds = dict(zip(pred.track_ids, pred.kinds))
         assert {t for t, k in kinds.items() if k == "model"} == {"car0", "car1", "car2"}, kinds
@@ -486,23 +493,8 @@ def test_over_the_cap_the_slots_rotate_and_left_out_agents_get_their_recent_fore
     and marked "prev" in the marker text; /diagnostics counts them."""
     with node_in_namespace("rotate", tiny_model, tmp_path / "rotate.log", "max_agents:=3") as (proc, client):
         client.wait_connected()
-        assert client.h.spin_until(lambda: client.ego.get_subscription_count() > 0, START_TIMEOUT)
         cars = {f"car{i}": (60.0 * i, 0.0, 5.0, 0.0) for i in range(6)}
-        now, steps = _now_ns(), 20
-        for k in range(steps):
-            t = now - (steps - 1 - k) * NS // 10
-            client.send_ego(t, -10.0, 0.0)
-            for tid, (x0, y0, vx, vy) in cars.items():
-                dt = (k - steps + 1) * 0.1
-                client.send(tid, t, x0 + vx * dt, y0 + vy * dt)
-            client.h.spin_for(0.02)
-        t0 = now
-
-        def at_t0() -> list:
-            return [m for m in client.predictions if decode_predictions(m).stamp_ns == t0]
-
-        assert client.h.spin_until(lambda: bool(at_t0()), 10.0), proc.output()
-        msg = at_t0()[-1]
+        msg = _six_cars_beside_an_ego(client, proc, cars)
         pred = decode_predictions(msg)
         kinds = dict(zip(pred.track_ids, pred.kinds))
         assert kinds["car0"] == kinds["car1"] == "model", kinds
