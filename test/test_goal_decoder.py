@@ -122,9 +122,12 @@ def test_goal_loss_terms() -> None:
                       EqDriveConfig(goal_decoder=True, goal_hit_radius_m=1.1)).hit
     assert hit1.item() == pytest.approx(-math.log(1 / (1 + math.e)), rel=1e-5)
     # no refined proposal hits: the scene adds nothing (no log of zero)
-    none = goal_terms(GoalOutput(logits, anchor, far, valid, teacher, target), torch.ones(1),
+    scores = logits.clone().requires_grad_(True)
+    none = goal_terms(GoalOutput(scores, anchor, far, valid, teacher, target), torch.ones(1),
                       EqDriveConfig(goal_decoder=True, goal_hit_radius_m=0.5)).hit
     assert none.item() == 0.0
+    none.backward()  # and no NaN gradient from the empty hit set
+    assert torch.isfinite(scores.grad).all() and (scores.grad == 0).all()
     # an unsupervised scene contributes nothing
     zero = goal_terms(GoalOutput(logits, anchor, pos, valid, teacher, target), torch.zeros(1), cfg)
     assert zero.ce.item() == zero.offset.item() == zero.teacher.item() == zero.hit.item() == 0.0
