@@ -77,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "replaces --model/--mlp/--mlp-lanes and --split. Repeat it to compare runs cut into the "
                         "same folds, paired: the first is 'model', the others 'model:<RUN name>'; baselines come "
                         "from the first run that has them")
+    p.add_argument("--cv-ensemble", action="store_true",
+                   help="with two or more --cv runs: also score 'ensemble', per fold the ensemble of the runs' "
+                        "fold models (--ensemble-select: heatmap averages goal-decoder heatmaps), out of fold "
+                        "like the runs themselves (one forward per member)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="inference setting of the model(s), e.g. --set goal_select_r=1.0 (the selection's "
                         "objective: 0 minFDE-optimal .. 1 MR-optimal), goal_cover_m, goal_select_refine, "
@@ -134,6 +138,8 @@ def _run(args: argparse.Namespace) -> int:
             raise UsageError("--cv scores the run's own fold models on all its scenes: drop --model, --mlp, "
                              "--mlp-lanes, --no-model and --split")
         return _run_cv(args, settings)
+    if args.cv_ensemble:
+        raise UsageError("--cv-ensemble ensembles the fold models of two or more --cv runs: give them")
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
@@ -202,6 +208,8 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
 
     t0 = time.perf_counter()
     runs = list(args.cv)
+    if args.cv_ensemble and len(runs) < 2:
+        raise UsageError("--cv-ensemble needs two or more --cv runs (one ensemble member per run and fold)")
     first = read_cv(runs[0])
     for other in runs[1:]:
         desc = read_cv(other)
@@ -232,6 +240,10 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
         name = "model" if i == 0 else f"model:{Path(run).name}"
         methods[name] = out_of_fold(fold_of_row, [model_method(f) for f in loaded.model])
         diagnoses[name] = out_of_fold(fold_of_row, [(lambda b, f=f: goal_recall(f, b)) for f in loaded.model])
+    if args.cv_ensemble:  # fold k: the k-th fold model of every run, none trained on fold k's places
+        members = [EnsembleForecaster([run.model[k] for run in folds], args.ensemble_radius, args.ensemble_select)
+                   for k in range(folds[0].folds)]
+        methods["ensemble"] = out_of_fold(fold_of_row, [model_method(e) for e in members])
     methods.update(default_methods(None, scene_cfg.t_out))
     for name in ("mlp", "mlp_lanes"):
         owner = next((r for r in folds if all(m is not None for m in getattr(r, name))), None)

@@ -227,3 +227,37 @@ def torch_equal(a, b) -> bool:  # type: ignore[no-untyped-def]
     import torch
 
     return bool(torch.equal(a, b))
+
+
+def test_cv_ensemble_scores_each_fold_with_its_members(cv_run: Path, synthetic: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """--cv-ensemble: fold k's scenes are answered by the ensemble of every run's fold-k
+    model (heatmaps averaged), the same answer as scoring those two checkpoints directly."""
+    seed1 = tmp_path / "seed1"
+    assert _cv_train(synthetic, seed1, tmp_path / "cache", "--no-baselines", "--seed", "1") == 0
+    data = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--workers", "1",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--cv", str(seed1), "--cv-ensemble", "--ensemble-select",
+                                 "heatmap", "--json", str(tmp_path / "ens.json")]) == 0
+    report = json.loads((tmp_path / "ens.json").read_text())
+    assert {"model", "model:seed1", "ensemble", "mlp_lanes"} <= set(report)
+    assert "ensemble" in report["statistics"]["paired"]
+    rows = {r["scene_id"]: r for r in csv.DictReader(open(tmp_path / "ens.scenes.csv"))}
+    assert eval_cli.main(data + ["--model", str(cv_run / "fold0" / "final.pt"), "--model", str(seed1 / "fold0" / "final.pt"),
+                                 "--ensemble-select", "heatmap", "--csv", str(tmp_path / "f0.csv")]) == 0
+    direct = {r["scene_id"]: r for r in csv.DictReader(open(tmp_path / "f0.csv"))}
+    folds = json.loads((cv_run / "cv.json").read_text())["cells"]
+    from eqdrive_ros.core.scene_builder import SceneConfig
+    from eqdrive_ros.data.directory import list_scene_sources
+    from eqdrive_ros.training.samples import build_samples
+
+    samples = build_samples(list_scene_sources(synthetic / "scenes"), synthetic / "hd_map", SceneConfig(), workers=1)
+    fold_of_scene = folds_of_cells(samples.cities, samples.focal_origins(), folds, CELL_M)
+    in_fold0 = [samples.scene_ids[i] for i in range(len(samples.scene_ids)) if fold_of_scene[i] == 0]
+    assert in_fold0
+    for sid in in_fold0:
+        assert float(rows[sid]["ensemble.minFDE"]) == pytest.approx(float(direct[sid]["model.minFDE"]), abs=1e-5), sid
+    assert any(float(rows[sid]["ensemble.minFDE"]) != pytest.approx(float(rows[sid]["model.minFDE"]), abs=1e-5)
+               for sid in in_fold0)  # the second member changes answers
+    assert eval_cli.main(data + ["--cv", str(cv_run), "--cv-ensemble"]) == 2
+    assert "two or more --cv runs" in capsys.readouterr().err
