@@ -316,8 +316,9 @@ class _Predictor:
         reasons, running_s = self.worker.running()
         if "timer" in reasons or running_s >= self.period_s:
             self.skipped_ticks += 1
-            self._warn("overrun", f"cycle running for {running_s * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms: "
-                                  "skipping a tick")
+            why = (f"running for {running_s * 1e3:.0f} ms > period {self.period_s * 1e3:.0f} ms"
+                   if running_s >= self.period_s else f"the previous tick's, running for {running_s * 1e3:.0f} ms")
+            self._warn("overrun", f"a cycle is still running ({why}): skipping a tick")
             return
         self.worker.request("timer")
 
