@@ -44,6 +44,7 @@ MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents
 LIMIT_MAX_AGENTS = "max_agents"  # what capped a cycle (CycleInput.limited_by)
 LIMIT_BUDGET = "cycle_budget_ms"
 NEAREST_SHARE = 0.5  # with reuse: this share of the model's slots always goes to the nearest agents
+NEVER_PREDICTED = np.iinfo(np.int64).max  # the age (steps) of an agent without a model forecast yet
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,7 @@ class PredictorCore:
         mc = forecaster.model.cfg
         self.scene_cfg = scene_config_for(mc, lane_radius_m=self.cfg.lane_search_radius_m)
         self.builder = SceneBuilder(self.scene_cfg)
+        self.step_ns = int(round(self.cfg.step_s * NS_PER_S))  # the 0.1 s grid of observations and forecasts
         self.buffer = TrackBuffer(BufferConfig(step_s=self.cfg.step_s, history_steps=mc.t_in,
                                                timeout_s=self.cfg.track_timeout_s, max_tracks=self.cfg.max_tracks))
         self._lanes: dict[tuple[str, int], Centerline] = {}
@@ -332,9 +334,8 @@ class PredictorCore:
     def next_t0(self, now_ns: int, wall_s: float | None = None, settle_s: float = 0.0) -> int | None:
         """The t0 a cycle at ``now`` predicts (:meth:`prediction_time`), or ``now`` itself
         when the clock went back by more than a step (:meth:`prepare` then clears)."""
-        step_ns = int(round(self.cfg.step_s * NS_PER_S))
         t0 = self.prediction_time(now_ns, wall_s, settle_s)
-        if self.last_t0_ns is not None and now_ns < self.last_t0_ns - step_ns:
+        if self.last_t0_ns is not None and now_ns < self.last_t0_ns - self.step_ns:
             t0 = now_ns
         return t0
 
@@ -365,24 +366,20 @@ class PredictorCore:
         selection = Selection(priority=PRIORITY_EGO if ego is not None else PRIORITY_RECENT,
                               ego_known=ego is not None, limit=limit, limited_by=limited_by,
                               eligible=len(eligible), cost_per_agent_ms=self.cost_per_agent_ms)
-        step_ns = int(round(self.cfg.step_s * NS_PER_S))
+        known: dict[int, ModelForecast] = {}  # eligible rows with a model forecast of an earlier cycle
         ages = None
         if self.cfg.reuse_max_age_s > 0:
-            kept = {window.track_ids[i] for i in eligible}
-            self._forecasts = {tid: f for tid, f in self._forecasts.items() if tid in kept}
-            ages = np.array([age_steps(f.t0_ns, t0_ns, step_ns) if (f := self._forecasts.get(window.track_ids[i]))
-                             else np.iinfo(np.int64).max for i in eligible], dtype=np.int64)
+            known = {int(i): f for i in eligible if (f := self._forecasts.get(window.track_ids[i])) is not None}
+            self._forecasts = {window.track_ids[i]: f for i, f in known.items()}  # forget the tracks gone
+            ages = np.array([age_steps(known[i].t0_ns, t0_ns, self.step_ns) if i in known else NEVER_PREDICTED
+                             for i in eligible], dtype=np.int64)
         focal, rest = select_agents(window, eligible, limit, ego, ages)
         self.truncated_agents += len(rest)
-        reused, previous, cheap = [], [], []
         max_age = seconds_to_ns(self.cfg.reuse_max_age_s)
-        for i in rest:
-            f = self._forecasts.get(window.track_ids[i]) if ages is not None else None
-            if f is not None and 0 <= t0_ns - f.t0_ns <= max_age:
-                reused.append(i)
-                previous.append(f)
-            else:
-                cheap.append(i)
+        young = {i for i in rest if i in known and t0_ns - known[i].t0_ns <= max_age}
+        reused = [i for i in rest if i in young]
+        cheap = [i for i in rest if i not in young]
+        previous = [known[i] for i in reused]
         self.reused_forecasts += len(reused)
         return CycleInput(t0_ns, window, focal, self.lane_map(), tick, cheap=np.array(cheap, dtype=np.int64),
                           selection=selection, reused=np.array(reused, dtype=np.int64), previous=previous)
@@ -405,9 +402,8 @@ class PredictorCore:
             for a, tid in enumerate(track_ids):
                 self._forecasts[tid] = ModelForecast(inp.t0_ns, xy[a].copy(), probs[a].copy())  # not views of xy
         if len(inp.reused):
-            step_ns = int(round(self.cfg.step_s * NS_PER_S))
             now = inp.window.xy[inp.reused, -1]  # [R, 2] where they are at t0
-            prev_xy = rebase_many(inp.previous, inp.t0_ns, step_ns, now)  # [R, H, 1 + T_out, 2]
+            prev_xy = rebase_many(inp.previous, inp.t0_ns, self.step_ns, now)  # [R, H, 1 + T_out, 2]
             xy = np.concatenate([xy, prev_xy], axis=0)
             probs = np.concatenate([probs, np.stack([f.probs for f in inp.previous])], axis=0)
             track_ids += [inp.window.track_ids[i] for i in inp.reused]
@@ -439,7 +435,7 @@ def select_agents(window: AgentWindow, eligible: np.ndarray, limit: int, ego: Eg
     """(for the model, the rest): every eligible agent goes to the model when they fit in
     ``limit``; else, in priority order -- nearest the ego at t0 (ties: the more recently
     seen), or without an ego the most recently seen -- the first ``limit``. With ``ages``
-    [len(eligible)] (steps since each agent's last model forecast; int64 max = never) only
+    [len(eligible)] (steps since each agent's last model forecast; NEVER_PREDICTED) only
     the first ceil(NEAREST_SHARE * limit) go by priority, the other slots to the oldest
     forecasts (ties by priority): every agent comes round. Both keep buffer order (most
     recently seen last)."""
