@@ -33,6 +33,7 @@ from eqdrive_ros.model.config import EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive
 from eqdrive_ros.model.summary import parameter_summary
 from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
+from eqdrive_ros.training.distillation import resolve_teachers
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
 from eqdrive_ros.training.samples import CACHE_FORMATS, SHARDED_ABOVE_SCENES, cached_samples
 from eqdrive_ros.training.shards import SHARD_SCENES, in_memory_copy
@@ -97,6 +98,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patience", type=int, help="early stopping patience in epochs (0 = off)")
     p.add_argument("--mirror", action="store_true", default=None,
                    help="reflect half of every training batch (y -> -y): more geometry, left-hand traffic")
+    p.add_argument("--distill-from", action="append", metavar="TEACHER",
+                   help="distil the proposal heatmap of this teacher into the scores (repeatable: the "
+                        "teachers' heatmaps are averaged): a checkpoint, or with --folds a cross-validation "
+                        "run whose fold-k model teaches fold k (training/distillation.py); needs --distill-weight")
+    p.add_argument("--distill-weight", type=float, metavar="W",
+                   help="the scores' target: (1 - W) x the Gaussian around the true endpoint + W x the "
+                        "teachers' heatmap (0..1)")
     p.add_argument("--ema-decay", type=float, help="validate and keep an exponential moving average of the "
                    "weights with this decay per step (e.g. 0.999; 0 = off, the raw weights)")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
@@ -133,7 +141,8 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
     run = {k: settings.pop(k) for k in RUN_KEYS if k in settings}
     flag_map = {"epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "weight_decay": "weight_decay",
                 "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads",
-                "split": "split", "device": "device", "amp": "amp", "ema_decay": "ema_decay", "mirror": "mirror"}
+                "split": "split", "device": "device", "amp": "amp", "ema_decay": "ema_decay", "mirror": "mirror",
+                "distill_from": "distill_from", "distill_weight": "distill_weight"}
     for attr, key in flag_map.items():
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)
@@ -227,7 +236,8 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         if mlp_only:
             samples = in_memory_copy(samples)  # the MLP does array math on whole arrays
             return _train_mlp(run, cfg, samples, train_rows, val_rows, t0, variant=mlp_only)
-        trainer = Trainer(cfg, samples.subset(train_rows), samples.subset(val_rows), run["out"], ctx)
+        teachers = resolve_teachers(cfg.distill_from, fold=None) if cfg.distill_from else None
+        trainer = Trainer(cfg, samples.subset(train_rows), samples.subset(val_rows), run["out"], ctx, teachers=teachers)
         if resume:
             if trainer.resume():
                 LOG.info("resumed %s at epoch %d", run["out"], trainer.epoch)

@@ -261,3 +261,54 @@ def test_cv_ensemble_scores_each_fold_with_its_members(cv_run: Path, synthetic: 
                for sid in in_fold0)  # the second member changes answers
     assert eval_cli.main(data + ["--cv", str(cv_run), "--cv-ensemble"]) == 2
     assert "two or more --cv runs" in capsys.readouterr().err
+
+
+def test_distillation_teaches_each_fold_with_the_teacher_run_s_fold_model(cv_run: Path, synthetic: Path,
+                                                                         tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """--distill-from RUN --distill-weight W under --folds: fold k's student learns the
+    heatmap of RUN's fold-k model (which never saw fold k either); the heatmaps are the
+    teacher's training-time proposals (rows sum to 1, 0 where invalid), the weight changes
+    what is learned, and bad combinations are clear errors."""
+    from eqdrive_ros.core.scene_builder import SceneConfig
+    from eqdrive_ros.data.directory import list_scene_sources
+    from eqdrive_ros.errors import UsageError
+    from eqdrive_ros.model.checkpoint import load_checkpoint
+    from eqdrive_ros.training.distillation import resolve_teachers, teacher_heatmaps
+    from eqdrive_ros.training.samples import build_samples
+
+    assert resolve_teachers([cv_run], fold=1) == [cv_run / "fold1" / "final.pt"]
+    assert resolve_teachers([cv_run / "fold0" / "final.pt"], fold=None) == [cv_run / "fold0" / "final.pt"]
+    with pytest.raises(UsageError, match="teaches fold by fold"):
+        resolve_teachers([cv_run], fold=None)
+    with pytest.raises(UsageError, match="neither a checkpoint"):
+        resolve_teachers([tmp_path / "nothing"], fold=0)
+
+    samples = build_samples(list_scene_sources(synthetic / "scenes"), synthetic / "hd_map", SceneConfig(), workers=1)
+    teacher, _ = load_checkpoint(cv_run / "fold0" / "final.pt")
+    heat = teacher_heatmaps([cv_run / "fold0" / "final.pt"], samples, teacher.cfg, batch_size=7)
+    assert heat.shape[0] == len(samples) and heat.dtype == np.float32
+    np.testing.assert_allclose(heat.sum(-1), 1.0, atol=1e-4)
+    assert (heat >= 0).all() and (heat == 0).any()  # invalid proposals (absent candidates) get nothing
+    two = teacher_heatmaps([cv_run / "fold0" / "final.pt", cv_run / "fold1" / "final.pt"], samples, teacher.cfg)
+    other = teacher_heatmaps([cv_run / "fold1" / "final.pt"], samples, teacher.cfg)
+    np.testing.assert_allclose(two, (heat + other) / 2, atol=1e-5)  # teachers are averaged
+
+    student = tmp_path / "student"
+    assert _cv_train(synthetic, student, tmp_path / "cache", "--no-baselines", "--distill-from", str(cv_run),
+                     "--distill-weight", "0.5") == 0
+    desc = json.loads((student / "cv.json").read_text())
+    assert desc["train_config"]["distill_from"] == [str(cv_run)] and desc["train_config"]["distill_weight"] == 0.5
+    plain = tmp_path / "plain"
+    assert _cv_train(synthetic, plain, tmp_path / "cache", "--no-baselines") == 0
+    a, _ = load_checkpoint(student / "fold0" / "final.pt")
+    b, _ = load_checkpoint(plain / "fold0" / "final.pt")
+    moved = max(float((pa - pb).detach().abs().max()) for pa, pb in zip(a.parameters(), b.parameters()))
+    assert moved > 1e-6  # the same seed and batches: only the target differs
+
+    for extra, message in ((["--distill-weight", "0.5"], "distill_from"),
+                           (["--distill-from", str(cv_run)], "distill_weight"),
+                           (["--distill-from", str(cv_run), "--distill-weight", "1.5"], "distill_weight"),
+                           (["--distill-from", str(cv_run), "--distill-weight", "0.5", "--mirror"], "mirror")):
+        assert _cv_train(synthetic, tmp_path / "bad", tmp_path / "cache", "--no-baselines", *extra) == 2
+        assert message in capsys.readouterr().err

@@ -78,6 +78,27 @@ def test_r_trades_expected_distance_for_coverage() -> None:
     assert dist[0.0] < dist[1.0] and miss[1.0] < miss[0.0]
 
 
+def test_blur_spreads_mass_to_pool_neighbours() -> None:
+    """goal_select_blur_m: a lone spike loses to a spread-out cluster whose every member is
+    less likely. Without blur greedy coverage (radius 0.1: one proposal per disc) takes the
+    spike; with a 1 m blur the cluster's centre holds more smoothed mass. Blur 0 is exact."""
+    x = torch.tensor([0.0, 10.0, 10.8, 11.6, 9.2, 8.4], dtype=torch.float64)
+    prob = torch.tensor([[0.30, 0.18, 0.14, 0.10, 0.14, 0.14]], dtype=torch.float64)
+    pos = torch.stack([x, torch.zeros(6, dtype=torch.float64)], dim=-1).unsqueeze(0)
+    sharp, _ = select_goals(prob, pos, num=1, pool=64, radius=0.1)
+    assert sharp[0].tolist() == [0]
+    assert torch.equal(select_goals(prob, pos, num=3, pool=64, radius=0.1, blur=0.0)[0],
+                       select_goals(prob, pos, num=3, pool=64, radius=0.1)[0])
+    smooth, mass = select_goals(prob, pos, num=1, pool=64, radius=0.1, blur=1.0)
+    assert smooth[0].tolist() == [1]
+    # the pool's total mass is kept; what a choice covers is smoothed mass
+    _, mass6 = select_goals(prob, pos, num=6, pool=64, radius=0.1, blur=1.0)
+    assert float(mass6.sum()) == pytest.approx(1.0)
+    assert float(mass[0, 0]) > 0.18
+    with pytest.raises(ValueError, match="goal_select_blur_m"):
+        EqDriveConfig(goal_select_blur_m=-1.0)
+
+
 def test_legacy_miss_cost_is_an_r() -> None:
     """Checkpoints that set goal_select_miss_cost_m M keep their objective: d + M [miss] is
     (M + R) times the r = M / (M + R) cost."""
@@ -133,6 +154,19 @@ def test_goal_loss_terms() -> None:
     assert zero.ce.item() == zero.offset.item() == zero.teacher.item() == zero.hit.item() == 0.0
     with pytest.raises(ValueError, match="true future"):
         goal_terms(GoalOutput(logits, anchor, pos, valid), torch.ones(1), cfg)
+    # distillation: a teacher heatmap joins the Gaussian target (renormalised over the valid
+    # proposals; the offsets keep the Gaussian weights)
+    out = GoalOutput(logits, anchor, pos, valid, teacher, target)
+    soft = torch.tensor([[0.6, 0.2, 0.2]])  # mass on the invalid proposal is dropped: 0.75 / 0.25
+    half = goal_terms(out, torch.ones(1), cfg, soft_target=soft, soft_weight=0.5)
+    logp = torch.log_softmax(logits[0, :2], -1)
+    mixed = torch.tensor([0.5 * 0.75, 0.5 + 0.5 * 0.25])
+    assert half.ce.item() == pytest.approx(float(-(mixed * logp).sum()), rel=1e-5)
+    assert half.offset.item() == pytest.approx(terms.offset.item(), rel=1e-6)
+    assert goal_terms(out, torch.ones(1), cfg, soft_target=soft, soft_weight=0.0).ce.item() == pytest.approx(terms.ce.item())
+    # a row without teacher mass on valid proposals falls back to the Gaussian target
+    empty = goal_terms(out, torch.ones(1), cfg, soft_target=torch.tensor([[0.0, 0.0, 1.0]]), soft_weight=1.0)
+    assert empty.ce.item() == pytest.approx(terms.ce.item(), rel=1e-5)
 
 
 def test_modes_end_at_the_selected_goals() -> None:

@@ -17,7 +17,7 @@ from typing import Any, Mapping
 # scored with other values (eqdrive-eval --set, the node's model parameters).
 INFERENCE_KEYS = ("goal_select_r", "goal_cover_m", "goal_select_refine", "goal_select_temperature",
                   "goal_select_pool", "goal_select_moves", "goal_select_miss_cost_m", "goal_max_candidates",
-                  "goal_reach_m", "goal_reach_speed_factor")
+                  "goal_reach_m", "goal_reach_speed_factor", "goal_select_blur_m")
 
 
 @dataclass(frozen=True)
@@ -120,6 +120,9 @@ class EqDriveConfig:
     # (M > 0 is r = M / (M + goal_cover_m), 0 is pure coverage, r = 1)
     goal_select_r: float | None = None
     goal_select_moves: int = 32  # refinement moves a choice to one of this many likeliest proposals
+    # inference only, > 0: the selection sees the pool's heatmap smoothed in space, each
+    # proposal's mass spread over its pool neighbours by a Gaussian of this width (metres)
+    goal_select_blur_m: float = 0.0
     goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
     # choice: each proposal also sees the neighbours (goal_decoder.py): its distance to the
     # nearest neighbour now and to the nearest neighbour's constant-velocity 3 s endpoint,
@@ -193,6 +196,8 @@ class EqDriveConfig:
             raise ValueError("EqDriveConfig.goal_decoder needs use_map=True (its proposals are lane points)")
         if self.goal_hit_weight < 0:
             raise ValueError("EqDriveConfig.goal_hit_weight must be >= 0")
+        if self.goal_select_blur_m < 0:
+            raise ValueError(f"EqDriveConfig.goal_select_blur_m must be >= 0, got {self.goal_select_blur_m!r}")
         if self.goal_reach_m < 0 or self.goal_reach_speed_factor < 0:
             raise ValueError("EqDriveConfig.goal_reach_m and goal_reach_speed_factor must be >= 0")
         for name in ("goal_grid_step_m", "goal_cover_m", "goal_min_mass", "goal_target_sigma_m", "goal_neighbour_range_m",

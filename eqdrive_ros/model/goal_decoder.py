@@ -103,7 +103,7 @@ def stable_descending_order(x: Tensor) -> Tensor:
 
 
 def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
-                 refine: int = 0, r: float = 1.0, moves: int = 32) -> tuple[Tensor, Tensor]:
+                 refine: int = 0, r: float = 1.0, moves: int = 32, blur: float = 0.0) -> tuple[Tensor, Tensor]:
     """Choose ``num`` goals: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num]
     into N and the probability mass each choice covers [B, num] (descending).
 
@@ -113,8 +113,10 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
     ``radius`` disc holds the most remaining mass. ``refine`` rounds of coordinate descent
     then move each choice in turn to the one of the ``moves`` likeliest proposals that
     lowers the expected cost most (never raising it). A choice's probability is the mass
-    it covers (each proposal counted once, by the first choice covering it). Vectorised
-    over B, without gradient."""
+    it covers (each proposal counted once, by the first choice covering it). ``blur`` > 0
+    (same units as ``pos``): the pool's masses are first spread over their pool neighbours
+    by a Gaussian of that width (p <- K p, the pool's total kept), so the objective sees a
+    smoothed heatmap. Vectorised over B, without gradient."""
     with torch.no_grad():
         B, N = prob.shape
         m = min(pool, N)
@@ -124,6 +126,10 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
         d2 = (px.unsqueeze(2) - px.unsqueeze(1)).square_()  # [B, M, M]
         dy = py.unsqueeze(2) - py.unsqueeze(1)
         d2.addcmul_(dy, dy)
+        if blur > 0:
+            kernel = torch.exp(d2 * (-0.5 / (blur * blur)))  # [B, M, M] symmetric, 1 on the diagonal
+            smooth = torch.matmul(kernel, p.unsqueeze(-1)).squeeze(-1)  # [B, M]
+            p = smooth * (p.sum(-1, keepdim=True) / smooth.sum(-1, keepdim=True))
         close = d2 <= radius * radius  # [B, M, M] bool
         near = close.to(p.dtype)
         rows = torch.arange(B, device=prob.device)
@@ -184,7 +190,8 @@ def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, 
     winner-takes-all term trains the completion of what it picks), refined at inference;
     ``members`` models pooled into ``prob`` / ``pos`` (goal_ensemble.py) widen the pools."""
     return select_goals(prob, pos, cfg.num_modes, cfg.goal_select_pool * members, cfg.goal_cover_m / cfg.scale,
-                        0 if training else cfg.goal_select_refine, cfg.selection_r(), cfg.goal_select_moves * members)
+                        0 if training else cfg.goal_select_refine, cfg.selection_r(), cfg.goal_select_moves * members,
+                        0.0 if training else cfg.goal_select_blur_m / cfg.scale)
 
 
 def _scatter_rows(values: Tensor, keep: Tensor, width: int) -> Tensor:

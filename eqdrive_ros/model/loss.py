@@ -17,7 +17,8 @@ follows the true future (ADE) -- both weighted inside the beta regression term. 
 -log sum_j p_j [|refined_j - endpoint| <= goal_hit_radius_m] (weight
 ``goal_hit_weight * (1 - beta)``; scenes where no refined proposal hits add nothing): what
 the coverage selection counts and the miss rate scores, where the Gaussian target only
-rewards the proposals nearest the endpoint.
+rewards the proposals nearest the endpoint. With a ``soft_target`` (distillation,
+training/distillation.py) the scores' target is a mix of q and teachers' heatmaps.
 """
 
 from __future__ import annotations
@@ -57,9 +58,12 @@ class GoalTerms:
     hit: Tensor  # -log of the score mass whose refined proposals hit the endpoint
 
 
-def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig) -> GoalTerms:
+def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig, soft_target: Tensor | None = None,
+               soft_weight: float = 0.0) -> GoalTerms:
     """The goal decoder's loss terms (metres where they are distances), each a mean over
-    scenes weighted by ``focal_w`` [B]."""
+    scenes weighted by ``focal_w`` [B]. ``soft_target`` [B, N] (teachers' heatmaps over the
+    same proposals, training/distillation.py): the scores' target becomes (1 - w) x the
+    Gaussian target + w x it (w = ``soft_weight``; the offsets keep the Gaussian weights)."""
     if goal.target is None or goal.teacher is None:
         raise ValueError("the goal decoder was run without the true future (pass focal_future= in training)")
     s = cfg.scale
@@ -69,7 +73,13 @@ def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig) -> GoalTer
     logq = -(d2 - d2.amin(-1, keepdim=True)) / (2.0 * cfg.goal_target_sigma_m ** 2)
     q = torch.softmax(logq, dim=-1)  # [B, N] target distribution (0 where invalid)
     logp = torch.where(goal.valid, torch.log_softmax(goal.logits, dim=-1), 0.0)
-    ce = -(q * logp).sum(-1)  # [B]
+    target = q
+    if soft_target is not None and soft_weight > 0:
+        soft = torch.where(goal.valid, soft_target.to(q.dtype), 0.0)  # [B, N]
+        mass = soft.sum(-1, keepdim=True)
+        soft = torch.where(mass > 0, soft / mass.clamp_min(1e-12), q)  # no teacher mass: the Gaussian alone
+        target = (1.0 - soft_weight) * q + soft_weight * soft
+    ce = -(target * logp).sum(-1)  # [B]
     off = (q * safe_norm(goal.pos - end[:, None], 1e-12, dim=-1)).sum(-1) * s  # [B]
     teach = safe_norm(goal.teacher - goal.target, 1e-12, dim=-1).mean(-1) * s  # [B]
     # the heatmap's chance of a hit: its mass on refined proposals within the miss radius
@@ -86,14 +96,16 @@ def goal_terms(goal: GoalOutput, focal_w: Tensor, cfg: EqDriveConfig) -> GoalTer
 
 def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: float,
                  eps_sq: float = 1e-12, neighbour_weight: float = 1.0, winner: str = "ade",
-                 cfg: EqDriveConfig | None = None) -> LossParts:
+                 cfg: EqDriveConfig | None = None, soft_target: Tensor | None = None,
+                 soft_weight: float = 0.0) -> LossParts:
     """out.traj [B, A, H, T_out, 2], out.logits [B, H]; future [B, A, T_out, 2] metres in the
     input frame; future_mask [B, A, T_out] bool; ``eps_sq`` (m^2) clamps the squared
     displacement before the sqrt (finite gradient at a perfect prediction);
     ``neighbour_weight`` weighs slots 1.. against the focal slot in the regression mean;
     ``winner`` picks h* by ``"ade"`` (EqMotion / the paper) or ``"ade+fde"`` (the endpoint
     counts twice: closer to what minFDE and the miss rate score); ``cfg`` (the model's) is
-    needed when ``out.goal`` is set (goal decoder in training)."""
+    needed when ``out.goal`` is set (goal decoder in training); ``soft_target`` /
+    ``soft_weight``: distillation (:func:`goal_terms`)."""
     if winner not in WINNER_RULES:
         raise ValueError(f"unknown winner rule {winner!r}; choose one of {', '.join(WINNER_RULES)}")
     traj = out.traj
@@ -117,7 +129,7 @@ def eqdrive_loss(out: EqDriveOutput, future: Tensor, future_mask: Tensor, beta: 
     if out.goal is not None:
         if cfg is None:
             raise ValueError("eqdrive_loss needs the model config (cfg=) for the goal decoder's terms")
-        terms = goal_terms(out.goal, focal_w, cfg)
+        terms = goal_terms(out.goal, focal_w, cfg, soft_target, soft_weight)
         reg = reg + beta * (cfg.goal_offset_weight * terms.offset + cfg.goal_teacher_weight * terms.teacher)
         cls = (1.0 - beta) * terms.ce
         if cfg.goal_hit_weight > 0:

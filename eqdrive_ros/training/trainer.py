@@ -71,7 +71,21 @@ class TrainConfig:
     # reflected scene is a plausible scene with left-hand traffic, which doubles the
     # geometry seen; off by default (measured in the model card)
     mirror: bool = False
+    # distillation (training/distillation.py): the proposal scores also learn the averaged
+    # heatmap of these teachers (checkpoints, or cross-validation runs teaching fold by
+    # fold), as (1 - distill_weight) x the Gaussian target + distill_weight x the heatmap
+    distill_from: list[str] = field(default_factory=list)
+    distill_weight: float = 0.0
     model: dict[str, Any] = field(default_factory=dict)  # EqDriveConfig overrides
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.distill_weight <= 1.0:
+            raise ValueError(f"distill_weight must be in [0, 1], got {self.distill_weight}")
+        if bool(self.distill_from) != (self.distill_weight > 0):
+            raise ValueError("distillation needs both distill_from (teachers) and distill_weight > 0")
+        if self.distill_from and self.mirror:
+            raise ValueError("distillation and mirror cannot be combined (the teachers saw the scenes unmirrored)")
+        self.distill_from = [str(p) for p in self.distill_from]
 
     def model_config(self) -> EqDriveConfig:
         return EqDriveConfig.from_dict(self.model)
@@ -107,7 +121,10 @@ def evaluate_model(model: EqDrive, samples: Samples, batch_size: int) -> dict[st
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, train: Samples, val: Samples, out_dir: Path, ctx: DistContext | None = None):
+    def __init__(self, cfg: TrainConfig, train: Samples, val: Samples, out_dir: Path, ctx: DistContext | None = None,
+                 teachers: list[Path] | None = None):
+        """``teachers``: the distillation teachers' checkpoints (resolved from
+        ``cfg.distill_from`` for this run: distillation.resolve_teachers)."""
         self.cfg = cfg
         self.train = train
         self.val = val
@@ -155,6 +172,13 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda s: lr_factor(s, total, warmup, cfg.min_lr_ratio)
         )
+        self.soft: np.ndarray | None = None  # [S_train, N] teachers' heatmaps (distillation)
+        if cfg.distill_weight > 0:
+            from eqdrive_ros.training.distillation import teacher_heatmaps
+
+            if not teachers:
+                raise UsageError("distill_weight > 0 needs the teachers' checkpoints")
+            self.soft = teacher_heatmaps(teachers, train, self.model.cfg, cfg.eval_batch_size, self.device)
         self.epoch = 0
         self.best = math.inf
         self.stale = 0
@@ -267,11 +291,12 @@ class Trainer:
             if not self.model.cfg.use_neighbours:  # ablation: neighbours are not predicted
                 x.future_mask = x.future_mask.clone()
                 x.future_mask[:, 1:] = False
+            soft = None if self.soft is None else torch.from_numpy(self.soft[rows]).to(self.device)
             with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.cfg.amp):
                 out = self.net(x.agents, x.agent_mask, x.lanes, x.lane_mask, focal_future=x.future[:, 0])
                 parts = eqdrive_loss(out, x.future, x.future_mask, self.model.cfg.beta,
                                      neighbour_weight=self.cfg.neighbour_loss_weight, winner=self.cfg.winner,
-                                     cfg=self.model.cfg)
+                                     cfg=self.model.cfg, soft_target=soft, soft_weight=self.cfg.distill_weight)
             self.opt.zero_grad(set_to_none=True)
             self.scaler.scale(parts.total).backward()
             self.scaler.unscale_(self.opt)
