@@ -28,6 +28,7 @@ from eqdrive_ros.evaluation.evaluator import model_method, out_of_fold
 from eqdrive_ros.evaluation.statistics import mean_se, paired_difference
 from eqdrive_ros.inference import scene_config_for
 from eqdrive_ros.metrics import forecast_errors
+from eqdrive_ros.overrides import parse_settings
 from eqdrive_ros.training.cross_validation import load_fold_models, scene_folds
 from eqdrive_ros.training.samples import cached_samples
 
@@ -50,12 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cover", type=floats, default=[2.0, 2.5], help="goal_cover_m values (comma list)")
     p.add_argument("--refine", type=ints, default=[1], help="goal_select_refine values (comma list)")
     p.add_argument("--temperature", type=floats, default=[1.0], help="goal_select_temperature values (comma list)")
+    p.add_argument("--blur", type=floats, default=[0.0], help="goal_select_blur_m values (comma list; 0 = off)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a fixed inference setting for every row (repeatable), e.g. goal_select_moves=32")
     p.add_argument("--json", type=Path, help="write the rows here")
     p.add_argument("--png", type=Path, help="plot minFDE against MR here")
     p.add_argument("--cache-dir", type=Path)
     args = p.parse_args(argv)
 
-    folds = load_fold_models(args.cv)
+    folds = load_fold_models(args.cv, parse_settings(args.set))
     samples = cached_samples([args.data], args.map, scene_config_for(folds.model[0].model.cfg), args.cache_dir,
                              progress=False)
     rows = np.flatnonzero(samples.is_focal)
@@ -71,23 +75,23 @@ def main(argv: list[str] | None = None) -> int:
     ref = forecast_errors(*out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in folds.mlp_lanes])(batch), gt)
     print(f"{len(rows)} scenes, {folds.folds} folds; MLP with lanes: minFDE {mean_se(ref['minFDE']).fmt()}, "
           f"MR {mean_se(ref['MR']).fmt()}")
-    print("| r | cover (m) | refine | T | minFDE | MR | brier | Δ minFDE vs MLP+lanes | Δ MR vs MLP+lanes | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| r | cover (m) | refine | T | blur (m) | minFDE | MR | brier | Δ minFDE vs MLP+lanes | Δ MR vs MLP+lanes | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     out = []
-    for r, cover, refine, temp in itertools.product(args.r, args.cover, args.refine, args.temperature):
+    for r, cover, refine, temp, blur in itertools.product(args.r, args.cover, args.refine, args.temperature, args.blur):
         t0 = time.perf_counter()
         for f in folds.model:
             f.with_settings(goal_select_r=r, goal_cover_m=cover, goal_select_refine=refine,
-                            goal_select_temperature=temp)
+                            goal_select_temperature=temp, goal_select_blur_m=blur)
         err = forecast_errors(*out_of_fold(fold_of_row, [model_method(f) for f in folds.model])(batch), gt)
         d_fde, d_mr = paired_difference(err["minFDE"], ref["minFDE"]), paired_difference(err["MR"], ref["MR"])
-        row = {"r": r, "cover_m": cover, "refine": refine, "temperature": temp,
+        row = {"r": r, "cover_m": cover, "refine": refine, "temperature": temp, "blur_m": blur,
                "minFDE": mean_se(err["minFDE"]).mean, "minFDE_se": mean_se(err["minFDE"]).se,
                "MR": mean_se(err["MR"]).mean, "MR_se": mean_se(err["MR"]).se, "brier_minFDE": float(err["brier_minFDE"].mean()),
                "minFDE_rel": d_fde.relative, "minFDE_rel_se": d_fde.relative_se,
                "MR_rel": d_mr.relative, "MR_rel_se": d_mr.relative_se}
         out.append(row)
-        print(f"| {r:g} | {cover:g} | {refine} | {temp:g} | {mean_se(err['minFDE']).fmt()} | {mean_se(err['MR']).fmt()} | "
+        print(f"| {r:g} | {cover:g} | {refine} | {temp:g} | {blur:g} | {mean_se(err['minFDE']).fmt()} | {mean_se(err['MR']).fmt()} | "
               f"{row['brier_minFDE']:.3f} | {d_fde.fmt()} | {d_mr.fmt()} | {time.perf_counter() - t0:.0f} |", flush=True)
     if args.json:
         args.json.write_text(json.dumps({"scenes": int(len(rows)), "mlp_lanes": {
