@@ -37,7 +37,6 @@ import numpy as np
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.model.checkpoint import save_checkpoint
-from eqdrive_ros.training.distillation import resolve_teachers
 from eqdrive_ros.training.samples import Samples
 from eqdrive_ros.training.split import DEFAULT_CELL_M, folds_of_cells, place_folds
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
@@ -146,7 +145,11 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
         t0 = time.perf_counter()
         if not (d / FINAL).exists():
             LOG.info("fold %d/%d: %d train samples, %d val scenes", k + 1, cv.folds, len(train_rows), len(val_rows))
-            teachers = resolve_teachers(fixed.distill_from, fold=k) if fixed.distill_from else None
+            teachers = None
+            if fixed.distill_from:
+                from eqdrive_ros.training.distillation import resolve_teachers  # it reads runs of this module
+
+                teachers = resolve_teachers(fixed.distill_from, fold=k)
             trainer = Trainer(fixed, samples.subset(train_rows), samples.subset(val_rows), d, teachers=teachers)
             if trainer.resume():
                 LOG.info("fold %d: resumed at epoch %d", k, trainer.epoch)

@@ -27,12 +27,11 @@ from eqdrive_ros.errors import UsageError
 from eqdrive_ros.inference import apply_inference_settings, model_inputs
 from eqdrive_ros.model.checkpoint import load_checkpoint
 from eqdrive_ros.model.config import EqDriveConfig
+from eqdrive_ros.training.cross_validation import CV_FILE, FINAL, fold_dir
 from eqdrive_ros.training.samples import Samples
 
 LOG = logging.getLogger(__name__)
 
-CV_FILE = "cv.json"  # a cross-validation run (training/cross_validation.py)
-FOLD_MODEL = "final.pt"
 # what must agree between teacher and student for their proposals to be the same list
 PROPOSAL_LAYOUT = ("num_lanes", "lane_points", "lane_origin_index", "lane_spacing_m", "goal_lane_stride",
                    "goal_grid_x_min_m", "goal_grid_x_max_m", "goal_grid_half_width_m", "goal_grid_step_m", "scale")
@@ -50,7 +49,7 @@ def resolve_teachers(sources: Sequence[str | Path], fold: int | None) -> list[Pa
             if fold is None:
                 raise UsageError(f"{path} is a cross-validation run: it teaches fold by fold (--folds); "
                                  "for a single run name a checkpoint (.pt)")
-            path = path / f"fold{fold}" / FOLD_MODEL
+            path = fold_dir(path, fold) / FINAL
             if not path.is_file():
                 raise UsageError(f"teacher {path} does not exist: fold {fold} of {source} has not finished training")
         elif not path.is_file():
@@ -85,7 +84,7 @@ def teacher_heatmaps(teachers: Sequence[Path], samples: Samples, student: EqDriv
             x = model_inputs(samples.batch, slice(start, start + batch_size)).to(device)
             goal = model(x.agents, x.agent_mask, x.lanes, x.lane_mask).goal
             rows.append(torch.softmax(goal.logits.float(), dim=-1).cpu().numpy())  # -inf (invalid) -> 0
-        heat = np.concatenate(rows).astype(np.float32)
+        heat = np.concatenate(rows)
         total = heat if total is None else total + heat
         LOG.info("teacher %s: heatmaps of %d samples (%d proposals each)", path, heat.shape[0], heat.shape[1])
     assert total is not None
