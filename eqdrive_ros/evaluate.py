@@ -24,6 +24,7 @@ import argparse
 import logging
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +42,27 @@ from eqdrive_ros.inference import Forecaster, scene_config_for
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.baselines.mlp import MlpModel, load_mlp, predict_mlp
 from eqdrive_ros.resources import default_mlp_lanes_path, default_mlp_path, default_model_path
-from eqdrive_ros.training.samples import cached_samples
+from eqdrive_ros.training.samples import Samples, cached_samples
 from eqdrive_ros.training.split import SPLITS
 from eqdrive_ros.training.trainer import TrainConfig
+
+FOCALS = ("agent", "new")
+
+
+def _samples_config(scene_cfg: SceneConfig, focals: str) -> SceneConfig:
+    """The samples to build: 'new' needs the tracks with a short past as samples too."""
+    return replace(scene_cfg, train_min_past_steps=scene_cfg.min_valid_steps) if focals == "new" else scene_cfg
+
+
+def _scored_rows(samples: Samples, focals: str) -> tuple[np.ndarray, list[str]]:
+    """Rows to score and their names: the AGENTs (named by scene), or the tracks that
+    are not the AGENT and miss part of their past (named <scene>/<track>)."""
+    if focals == "agent":
+        rows = np.flatnonzero(samples.is_focal)
+        return rows, [samples.scene_ids[i] for i in samples.scene_of[rows]]
+    observed = samples.batch.agent_mask[:, 0].sum(-1)  # [S] the focal slot's observed past steps
+    rows = np.flatnonzero(~samples.is_focal & (observed < samples.batch.agent_mask.shape[-1]))
+    return rows, [f"{samples.scene_ids[samples.scene_of[i]]}/{samples.batch.focal_ids[i]}" for i in rows]
 
 LOG = logging.getLogger("eqdrive_ros.evaluate")
 
@@ -85,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inference setting of the model(s), e.g. --set goal_select_r=1.0 (the selection's "
                         "objective: 0 minFDE-optimal .. 1 MR-optimal), goal_cover_m, goal_select_refine, "
                         "goal_select_temperature, goal_max_candidates (repeatable)")
+    p.add_argument("--reference", metavar="METHOD",
+                   help="pair every method against this one on the same scenes (default: mlp_lanes when "
+                        "scored, else lane_following), e.g. 'model' to compare --cv runs with the first "
+                        "('model:<run folder name>' for the others)")
     p.add_argument("--no-model", action="store_true", help="score the baselines only")
     p.add_argument("--mlp", type=Path, help="MLP baseline checkpoint to score as a third baseline "
                    "(default: the shipped models/mlp_baseline_av1.pt when present)")
@@ -93,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, help="write the summary as JSON here")
     p.add_argument("--csv", type=Path, help="write per-scene metrics here (default: <json>.scenes.csv)")
     p.add_argument("--limit", type=int, help="score only the first N scenes")
+    p.add_argument("--focals", choices=FOCALS, default="agent",
+                   help="whom to score: 'agent' (default, the benchmark's standard: each scene's AGENT) or "
+                        "'new' (every other track seen at t0 with a full future but fewer than 20 observed "
+                        "steps: the tracks that just appeared, as the node predicts them; one row per track, "
+                        "named <scene>/<track>)")
     p.add_argument("--split", choices=("all", "train", "val"), default="all",
                    help="score all scenes, or only those of the training run's train/val split")
     p.add_argument("--split-by", choices=SPLITS, default=TrainConfig.split,
@@ -171,27 +199,32 @@ def _run(args: argparse.Namespace) -> int:
     if args.map is None and not is_bag(args.data):
         LOG.warning("no --map: Argoverse 1 scenes are scored without lanes")
     t0 = time.perf_counter()
-    samples = cached_samples([args.data], args.map, scene_cfg, args.cache_dir, limit=args.limit,
-                             workers=args.workers, progress=not args.no_progress)
-    rows = np.flatnonzero(samples.is_focal)
+    samples = cached_samples([args.data], args.map, _samples_config(scene_cfg, args.focals), args.cache_dir,
+                             limit=args.limit, workers=args.workers, progress=not args.no_progress)
+    rows, names = _scored_rows(samples, args.focals)
     if args.split != "all":
         is_val = samples.validation_scenes(args.split_by, args.val_fraction)
         keep = is_val[samples.scene_of[rows]]
-        rows = rows[keep if args.split == "val" else ~keep]
+        keep = keep if args.split == "val" else ~keep
+        rows, names = rows[keep], [n for n, k in zip(names, keep) if k]
     if len(rows) == 0:
-        raise UsageError(f"no scenes left to score in {args.data} (split {args.split})")
+        raise UsageError(f"no {args.focals} focals left to score in {args.data} (split {args.split})")
     agent = samples.subset(rows)
     scene_index = agent.scene_of
     methods = default_methods(forecaster, scene_cfg.t_out, mlp, mlp_lanes)
     diagnoses = {} if forecaster is None or not isinstance(forecaster, Forecaster) else \
         {"model": lambda b: goal_recall(forecaster, b)}
-    report = evaluate(agent.batch, [samples.scene_ids[i] for i in scene_index],
-                      [samples.sources[i] for i in scene_index], methods, diagnoses)
+    report = evaluate(agent.batch, names, [samples.sources[i] for i in scene_index], methods, diagnoses)
     LOG.info("scored %d scenes in %.1f s (%d skipped)", len(rows), time.perf_counter() - t0, len(samples.skipped))
     return _write(report, args)
 
 
 def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+    report.focals = "AGENT only" if args.focals == "agent" else "tracks that just appeared, not the AGENT"
+    if args.reference is not None:
+        if args.reference not in report.per_scene:
+            raise UsageError(f"--reference {args.reference}: no such method; scored: {', '.join(report.per_scene)}")
+        report.paired_with = args.reference
     print(report.markdown())
     if args.json:
         report.write_json(args.json)
@@ -225,9 +258,9 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
     for run, loaded in zip(runs, folds):
         if scene_config_for(loaded.model[0].model.cfg) != scene_cfg:
             raise UsageError(f"{run} builds other scenes than {runs[0]} (lanes, agents or horizons differ)")
-    samples = cached_samples([args.data], args.map, scene_cfg, args.cache_dir, limit=args.limit,
-                             workers=args.workers, progress=not args.no_progress)
-    rows = np.flatnonzero(samples.is_focal)
+    samples = cached_samples([args.data], args.map, _samples_config(scene_cfg, args.focals), args.cache_dir,
+                             limit=args.limit, workers=args.workers, progress=not args.no_progress)
+    rows, names = _scored_rows(samples, args.focals)
     fold_of_row = scene_folds(runs[0], samples)[samples.scene_of[rows]]
     outside = int((fold_of_row < 0).sum())
     if outside:
@@ -249,8 +282,7 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
         owner = next((r for r in folds if all(m is not None for m in getattr(r, name))), None)
         if owner is not None:
             methods[name] = out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in getattr(owner, name)])
-    report = evaluate(agent.batch, [samples.scene_ids[i] for i in agent.scene_of],
-                      [samples.sources[i] for i in agent.scene_of], methods, diagnoses)
+    report = evaluate(agent.batch, names, [samples.sources[i] for i in agent.scene_of], methods, diagnoses)
     LOG.info("scored %d scenes out of %d folds in %.1f s", len(rows), folds[0].folds, time.perf_counter() - t0)
     return _write(report, args)
 

@@ -17,7 +17,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -105,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distill-weight", type=float, metavar="W",
                    help="the scores' target: (1 - W) x the Gaussian around the true endpoint + W x the "
                         "teachers' heatmap (0..1)")
+    p.add_argument("--min-past-steps", type=int, metavar="N",
+                   help="training focals: every track seen at t0 and at every future step with at least N "
+                        "observed past steps (default 20 = full-length tracks only; the node predicts tracks "
+                        "from 2 steps on). Validation scores the AGENT either way")
     p.add_argument("--ema-decay", type=float, help="validate and keep an exponential moving average of the "
                    "weights with this decay per step (e.g. 0.999; 0 = off, the raw weights)")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
@@ -142,7 +146,8 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
     flag_map = {"epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "weight_decay": "weight_decay",
                 "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads",
                 "split": "split", "device": "device", "amp": "amp", "ema_decay": "ema_decay", "mirror": "mirror",
-                "distill_from": "distill_from", "distill_weight": "distill_weight"}
+                "distill_from": "distill_from", "distill_weight": "distill_weight",
+                "min_past_steps": "min_past_steps"}
     for attr, key in flag_map.items():
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)
@@ -205,7 +210,7 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
     ctx = init_distributed(device)
     try:
         model_cfg = cfg.model_config()
-        scene_cfg = scene_config_for(model_cfg)
+        scene_cfg = replace(scene_config_for(model_cfg), train_min_past_steps=cfg.min_past_steps)
         t0 = time.perf_counter()
         # Rank 0 builds the cache first; the others then load it.
         if not ctx.is_main:
@@ -224,7 +229,7 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
             return _cross_validate(run, cfg, samples, cv, only, progress)
         is_val_scene = samples.validation_scenes(cfg.split, cfg.val_fraction)
         val_rows = np.flatnonzero(is_val_scene[samples.scene_of] & samples.is_focal)  # AGENT only
-        train_rows = np.flatnonzero(~is_val_scene[samples.scene_of])  # every full-length track
+        train_rows = np.flatnonzero(~is_val_scene[samples.scene_of])  # every training focal
         if len(train_rows) == 0 or (len(val_rows) == 0 and cfg.val_fraction > 0):
             raise UsageError(f"split left {len(train_rows)} train / {len(val_rows)} val samples; "
                              "use more scenes or another --val-fraction")

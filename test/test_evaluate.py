@@ -86,3 +86,54 @@ def test_av2_scenarios_bring_their_lanes(shared_data: Path, tmp_path: Path) -> N
     r = json.loads(out.read_text())
     assert r["scenes"] == 8  # the test-split scenario has no future and is skipped
     assert r["lane_following"]["minFDE"] < r["constant_velocity"]["minFDE"]
+
+
+def test_eval_scores_the_tracks_that_just_appeared(tiny_model: Path, tmp_path: Path) -> None:
+    """``--focals new``: every non-AGENT track seen at t0 with a full future and a short
+    past is scored, one row each, named <scene>/<track>; the AGENTs are not among them."""
+    from dataclasses import replace
+
+    from eqdrive_ros.data.synthetic import make_scene, scene_csv, write_hd_map
+
+    rng = np.random.default_rng(11)
+    (tmp_path / "scenes").mkdir()
+    write_hd_map(tmp_path / "hd_map")
+    late = {}
+    for i in range(4):
+        tracks = [t for t in make_scene(rng, num_others=1) if t.object_type != "OTHERS"]
+        agent = tracks[0]
+        first = 8 + 3 * i  # observed from step `first` on: 20 - first past steps
+        late[f"{i + 1}"] = f"late-{i}"
+        tracks.append(replace(agent, track_id=f"late-{i}", object_type="OTHERS", steps=agent.steps[first:],
+                              xy=agent.xy[first:] + 3.5))
+        (tmp_path / "scenes" / f"{i + 1}.csv").write_text(scene_csv(tracks, rng))
+    common = ["--data", str(tmp_path / "scenes"), "--map", str(tmp_path / "hd_map"), "--model", str(tiny_model),
+              "--workers", "1", "--no-progress"]
+    assert eval_cli.main(common + ["--focals", "new", "--json", str(tmp_path / "new.json")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "new.scenes.csv")))
+    assert sorted(r["scene_id"] for r in rows) == sorted(f"{s}/{t}" for s, t in late.items())
+    assert all(np.isfinite(float(r["model.minFDE"])) for r in rows)
+    assert json.loads((tmp_path / "new.json").read_text())["scenes"] == 4
+    assert eval_cli.main(common + ["--json", str(tmp_path / "agent.json")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "agent.scenes.csv")))
+    assert sorted(r["scene_id"] for r in rows) == sorted(late)
+
+
+def test_eval_pairs_against_a_chosen_reference(synthetic: Path, tiny_model: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    common = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--model", str(tiny_model),
+              "--workers", "1", "--no-progress"]
+    out = tmp_path / "ref.json"
+    assert eval_cli.main(common + ["--reference", "model", "--json", str(out)]) == 0
+    stats = json.loads(out.read_text())["statistics"]
+    assert stats["reference"] == "model" and "model" not in stats["paired"]
+    rows = list(csv.DictReader(open(out.with_suffix(".scenes.csv"))))
+    lf = np.array([float(r["lane_following.minFDE"]) for r in rows])
+    model = np.array([float(r["model.minFDE"]) for r in rows])
+    paired = stats["paired"]["lane_following"]["minFDE"]
+    assert paired["diff"] == pytest.approx((lf - model).mean(), abs=1e-4)
+    assert paired["se"] == pytest.approx((lf - model).std(ddof=1) / np.sqrt(len(rows)), rel=1e-3)
+    capsys.readouterr()
+    assert eval_cli.main(common + ["--reference", "nobody"]) == 2
+    err = capsys.readouterr().err
+    assert "nobody" in err and "lane_following" in err and "Traceback" not in err

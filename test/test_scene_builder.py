@@ -47,6 +47,11 @@ def test_eligible_and_full_length() -> None:
     assert w.eligible_focals(2).tolist() == [0, 1, 2, 3]  # "partial" has 1 step, "gone" absent
     assert w.eligible_focals(1).tolist() == [0, 1, 2, 3, 5]
     assert w.full_length().tolist() == [0, 1, 3]
+    assert w.full_length(20).tolist() == [0, 1, 3]  # t_in past steps = every past step
+    # fewer past steps admit "partial" (seen at t0 only) but never "mid" (leaves in the
+    # future) or "gone" (absent at t0)
+    assert w.full_length(2).tolist() == [0, 1, 3]
+    assert w.full_length(1).tolist() == [0, 1, 3, 5]
 
 
 def test_slots_nearest_present_others_and_padding() -> None:

@@ -214,3 +214,36 @@ def test_mlp_baseline_trains_and_is_scored(synthetic: Path, tmp_path: Path) -> N
     r = json.loads(report.read_text())
     assert set(r) >= {"scenes", "constant_velocity", "lane_following", "mlp"}
     assert np.isfinite(r["mlp"]["minFDE"])
+
+
+def test_training_focals_with_a_short_past() -> None:
+    """``train_min_past_steps`` admits tracks that appeared during the observation (as the
+    node sees them) with a full future; the AGENT stays the one flagged focal."""
+    from eqdrive_ros.core.lane_map import LaneMap
+    from eqdrive_ros.data.records import Centerline, Scene
+    from eqdrive_ros.core.scene_builder import SceneBuilder
+    from eqdrive_ros.training.samples import scene_samples
+
+    steps = np.arange(50, dtype=np.float64)
+    xy = np.stack([np.stack([steps, np.full_like(steps, y)], -1) for y in (0.0, 3.0, -3.0, 6.0)]) + 4000.0
+    valid = np.ones(xy.shape[:2], dtype=bool)
+    valid[1, :12] = False  # appeared 8 steps before t0, full future
+    valid[2, :18] = False  # 2 past steps, full future
+    valid[3, :15] = False
+    valid[3, 45:] = False  # leaves before the endpoint: never a training focal
+    xy[~valid] = np.nan
+    scene = Scene("s", "MIA", steps * 0.1, ["agent", "late", "new", "leaves"], ["AGENT", "OTHERS", "OTHERS", "OTHERS"],
+                  xy, valid, num_observed=20, focal_index=0)
+    lanes = LaneMap([Centerline("road", np.array([[-100.0, 0.0], [300.0, 0.0]]) + 4000.0)])
+    counts = {}
+    for min_past in (20, 8, 2):
+        batch, is_focal = scene_samples(scene, SceneBuilder(SceneConfig(train_min_past_steps=min_past)), lanes)
+        counts[min_past] = batch.focal_ids
+        assert is_focal.tolist() == [fid == "agent" for fid in batch.focal_ids]
+        assert np.isfinite(batch.agents).all()  # masked steps are zero, never NaN
+    assert counts == {20: ["agent"], 8: ["agent", "late"], 2: ["agent", "late", "new"]}
+
+
+def test_min_past_steps_is_validated(capsys: pytest.CaptureFixture[str]) -> None:
+    assert train_cli.main(["--min-past-steps", "1", "--summary"]) == 2
+    assert "min_past_steps" in capsys.readouterr().err

@@ -43,6 +43,10 @@ class SceneConfig:
     lane_behind_m: float = 20.0
     lane_ahead_m: float = 79.0  # ~80 m: 3 s at 26 m/s
     min_valid_steps: int = 2  # a focal agent needs at least this many observed steps
+    # training samples: every track seen at t0 and at every future step with at least
+    # this many observed past steps is a focal sample (t_in = full-length tracks only;
+    # fewer adds the tracks that appeared during the observation, as the node sees them)
+    train_min_past_steps: int = 20
     # candidate start lanes (core/lane_candidates.py): the nearest lanes within
     # lane_start_radius_m whose direction is within lane_max_heading_deg of the agent's
     # travel over its last heading_window steps (any direction below heading_moving_m)
@@ -84,9 +88,13 @@ class AgentWindow:
         ok = self.valid[:, -1] & (self.valid.sum(axis=1) >= min_valid_steps)
         return np.flatnonzero(ok)
 
-    def full_length(self) -> np.ndarray:
-        """Indices of tracks observed at every past and future step (training focals)."""
-        ok = self.valid.all(axis=1)
+    def full_length(self, min_past_steps: int | None = None) -> np.ndarray:
+        """Indices of training focals: tracks observed at every future step and at t0 with
+        at least ``min_past_steps`` past steps (None: every past step)."""
+        if min_past_steps is None or min_past_steps >= self.valid.shape[1]:
+            ok = self.valid.all(axis=1)
+        else:
+            ok = self.valid[:, -1] & (self.valid.sum(axis=1) >= max(min_past_steps, 1))
         if self.future_valid is not None:
             ok &= self.future_valid.all(axis=1)
         return np.flatnonzero(ok)

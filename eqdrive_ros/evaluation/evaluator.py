@@ -44,10 +44,17 @@ class EvalReport:
     per_scene: dict[str, dict[str, np.ndarray]]  # method -> metric -> [N]
     summary: dict[str, dict[str, float]] = field(default_factory=dict)  # method -> metric -> mean
     scene_columns: dict[str, np.ndarray] = field(default_factory=dict)  # speed_mps, candidate_recall, ... [N]
+    paired_with: str | None = None  # the paired reference when chosen (eqdrive-eval --reference)
+    focals: str = "AGENT only"  # who the rows are, for the table's header
 
     @property
     def reference(self) -> str | None:
-        """The method every other is paired against: the MLP with lanes, else lane following."""
+        """The method every other is paired against: :attr:`paired_with` when set, else
+        the MLP with lanes, else lane following."""
+        if self.paired_with is not None:
+            if self.paired_with not in self.per_scene:
+                raise ValueError(f"no method {self.paired_with!r} to pair against; scored: {', '.join(self.per_scene)}")
+            return self.paired_with
         return next((m for m in REFERENCES if m in self.per_scene), None)
 
     def statistics(self) -> dict[str, object]:
@@ -100,7 +107,7 @@ class EvalReport:
         methods = list(self.summary)
         cols = [m for m in MAIN_METRICS if all(m in self.summary[k] for k in methods)]
         lines = [
-            f"Scenes: {len(self.scene_ids)} (AGENT only, K=6, 3 s horizon; metres)",
+            f"Scenes: {len(self.scene_ids)} ({self.focals}, K=6, 3 s horizon; metres)",
             "",
             "| method | " + " | ".join(cols) + " |",
             "|---|" + "---|" * len(cols),

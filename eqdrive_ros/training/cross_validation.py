@@ -71,7 +71,7 @@ def fold_dir(out: Path, fold: int) -> Path:
 
 
 def fold_rows(samples: Samples, fold_of_scene: np.ndarray, fold: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train rows: every full-length track of the other folds' scenes, validation rows:
+    """(train rows: every training focal of the other folds' scenes, validation rows:
     the AGENT sample of each scene of ``fold``)."""
     in_fold = fold_of_scene[samples.scene_of] == fold
     return np.flatnonzero(~in_fold), np.flatnonzero(in_fold & samples.is_focal)

@@ -91,11 +91,12 @@ class LaneMaps:
 
 
 def scene_samples(scene: Scene, builder: SceneBuilder, lane_map: LaneMap | None) -> tuple[SceneBatch, np.ndarray] | None:
-    """Samples of one scene: every full-length track as focal. None without a future."""
+    """Samples of one scene: every track with a full future and at least
+    ``train_min_past_steps`` past steps as focal. None without a future."""
     window = window_from_scene(scene, builder.cfg)
     if window.future is None:
         return None
-    focal = window.full_length()
+    focal = window.full_length(builder.cfg.train_min_past_steps)
     if scene.focal_index not in focal:  # the focal agent always trains and evaluates
         focal = np.sort(np.append(focal, scene.focal_index))
     batch = builder.build(window, focal, lane_map)

@@ -76,9 +76,14 @@ class TrainConfig:
     # fold), as (1 - distill_weight) x the Gaussian target + distill_weight x the heatmap
     distill_from: list[str] = field(default_factory=list)
     distill_weight: float = 0.0
+    # training focals need at least this many observed past steps (SceneConfig.train_min_past_steps;
+    # 20 = t_in: full-length tracks only)
+    min_past_steps: int = 20
     model: dict[str, Any] = field(default_factory=dict)  # EqDriveConfig overrides
 
     def __post_init__(self) -> None:
+        if self.min_past_steps < 2:
+            raise ValueError(f"min_past_steps must be at least 2 (a velocity at t0), got {self.min_past_steps}")
         if not 0.0 <= self.distill_weight <= 1.0:
             raise ValueError(f"distill_weight must be in [0, 1], got {self.distill_weight}")
         if bool(self.distill_from) != (self.distill_weight > 0):
