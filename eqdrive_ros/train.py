@@ -37,7 +37,7 @@ from eqdrive_ros.training.distillation import resolve_teachers
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
 from eqdrive_ros.training.samples import CACHE_FORMATS, SHARDED_ABOVE_SCENES, cached_samples
 from eqdrive_ros.training.shards import SHARD_SCENES, in_memory_copy
-from eqdrive_ros.training.cross_validation import CrossValConfig, train_folds
+from eqdrive_ros.training.cross_validation import CrossValConfig, prepare_folds, train_folds, write_cv_curve
 from eqdrive_ros.training.split import DEFAULT_CELL_M, SPLITS
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
@@ -135,6 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "`eqdrive-eval --cv RUN_WITH_BASELINES --cv THIS_RUN`)")
     p.add_argument("--fold", type=int, action="append", metavar="k",
                    help="with --folds: train only fold k (repeatable; e.g. one fold per machine)")
+    p.add_argument("--jobs", type=int, metavar="N",
+                   help="with --folds: train the folds in N processes at once, each of --threads threads "
+                        "(default: cores / N); logs in <out>/logs/job<i>.log. On 2 cores --jobs 2 halves "
+                        "the wall time of one process of 2 threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -187,14 +191,17 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("no training data: pass --data DIR (or `data:` in --config)")
         if args.folds is not None and args.folds < 2:
             raise UsageError(f"--folds needs at least 2 folds, got {args.folds}")
-        if (args.fold or args.cell_m or args.no_baselines) and not args.folds:
-            raise UsageError("--fold, --cell-m and --no-baselines need --folds K")
+        if (args.fold or args.cell_m or args.no_baselines or args.jobs) and not args.folds:
+            raise UsageError("--fold, --cell-m, --no-baselines and --jobs need --folds K")
+        if args.jobs is not None and args.jobs < 1:
+            raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
         if args.cell_m is not None and not args.cell_m > 0:
             raise UsageError(f"--cell-m must be positive, got {args.cell_m}")
         if args.folds and args.mlp_baseline:
             raise UsageError("--folds trains the MLP baselines itself; drop --mlp-baseline")
         return _train(run, cfg, resume=args.resume, progress=not args.no_progress, mlp_only=args.mlp_baseline,
-                      folds=args.folds, only=args.fold, cell_m=args.cell_m, baselines=not args.no_baselines)
+                      folds=args.folds, only=args.fold, cell_m=args.cell_m, baselines=not args.no_baselines,
+                      jobs=args.jobs or 1, argv=list(sys.argv[1:] if argv is None else argv))
     except (UsageError, DataError, CheckpointError) as exc:
         print(f"eqdrive-train: error: {exc}", file=sys.stderr)
         return 2
@@ -202,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: str | None = None,
            folds: int | None = None, only: list[int] | None = None, cell_m: float | None = None,
-           baselines: bool = True) -> int:
+           baselines: bool = True, jobs: int = 1, argv: list[str] | None = None) -> int:
     device = resolve_device(cfg.device)  # before anything slow: a missing GPU is a usage error
     if cfg.amp and device.type != "cuda":
         raise UsageError(f"--amp (mixed precision) needs a CUDA device; this run is on {device}")
@@ -226,6 +233,8 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
                 raise UsageError("--folds runs in one process; start one process per fold with --fold k instead")
             cv = CrossValConfig(folds=folds, cell_m=cell_m or DEFAULT_CELL_M,
                                 **({} if baselines else {"baselines": ()}))
+            if jobs > 1:
+                return _cross_validate_in_jobs(run, cfg, samples, cv, only, progress, jobs, argv or [])
             return _cross_validate(run, cfg, samples, cv, only, progress)
         is_val_scene = samples.validation_scenes(cfg.split, cfg.val_fraction)
         val_rows = np.flatnonzero(is_val_scene[samples.scene_of] & samples.is_focal)  # AGENT only
@@ -283,6 +292,25 @@ def _cross_validate(run: dict[str, Any], cfg: TrainConfig, samples, cv: CrossVal
     summaries = train_folds(samples, cfg, run["out"], cv, progress=progress, train_mlp=train_mlp, only=only)
     LOG.info("cross-validation: %d fold(s) in %.0f s; score it with `eqdrive-eval --cv %s --data ... --map ...`",
              len(summaries), time.perf_counter() - t0, run["out"])
+    print(json.dumps({"folds": summaries}))
+    return 0
+
+
+def _cross_validate_in_jobs(run: dict[str, Any], cfg: TrainConfig, samples, cv: CrossValConfig,
+                            only: list[int] | None, progress: bool, jobs: int, argv: list[str]) -> int:
+    """The folds in ``jobs`` child processes (training/fold_jobs.py); the cache is built and
+    ``cv.json`` written here first."""
+    from eqdrive_ros.training.fold_jobs import run_fold_jobs
+
+    if cfg.split != "place":
+        raise UsageError("--folds cross-validates by place only (split: place)")
+    _, fixed, chosen = prepare_folds(samples, cfg, run["out"], cv, only)
+    threads = cfg.threads or max(1, (os.cpu_count() or 1) // min(jobs, len(chosen)))
+    t0 = time.perf_counter()
+    summaries = run_fold_jobs(argv, run["out"], chosen, jobs, threads, fixed.epochs, progress=progress)
+    write_cv_curve(run["out"])
+    LOG.info("cross-validation: %d fold(s) in %.0f s with %d jobs; score it with `eqdrive-eval --cv %s --data ... "
+             "--map ...`", len(summaries), time.perf_counter() - t0, jobs, run["out"])
     print(json.dumps({"folds": summaries}))
     return 0
 

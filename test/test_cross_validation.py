@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from eqdrive_ros import evaluate as eval_cli
 from eqdrive_ros import train as train_cli
@@ -118,6 +119,41 @@ def test_cross_validation_trains_every_fold(cv_run: Path, synthetic: Path) -> No
     assert _cv_train(synthetic, cv_run, cv_run.parent / "cache", "--threads", "2") == 0  # runtime settings may change
     assert (cv_run / "fold0" / "final.pt").stat().st_mtime_ns == before
     assert _cv_train(synthetic, cv_run, cv_run.parent / "cache", "--lr", "0.01") == 2
+
+
+def test_folds_in_parallel_jobs_train_the_same_models(cv_run: Path, synthetic: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """--jobs 2: two child processes, one fold each, give the models one process gives."""
+    from eqdrive_ros.errors import UsageError
+    from eqdrive_ros.training.fold_jobs import assign_folds, child_command, run_fold_jobs, strip_options
+
+    assert assign_folds([0, 1, 2, 3, 4], 2) == [[0, 2, 4], [1, 3]]
+    assert assign_folds([3], 4) == [[3]]
+    assert strip_options(["--jobs", "2", "--fold=1", "--out", "o", "--threads", "1", "--fold", "3"]) == ["--out", "o"]
+    cmd = child_command(["--folds", "5", "--jobs", "2", "--threads", "2"], [1, 3], 1)
+    assert cmd[1:] == ["-m", "eqdrive_ros.train", "--folds", "5", "--fold", "1", "--fold", "3", "--threads", "1",
+                       "--no-progress"]
+    out = tmp_path / "jobs"
+    capsys.readouterr()
+    assert _cv_train(synthetic, out, cv_run.parent / "cache", "--jobs", "2") == 0
+    summaries = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["folds"]
+    assert [s["fold"] for s in summaries] == [0, 1]
+    assert sorted(p.name for p in (out / "logs").iterdir()) == ["job0.log", "job1.log"]
+    assert (out / "cv_curve.csv").exists()
+    for k in range(2):
+        mine = torch.load(out / f"fold{k}" / "final.pt", map_location="cpu", weights_only=False)["state_dict"]
+        ref = torch.load(cv_run / f"fold{k}" / "final.pt", map_location="cpu", weights_only=False)["state_dict"]
+        assert mine.keys() == ref.keys()
+        for name in ref:
+            torch.testing.assert_close(mine[name], ref[name], rtol=1e-5, atol=1e-6)
+        assert (out / f"fold{k}" / "mlp_lanes.pt").exists()
+    # a fold that is not one is refused before any child starts; a failing child is one
+    # clear error naming its log
+    assert _cv_train(synthetic, tmp_path / "bad", cv_run.parent / "cache", "--jobs", "2", "--fold", "7") == 2
+    assert "--fold 7" in capsys.readouterr().err
+    with pytest.raises(UsageError, match="job0.log") as err:
+        run_fold_jobs(["--no-such-flag"], tmp_path / "failing", [0], jobs=1, threads=1, epochs=1, progress=False)
+    assert "unrecognized arguments" in str(err.value)
 
 
 def test_eval_cv_scores_each_scene_with_the_fold_that_left_it_out(cv_run: Path, synthetic: Path,

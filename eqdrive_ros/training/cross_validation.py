@@ -18,8 +18,9 @@ Layout of a cross-validation run ``OUT``::
     OUT/cv_curve.csv         the cross-validated learning curve (cv_curve: folds' curves
                              weighted by their scenes), to choose the epoch count
 
-Folds are trained one after the other; a run that was stopped continues where it was
-(a finished fold is skipped, a fold in progress resumes from its last epoch).
+Folds are trained one after the other (or by several processes at once:
+training/fold_jobs.py, ``--jobs N``); a run that was stopped continues where it was (a
+finished fold is skipped, a fold in progress resumes from its last epoch).
 """
 
 from __future__ import annotations
@@ -128,18 +129,9 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
     fold. ``cfg.patience`` is ignored: every fold runs ``cfg.epochs`` epochs and its
     final weights are the ones scored (a fixed recipe, no pick on validation)."""
     out = Path(out)
-    fold_of_scene, cells = place_folds(samples.cities, samples.focal_origins(), cv.folds, cv.cell_m)
-    counts = np.bincount(fold_of_scene[samples.scene_of[samples.is_focal]], minlength=cv.folds)
-    if (counts == 0).any():
-        raise UsageError(f"cross-validation by place left fold(s) {np.flatnonzero(counts == 0).tolist()} without "
-                         f"scenes ({counts.tolist()} AGENT scenes per fold): use more scenes or fewer --folds")
-    LOG.info("%d folds by place (%g m cells): %s AGENT scenes per fold", cv.folds, cv.cell_m, counts.tolist())
-    fixed = replace(cfg, patience=0)
-    _write_cv(out, fixed, cv, cells, len(samples.scene_ids), counts.tolist())
+    fold_of_scene, fixed, chosen = prepare_folds(samples, cfg, out, cv, only)
     summaries = []
-    for k in (only if only is not None else range(cv.folds)):
-        if not 0 <= k < cv.folds:
-            raise UsageError(f"--fold {k} is not a fold of {cv.folds}")
+    for k in chosen:
         d = fold_dir(out, k)
         train_rows, val_rows = fold_rows(samples, fold_of_scene, k)
         t0 = time.perf_counter()
@@ -170,11 +162,35 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
                    "seconds": time.perf_counter() - t0}
         (d / "fold.json").write_text(json.dumps(summary, indent=2) + "\n")
         summaries.append(summary)
+    write_cv_curve(out)
+    return summaries
+
+
+def prepare_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfig,
+                  only: list[int] | None = None) -> tuple[np.ndarray, TrainConfig, list[int]]:
+    """Cut the scenes into folds and write (or check) the run's ``cv.json``: ([N_scenes]
+    fold of each scene, the fixed-schedule TrainConfig, the folds to train)."""
+    fold_of_scene, cells = place_folds(samples.cities, samples.focal_origins(), cv.folds, cv.cell_m)
+    counts = np.bincount(fold_of_scene[samples.scene_of[samples.is_focal]], minlength=cv.folds)
+    if (counts == 0).any():
+        raise UsageError(f"cross-validation by place left fold(s) {np.flatnonzero(counts == 0).tolist()} without "
+                         f"scenes ({counts.tolist()} AGENT scenes per fold): use more scenes or fewer --folds")
+    chosen = list(only) if only is not None else list(range(cv.folds))
+    for k in chosen:
+        if not 0 <= k < cv.folds:
+            raise UsageError(f"--fold {k} is not a fold of {cv.folds}")
+    LOG.info("%d folds by place (%g m cells): %s AGENT scenes per fold", cv.folds, cv.cell_m, counts.tolist())
+    fixed = replace(cfg, patience=0)
+    _write_cv(Path(out), fixed, cv, cells, len(samples.scene_ids), counts.tolist())
+    return fold_of_scene, fixed, chosen
+
+
+def write_cv_curve(out: Path) -> None:
+    """``OUT/cv_curve.csv`` from the folds trained so far (nothing before the first epoch)."""
     curve = cv_curve(out)
     if curve:
         with open(out / "cv_curve.csv", "w") as f:
             f.write(",".join(curve[0]) + "\n" + "".join(",".join(f"{v:.6g}" for v in r.values()) + "\n" for r in curve))
-    return summaries
 
 
 def scene_folds(out: Path, samples: Samples) -> np.ndarray:
