@@ -137,8 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --folds: train only fold k (repeatable; e.g. one fold per machine)")
     p.add_argument("--jobs", type=int, metavar="N",
                    help="with --folds: train the folds in N processes at once, each of --threads threads "
-                        "(default: cores / N); logs in <out>/logs/job<i>.log. On 2 cores --jobs 2 halves "
-                        "the wall time of one process of 2 threads")
+                        "(default: cores / N); logs in <out>/logs/job<i>.log (the models are the ones one "
+                        "process trains)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
