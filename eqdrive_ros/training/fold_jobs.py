@@ -1,9 +1,8 @@
 """Cross-validation folds trained by several processes at once (``eqdrive-train --folds K
 --jobs N``).
 
-A fold is one process of one thread: on a small CPU two processes of one thread each
-train about twice as fast as one process of two threads (the model is small, its
-kernels do not scale). The parent builds the feature cache and writes the run's
+The model is small and its kernels scale poorly over threads, so folds side by side, one
+thread each, use a small CPU better than one process of all its threads. The parent builds the feature cache and writes the run's
 ``cv.json`` first, so the children only load the cache and check the run; then it starts
 ``N`` children of the same command line, each with its share of the folds (``--fold k``,
 ``--threads``), logs each to ``OUT/logs/job<i>.log``, shows the epochs the folds have
