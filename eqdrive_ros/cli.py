@@ -89,6 +89,22 @@ def _configure(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    """Paired comparison of two per-scene files (evaluation/compare.py)."""
+    from eqdrive_ros.errors import UsageError
+    from eqdrive_ros.evaluation.compare import DEFAULT_METRICS, Side, compare, markdown
+
+    a, b = Side.parse(args.a), Side.parse(args.b)
+    try:
+        rows, scenes = compare(a, b, args.metric or DEFAULT_METRICS,
+                               intersect=args.intersect)
+    except (UsageError, ValueError) as exc:
+        print(f"eqdrive compare: error: {exc}", file=sys.stderr)
+        return 2
+    print(markdown(a, b, rows, scenes))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="eqdrive",
@@ -131,6 +147,19 @@ def build_parser() -> argparse.ArgumentParser:
     conf.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="setting (repeatable)")
     conf.add_argument("-o", "--output", type=Path, help="write here instead of over MODEL")
     conf.set_defaults(func=_configure)
+    comp = sub.add_parser("compare", help="paired comparison of two per-scene result files of eqdrive-eval",
+                          description="Compare method A of one per-scene CSV (eqdrive-eval --json OUT writes "
+                          "OUT.scenes.csv) with method B of another (or the same) on the same scenes: means "
+                          "± standard errors and the paired difference A - B with its SE, absolute and relative. "
+                          "A side is FILE[#METHOD] (default method: model), e.g. runs/new/eval.scenes.csv "
+                          "models/cv/shipped_recipe.scenes.csv.gz#mlp_lanes.")
+    comp.add_argument("a", metavar="A", help="FILE[#METHOD]")
+    comp.add_argument("b", metavar="B", help="FILE[#METHOD]: the reference")
+    comp.add_argument("--metric", action="append", metavar="NAME",
+                      help="metric to compare (repeatable; default minADE, minFDE, MR, brier_minFDE)")
+    comp.add_argument("--intersect", action="store_true",
+                      help="compare on the scenes both files hold (default: they must hold the same scenes)")
+    comp.set_defaults(func=_compare)
     return parser
 
 

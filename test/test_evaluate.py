@@ -137,3 +137,46 @@ def test_eval_pairs_against_a_chosen_reference(synthetic: Path, tiny_model: Path
     assert eval_cli.main(common + ["--reference", "nobody"]) == 2
     err = capsys.readouterr().err
     assert "nobody" in err and "lane_following" in err and "Traceback" not in err
+
+
+def test_compare_pairs_two_per_scene_files(synthetic: Path, tiny_model: Path, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """``eqdrive compare A B``: the paired figures of eqdrive-eval, from its per-scene files
+    (a stored reference file instead of a retrained reference)."""
+    import gzip
+
+    from eqdrive_ros import cli
+    from eqdrive_ros.evaluation.compare import Side, compare
+
+    out = tmp_path / "e.json"
+    assert eval_cli.main(["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--model",
+                          str(tiny_model), "--json", str(out), "--workers", "1", "--no-progress"]) == 0
+    paired = json.loads(out.read_text())["statistics"]["paired"]["model"]["minFDE"]
+    per_scene = out.with_suffix(".scenes.csv")
+    # the reference stored gzipped, its rows in another order
+    lines = per_scene.read_text().splitlines()
+    stored = tmp_path / "ref.scenes.csv.gz"
+    stored.write_bytes(gzip.compress(("\n".join([lines[0], *reversed(lines[1:])]) + "\n").encode()))
+    rows, scenes = compare(Side.parse(str(per_scene)), Side.parse(f"{stored}#mlp_lanes"))
+    assert scenes == 12
+    fde = next(r for r in rows if r.metric == "minFDE")
+    assert fde.paired.diff.mean == pytest.approx(paired["diff"], abs=1e-5)
+    assert fde.paired.diff.se == pytest.approx(paired["se"], rel=1e-4)
+    assert fde.paired.relative == pytest.approx(paired["relative"], abs=1e-5)
+    same, _ = compare(Side.parse(str(per_scene)), Side.parse(str(stored)))
+    assert all(r.paired.diff.mean == pytest.approx(0.0, abs=1e-9) for r in same)
+    capsys.readouterr()
+    assert cli.main(["compare", str(per_scene), f"{stored}#mlp_lanes", "--metric", "MR"]) == 0
+    text = capsys.readouterr().out
+    assert "| MR |" in text and "| minFDE |" not in text and "12 scenes" in text
+    # other scenes, a missing method, a missing file: one clear line each
+    fewer = tmp_path / "fewer.scenes.csv"
+    fewer.write_text("\n".join(lines[:6]) + "\n")
+    assert cli.main(["compare", str(fewer), str(per_scene)]) == 2
+    assert "5 in common" in capsys.readouterr().err
+    assert cli.main(["compare", str(fewer), str(per_scene), "--intersect"]) == 0
+    assert "5 scenes" in capsys.readouterr().out
+    assert cli.main(["compare", f"{per_scene}#nobody", str(per_scene)]) == 2
+    assert "mlp_lanes" in capsys.readouterr().err
+    assert cli.main(["compare", str(tmp_path / "none.csv"), str(per_scene)]) == 2
+    assert "no such file" in capsys.readouterr().err

@@ -1,0 +1,110 @@
+"""Paired comparison of two per-scene result files (``eqdrive compare``).
+
+``eqdrive-eval --json OUT`` writes ``OUT.scenes.csv``: one row per scene, a
+``<method>.<metric>`` column per method. Two such files of the same scenes -- two
+cross-validation runs scored in different sessions, a run against a stored reference,
+or two methods of one file -- compare paired, scene by scene, with the statistics every
+report uses (evaluation/statistics.py). A stored reference file therefore saves
+retraining the reference to compare a new recipe with it.
+
+A side is ``FILE[#METHOD]`` (the method defaults to ``model``), e.g.
+``runs/new/eval.scenes.csv`` or ``runs/ref/eval.scenes.csv#mlp_lanes``.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from eqdrive_ros.errors import UsageError
+from eqdrive_ros.evaluation.statistics import MeanSE, PairedDiff, mean_se, paired_difference
+
+DEFAULT_METHOD = "model"
+DEFAULT_METRICS = ("minADE", "minFDE", "MR", "brier_minFDE")
+SCENE_COLUMN = "scene_id"
+
+
+@dataclass(frozen=True)
+class Side:
+    """One side of a comparison: a per-scene file and a method in it."""
+
+    path: Path
+    method: str
+
+    @classmethod
+    def parse(cls, spec: str) -> "Side":
+        path, _, method = spec.partition("#")
+        return cls(Path(path), method or DEFAULT_METHOD)
+
+    @property
+    def label(self) -> str:
+        return f"{self.path}#{self.method}"
+
+
+@dataclass(frozen=True)
+class MetricComparison:
+    metric: str
+    a: MeanSE
+    b: MeanSE
+    paired: PairedDiff  # a - b on the same scenes
+
+
+def read_scene_values(side: Side, metrics: Sequence[str]) -> dict[str, np.ndarray]:
+    """{scene id order, metric -> [N]} of one side; clear errors for a missing file,
+    method or metric."""
+    if not side.path.is_file():
+        raise UsageError(f"{side.path}: no such file (eqdrive-eval --json OUT writes OUT.scenes.csv)")
+    opener = gzip.open if side.path.suffix == ".gz" else open
+    with opener(side.path, "rt", newline="") as f:  # type: ignore[operator]
+        reader = csv.DictReader(f)
+        header = reader.fieldnames or []
+        if SCENE_COLUMN not in header:
+            raise UsageError(f"{side.path}: not a per-scene file of eqdrive-eval (no {SCENE_COLUMN} column)")
+        methods = sorted({c.rsplit(".", 1)[0] for c in header if "." in c and c.rsplit(".", 1)[1] in DEFAULT_METRICS})
+        missing = [m for m in metrics if f"{side.method}.{m}" not in header]
+        if missing:
+            if not any(c.startswith(f"{side.method}.") for c in header):
+                raise UsageError(f"{side.path}: no method {side.method!r}; it has {', '.join(methods)} "
+                                 "(choose one with FILE#METHOD)")
+            raise UsageError(f"{side.path}: method {side.method!r} has no {', '.join(missing)}")
+        rows = list(reader)
+    ids = [r[SCENE_COLUMN] for r in rows]
+    if len(set(ids)) != len(ids):
+        raise UsageError(f"{side.path}: scene ids repeat; one row per scene is needed")
+    out: dict[str, np.ndarray] = {SCENE_COLUMN: np.asarray(ids)}
+    for m in metrics:
+        out[m] = np.asarray([float(r[f"{side.method}.{m}"]) for r in rows], dtype=np.float64)
+    return out
+
+
+def compare(a: Side, b: Side, metrics: Sequence[str] = DEFAULT_METRICS,
+            intersect: bool = False) -> tuple[list[MetricComparison], int]:
+    """``a`` against ``b`` per metric on their common scenes; (comparisons, scenes).
+    Both must hold the same scenes unless ``intersect``."""
+    va, vb = read_scene_values(a, metrics), read_scene_values(b, metrics)
+    ids_a, ids_b = va[SCENE_COLUMN], vb[SCENE_COLUMN]
+    common = np.intersect1d(ids_a, ids_b)
+    if len(common) == 0:
+        raise UsageError(f"{a.path} and {b.path} share no scene")
+    if not intersect and (len(common) != len(ids_a) or len(common) != len(ids_b)):
+        raise UsageError(f"{a.path} has {len(ids_a)} scenes, {b.path} {len(ids_b)}, {len(common)} in common: "
+                         "a paired comparison needs the same scenes (--intersect compares the common ones)")
+    ia = {s: i for i, s in enumerate(ids_a)}
+    ib = {s: i for i, s in enumerate(ids_b)}
+    rows_a = np.asarray([ia[s] for s in common])
+    rows_b = np.asarray([ib[s] for s in common])
+    out = [MetricComparison(m, mean_se(va[m][rows_a]), mean_se(vb[m][rows_b]),
+                            paired_difference(va[m][rows_a], vb[m][rows_b])) for m in metrics]
+    return out, len(common)
+
+
+def markdown(a: Side, b: Side, rows: Sequence[MetricComparison], scenes: int) -> str:
+    lines = [f"A = {a.label}", f"B = {b.label}", f"{scenes} scenes, paired (± standard errors)", "",
+             "| metric | A | B | A − B (relative) |", "|---|---|---|---|"]
+    lines += [f"| {r.metric} | {r.a.fmt()} | {r.b.fmt()} | {r.paired.fmt()} |" for r in rows]
+    return "\n".join(lines)
