@@ -109,6 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training focals: every track seen at t0 and at every future step with at least N "
                         "observed past steps (default 20 = full-length tracks only; the node predicts tracks "
                         "from 2 steps on). Validation scores the AGENT either way")
+    p.add_argument("--t0-shift", dest="t0_shifts", type=int, action="append", metavar="S",
+                   help="also train on windows that end S steps before each scene's t0 (repeatable; "
+                        "time-shift augmentation: steps before the scene's first are masked). Validation "
+                        "scores the scenes' own t0")
     p.add_argument("--ema-decay", type=float, help="validate and keep an exponential moving average of the "
                    "weights with this decay per step (e.g. 0.999; 0 = off, the raw weights)")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
@@ -151,7 +155,7 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
                 "seed": "seed", "val_fraction": "val_fraction", "patience": "patience", "threads": "threads",
                 "split": "split", "device": "device", "amp": "amp", "ema_decay": "ema_decay", "mirror": "mirror",
                 "distill_from": "distill_from", "distill_weight": "distill_weight",
-                "min_past_steps": "min_past_steps"}
+                "min_past_steps": "min_past_steps", "t0_shifts": "t0_shifts"}
     for attr, key in flag_map.items():
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)
@@ -217,7 +221,11 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
     ctx = init_distributed(device)
     try:
         model_cfg = cfg.model_config()
-        scene_cfg = replace(scene_config_for(model_cfg), train_min_past_steps=cfg.min_past_steps)
+        try:
+            scene_cfg = replace(scene_config_for(model_cfg), train_min_past_steps=cfg.min_past_steps,
+                                train_t0_shifts=tuple(cfg.t0_shifts))
+        except ValueError as exc:
+            raise UsageError(f"--t0-shift: {exc}") from None
         t0 = time.perf_counter()
         # Rank 0 builds the cache first; the others then load it.
         if not ctx.is_main:

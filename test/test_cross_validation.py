@@ -348,3 +348,26 @@ def test_distillation_teaches_each_fold_with_the_teacher_run_s_fold_model(cv_run
                            (["--distill-from", str(cv_run), "--distill-weight", "0.5", "--mirror"], "mirror")):
         assert _cv_train(synthetic, tmp_path / "bad", tmp_path / "cache", "--no-baselines", *extra) == 2
         assert message in capsys.readouterr().err
+
+
+def test_the_stored_reference_holds_every_shared_scene_out_of_fold(shared_data: Path) -> None:
+    """models/cv/shipped_recipe.scenes.csv.gz (eqdrive compare's reference): one row per
+    shared scene, the shipped recipe and its baselines, every metric finite."""
+    import gzip
+
+    from eqdrive_ros.data.directory import list_scene_sources
+    from eqdrive_ros.data.argoverse1 import av1_scene_id
+
+    path = Path(__file__).resolve().parents[1] / "models" / "cv" / "shipped_recipe.scenes.csv.gz"
+    with gzip.open(path, "rt", newline="") as f:
+        rows = list(csv.DictReader(f))
+    ids = [r["scene_id"] for r in rows]
+    scenes = {av1_scene_id(p) for p in list_scene_sources(shared_data / "argoverse1" / "forecasting", limit=None)}
+    assert len(ids) == len(set(ids)) == len(scenes) and set(ids) == scenes
+    for method in ("model", "mlp_lanes", "mlp", "lane_following", "constant_velocity"):
+        fde = np.array([float(r[f"{method}.minFDE"]) for r in rows])
+        mr = np.array([float(r[f"{method}.MR"]) for r in rows])
+        assert np.isfinite(fde).all() and set(np.unique(mr)) <= {0.0, 1.0}
+    model = np.mean([float(r["model.minFDE"]) for r in rows])
+    lanes = np.mean([float(r["mlp_lanes.minFDE"]) for r in rows])
+    assert 1.0 < model < lanes < 2.5  # the goal model ahead of the MLP with lanes, both plausible

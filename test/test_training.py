@@ -247,3 +247,37 @@ def test_training_focals_with_a_short_past() -> None:
 def test_min_past_steps_is_validated(capsys: pytest.CaptureFixture[str]) -> None:
     assert train_cli.main(["--min-past-steps", "1", "--summary"]) == 2
     assert "min_past_steps" in capsys.readouterr().err
+
+
+def test_time_shifted_training_windows() -> None:
+    """``train_t0_shifts``: each scene also gives windows ending S steps before its t0, the
+    steps before the scene masked, their futures the S-step earlier ones; never focal."""
+    from eqdrive_ros.core.lane_map import LaneMap
+    from eqdrive_ros.core.scene_builder import SceneBuilder, window_from_scene
+    from eqdrive_ros.data.records import Centerline, Scene
+    from eqdrive_ros.training.samples import scene_samples
+
+    steps = np.arange(50, dtype=np.float64)
+    xy = np.stack([np.stack([steps * s, np.full_like(steps, y)], -1) for s, y in ((1.0, 0.0), (0.5, 3.0))]) + 4000.0
+    valid = np.ones(xy.shape[:2], dtype=bool)
+    valid[1, :3] = False  # missing from the scene's first 3 steps
+    xy[~valid] = np.nan
+    scene = Scene("s", "MIA", steps * 0.1, ["agent", "other"], ["AGENT", "OTHERS"], xy, valid,
+                  num_observed=20, focal_index=0)
+    lanes = LaneMap([Centerline("road", np.array([[-100.0, 0.0], [300.0, 0.0]]) + 4000.0)])
+    cfg = SceneConfig(train_t0_shifts=(5, 15))
+    w = window_from_scene(scene, cfg, 5)
+    assert w.valid[0].tolist() == [False] * 5 + [True] * 15 and np.isnan(w.xy[0, :5]).all()
+    np.testing.assert_array_equal(w.future[0], xy[0, 15:45])
+    batch, is_focal = scene_samples(scene, SceneBuilder(cfg), lanes)
+    # t0 19, shift 5 (scene steps 0..14) and shift 15 (steps 0..4): the agent only,
+    # "other" lacks 3 of the scene's steps in each
+    assert batch.focal_ids == ["agent", "agent", "agent"]
+    assert is_focal.tolist() == [True, False, False]
+    np.testing.assert_allclose(batch.origin[:, 0], [4019.0, 4014.0, 4004.0])
+    np.testing.assert_allclose(batch.future[1, 0, -1] + batch.origin[1], xy[0, 44], atol=1e-4)
+    assert batch.agent_mask[1, 0].sum() == 15 and batch.agent_mask[2, 0].sum() == 5
+    assert np.isfinite(batch.agents).all()
+    with pytest.raises(ValueError, match="train_t0_shifts"):
+        SceneConfig(train_t0_shifts=(19,))
+    assert SceneConfig(train_t0_shifts=[5]) == SceneConfig(train_t0_shifts=(5,))  # lists from YAML / asdict

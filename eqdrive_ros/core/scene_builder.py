@@ -47,6 +47,10 @@ class SceneConfig:
     # this many observed past steps is a focal sample (t_in = full-length tracks only;
     # fewer adds the tracks that appeared during the observation, as the node sees them)
     train_min_past_steps: int = 20
+    # training windows that end this many steps before the scene's t0 as well (time-shift
+    # augmentation: another position and future of the same tracks; the steps before the
+    # scene's first are masked, so their tracks count as full-length with the steps there)
+    train_t0_shifts: tuple[int, ...] = ()
     # candidate start lanes (core/lane_candidates.py): the nearest lanes within
     # lane_start_radius_m whose direction is within lane_max_heading_deg of the agent's
     # travel over its last heading_window steps (any direction below heading_moving_m)
@@ -55,6 +59,14 @@ class SceneConfig:
     lane_max_heading_deg: float = 60.0
     heading_window: int = 10
     heading_moving_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        shifts = tuple(int(v) for v in self.train_t0_shifts)  # a list from asdict / YAML
+        bad = [v for v in shifts if not 0 < v <= self.t_in - self.min_valid_steps]
+        if bad or len(set(shifts)) != len(shifts):
+            raise ValueError(f"train_t0_shifts must be distinct steps in 1..{self.t_in - self.min_valid_steps}, "
+                             f"got {list(shifts)}")
+        object.__setattr__(self, "train_t0_shifts", shifts)
 
     def candidate_config(self) -> CandidateConfig:
         return CandidateConfig(count=self.num_lanes, num_points=self.lane_points, behind_m=self.lane_behind_m,
@@ -143,22 +155,27 @@ class SceneBatch:
         return SceneBatch(**out)
 
 
-def window_from_scene(scene: Scene, cfg: SceneConfig) -> AgentWindow:
-    """Cut the model's window out of a dataset scene: t0 = the last observed step.
+def window_from_scene(scene: Scene, cfg: SceneConfig, shift: int = 0) -> AgentWindow:
+    """Cut the model's window out of a dataset scene: t0 = the last observed step
+    (``shift`` steps earlier for a time-shifted training window, whose steps before the
+    scene's first are masked).
 
     Argoverse 1 observes 20 steps (all of them are used); Argoverse 2 observes 50 (the
     last 20 are used) and has 60 future steps (the first 30 are the target).
     """
-    t0 = scene.num_observed
+    t0 = scene.num_observed - shift
     start = t0 - cfg.t_in
-    if start < 0:
-        raise ValueError(f"scene {scene.scene_id} observes {t0} steps, the model needs {cfg.t_in}")
-    past = slice(start, t0)
+    if start < 0 and (shift == 0 or t0 < 1):
+        raise ValueError(f"scene {scene.scene_id} observes {scene.num_observed} steps, the model needs {cfg.t_in}")
+    pad = max(0, -start)
+    past = slice(start + pad, t0)
+    xy = np.concatenate([np.full((len(scene.track_ids), pad, 2), np.nan), scene.xy[:, past]], axis=1)
+    valid = np.concatenate([np.zeros((len(scene.track_ids), pad), dtype=bool), scene.valid[:, past]], axis=1)
     future = future_valid = None
     if scene.num_steps >= t0 + cfg.t_out:
         fut = slice(t0, t0 + cfg.t_out)
         future, future_valid = scene.xy[:, fut], scene.valid[:, fut]
-    return AgentWindow(list(scene.track_ids), scene.xy[:, past], scene.valid[:, past], future, future_valid)
+    return AgentWindow(list(scene.track_ids), xy, valid, future, future_valid)
 
 
 class SceneBuilder:

@@ -92,15 +92,28 @@ class LaneMaps:
 
 def scene_samples(scene: Scene, builder: SceneBuilder, lane_map: LaneMap | None) -> tuple[SceneBatch, np.ndarray] | None:
     """Samples of one scene: every track with a full future and at least
-    ``train_min_past_steps`` past steps as focal. None without a future."""
-    window = window_from_scene(scene, builder.cfg)
+    ``train_min_past_steps`` past steps as focal, then the same for each time-shifted
+    window of ``train_t0_shifts`` (never flagged focal: validation scores the scene's own
+    t0). None without a future."""
+    cfg = builder.cfg
+    window = window_from_scene(scene, cfg)
     if window.future is None:
         return None
-    focal = window.full_length(builder.cfg.train_min_past_steps)
+    focal = window.full_length(cfg.train_min_past_steps)
     if scene.focal_index not in focal:  # the focal agent always trains and evaluates
         focal = np.sort(np.append(focal, scene.focal_index))
-    batch = builder.build(window, focal, lane_map)
-    return batch, focal == scene.focal_index
+    batches, flags = [builder.build(window, focal, lane_map)], [focal == scene.focal_index]
+    for shift in cfg.train_t0_shifts:
+        shifted = window_from_scene(scene, cfg, shift)
+        in_scene = min(cfg.t_in, scene.num_observed - shift)  # past steps the scene has for this window
+        rows = shifted.full_length(min(cfg.train_min_past_steps, in_scene))
+        if shifted.future is None or len(rows) == 0:
+            continue
+        batches.append(builder.build(shifted, rows, lane_map))
+        flags.append(np.zeros(len(rows), dtype=bool))
+    if len(batches) == 1:
+        return batches[0], flags[0]
+    return SceneBatch.concat(batches), np.concatenate(flags)
 
 
 @dataclass

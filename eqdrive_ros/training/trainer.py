@@ -79,6 +79,9 @@ class TrainConfig:
     # training focals need at least this many observed past steps (SceneConfig.train_min_past_steps;
     # 20 = t_in: full-length tracks only)
     min_past_steps: int = 20
+    # time-shift augmentation (SceneConfig.train_t0_shifts): windows ending this many steps
+    # before each scene's t0 train too
+    t0_shifts: list[int] = field(default_factory=list)
     model: dict[str, Any] = field(default_factory=dict)  # EqDriveConfig overrides
 
     def __post_init__(self) -> None:
@@ -91,6 +94,7 @@ class TrainConfig:
         if self.distill_from and self.mirror:
             raise ValueError("distillation and mirror cannot be combined (the teachers saw the scenes unmirrored)")
         self.distill_from = [str(p) for p in self.distill_from]
+        self.t0_shifts = [int(v) for v in self.t0_shifts]
 
     def model_config(self) -> EqDriveConfig:
         return EqDriveConfig.from_dict(self.model)
