@@ -119,8 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--focals", choices=FOCALS, default="agent",
                    help="whom to score: 'agent' (default, the benchmark's standard: each scene's AGENT) or "
                         "'new' (every other track seen at t0 with a full future but fewer than 20 observed "
-                        "steps: the tracks that just appeared, as the node predicts them; one row per track, "
-                        "named <scene>/<track>)")
+                        "steps: mostly tracks that appeared during the observation, as the node predicts them "
+                        "from their second pose on; one row per track, named <scene>/<track>; standard errors "
+                        "clustered by scene)")
     p.add_argument("--split", choices=("all", "train", "val"), default="all",
                    help="score all scenes, or only those of the training run's train/val split")
     p.add_argument("--split-by", choices=SPLITS, default=TrainConfig.split,
@@ -214,17 +215,22 @@ def _run(args: argparse.Namespace) -> int:
     methods = default_methods(forecaster, scene_cfg.t_out, mlp, mlp_lanes)
     diagnoses = {} if forecaster is None or not isinstance(forecaster, Forecaster) else \
         {"model": lambda b: goal_recall(forecaster, b)}
+    _check_reference(args, methods)
     report = evaluate(agent.batch, names, [samples.sources[i] for i in scene_index], methods, diagnoses)
+    report.clusters = scene_index if args.focals == "new" else None
     LOG.info("scored %d scenes in %.1f s (%d skipped)", len(rows), time.perf_counter() - t0, len(samples.skipped))
     return _write(report, args)
 
 
+def _check_reference(args: argparse.Namespace, methods: dict) -> None:
+    """--reference must name a method that will be scored (checked before the scoring)."""
+    if args.reference is not None and args.reference not in methods:
+        raise UsageError(f"--reference {args.reference}: no such method; scored: {', '.join(methods)}")
+
+
 def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
-    report.focals = "AGENT only" if args.focals == "agent" else "tracks that just appeared, not the AGENT"
-    if args.reference is not None:
-        if args.reference not in report.per_scene:
-            raise UsageError(f"--reference {args.reference}: no such method; scored: {', '.join(report.per_scene)}")
-        report.paired_with = args.reference
+    report.focals = "AGENT only" if args.focals == "agent" else "tracks with a short past, not the AGENT"
+    report.paired_with = args.reference
     print(report.markdown())
     if args.json:
         report.write_json(args.json)
@@ -261,6 +267,8 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
     samples = cached_samples([args.data], args.map, _samples_config(scene_cfg, args.focals), args.cache_dir,
                              limit=args.limit, workers=args.workers, progress=not args.no_progress)
     rows, names = _scored_rows(samples, args.focals)
+    if len(rows) == 0:
+        raise UsageError(f"no {args.focals} focals to score in {args.data}")
     fold_of_row = scene_folds(runs[0], samples)[samples.scene_of[rows]]
     outside = int((fold_of_row < 0).sum())
     if outside:
@@ -282,7 +290,9 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
         owner = next((r for r in folds if all(m is not None for m in getattr(r, name))), None)
         if owner is not None:
             methods[name] = out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in getattr(owner, name)])
+    _check_reference(args, methods)
     report = evaluate(agent.batch, names, [samples.sources[i] for i in agent.scene_of], methods, diagnoses)
+    report.clusters = agent.scene_of if args.focals == "new" else None
     LOG.info("scored %d scenes out of %d folds in %.1f s", len(rows), folds[0].folds, time.perf_counter() - t0)
     return _write(report, args)
 

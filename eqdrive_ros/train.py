@@ -37,6 +37,7 @@ from eqdrive_ros.training.distillation import resolve_teachers
 from eqdrive_ros.training.distributed import barrier, init_distributed, shutdown_distributed
 from eqdrive_ros.training.samples import CACHE_FORMATS, SHARDED_ABOVE_SCENES, cached_samples
 from eqdrive_ros.training.shards import SHARD_SCENES, in_memory_copy
+from eqdrive_ros.training.fold_jobs import follow_parent
 from eqdrive_ros.training.cross_validation import CrossValConfig, prepare_folds, train_folds, write_cv_curve
 from eqdrive_ros.training.split import DEFAULT_CELL_M, SPLITS
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
@@ -186,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(message)s")
     try:
+        follow_parent()  # a child of --jobs: ends with its parent
         run, cfg = resolve_settings(args)
         if args.summary:
             model_cfg = cfg.model_config()
@@ -209,6 +211,10 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, DataError, CheckpointError) as exc:
         print(f"eqdrive-train: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("eqdrive-train: interrupted; finished epochs are kept (a --folds run continues when started "
+              "again, a single run with --resume)", file=sys.stderr)
+        return 130
 
 
 def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: str | None = None,

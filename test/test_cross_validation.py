@@ -70,6 +70,16 @@ def test_mean_se_and_paired_difference() -> None:
     assert d.relative_se == pytest.approx(np.std(boot), rel=0.2)
     with pytest.raises(ValueError, match="same scenes"):
         paired_difference(a, b[:-1])
+    # rows that are copies of each other (several tracks of one scene, at worst) carry the
+    # information of one row: clustered by scene, the SEs are those of the scenes
+    scene = np.repeat(np.arange(500), 4)
+    copies = paired_difference(np.repeat(a[:500], 4), np.repeat(b[:500], 4), clusters=scene)
+    one = paired_difference(a[:500], b[:500])
+    assert copies.diff.mean == pytest.approx(one.diff.mean)
+    assert copies.diff.se == pytest.approx(one.diff.se, rel=1e-9)
+    assert copies.relative_se == pytest.approx(one.relative_se, rel=1e-9)
+    assert mean_se(np.repeat(a[:500], 4), clusters=scene).se == pytest.approx(mean_se(a[:500]).se, rel=1e-9)
+    assert paired_difference(np.repeat(a[:500], 4), np.repeat(b[:500], 4)).diff.se < 0.6 * one.diff.se
 
 
 def test_out_of_fold_answers_each_row_with_its_fold() -> None:
@@ -121,6 +131,24 @@ def test_cross_validation_trains_every_fold(cv_run: Path, synthetic: Path) -> No
     assert _cv_train(synthetic, cv_run, cv_run.parent / "cache", "--lr", "0.01") == 2
 
 
+def test_a_run_written_before_a_setting_existed_still_resumes(cv_run: Path, synthetic: Path, tmp_path: Path) -> None:
+    """A cv.json without settings added since (here min_past_steps, t0_shifts) counts them
+    at their defaults: the run continues, other values are still refused."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(cv_run, old)
+    desc = json.loads((old / "cv.json").read_text())
+    for key in ("min_past_steps", "t0_shifts"):
+        del desc["train_config"][key]
+    (old / "cv.json").write_text(json.dumps(desc))
+    before = (old / "fold0" / "final.pt").stat().st_mtime_ns
+    assert _cv_train(synthetic, old, cv_run.parent / "cache") == 0
+    assert (old / "fold0" / "final.pt").stat().st_mtime_ns == before  # nothing retrained
+    (old / "cv.json").write_text(json.dumps(desc))
+    assert _cv_train(synthetic, old, cv_run.parent / "cache", "--min-past-steps", "2") == 2
+
+
 def test_folds_in_parallel_jobs_train_the_same_models(cv_run: Path, synthetic: Path, tmp_path: Path,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     """--jobs 2: two child processes, one fold each, give the models one process gives."""
@@ -132,7 +160,7 @@ def test_folds_in_parallel_jobs_train_the_same_models(cv_run: Path, synthetic: P
     assert strip_options(["--jobs", "2", "--fold=1", "--out", "o", "--threads", "1", "--fold", "3"]) == ["--out", "o"]
     cmd = child_command(["--folds", "5", "--jobs", "2", "--threads", "2"], [1, 3], 1)
     assert cmd[1:] == ["-m", "eqdrive_ros.train", "--folds", "5", "--fold", "1", "--fold", "3", "--threads", "1",
-                       "--no-progress"]
+                       "--jobs", "1", "--no-progress"]  # --jobs 1 last: an abbreviated --job N cannot recurse
     out = tmp_path / "jobs"
     capsys.readouterr()
     assert _cv_train(synthetic, out, cv_run.parent / "cache", "--jobs", "2") == 0
@@ -193,6 +221,51 @@ def test_eval_cv_scores_each_scene_with_the_fold_that_left_it_out(cv_run: Path, 
     assert eval_cli.main(data + ["--cv", str(cv_run), "--set", "goal_select_r=0", "--set", "goal_select_refine=2",
                                  "--json", str(tmp_path / "r0.json")]) == 0
     assert json.loads((tmp_path / "r0.json").read_text())["model"] != report["model"]
+
+
+def test_eval_cv_scores_the_tracks_with_a_short_past_out_of_fold(cv_run: Path, synthetic: Path, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """--cv --focals new: every non-AGENT track with a short past, answered by the fold
+    model of its scene, rows named <scene>/<track>."""
+    # the generated scenes plus, in each, a copy of the AGENT that appears at step 8
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    for src in sorted((synthetic / "scenes").iterdir()):
+        lines = src.read_text().splitlines()
+        agent = [line.split(",") for line in lines[1:] if line.split(",")[2] == "AGENT"]
+        late = [f"{t},late-{src.stem},OTHERS,{x},{float(y) + 3.5!r},{c}" for t, _, _, x, y, c in agent[8:]]
+        (scenes / src.name).write_text("\n".join(lines + late) + "\n")
+    out = tmp_path / "new.json"
+    code = eval_cli.main(["--cv", str(cv_run), "--data", str(scenes), "--map", str(synthetic / "hd_map"),
+                          "--cache-dir", str(tmp_path / "cache"), "--focals", "new", "--json", str(out),
+                          "--workers", "1", "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads(out.read_text())
+    rows = list(csv.DictReader(open(out.with_suffix(".scenes.csv"))))
+    assert report["rows"] == len(rows) > 0 and report["scenes"] <= len(rows)
+    assert all("/" in r["scene_id"] for r in rows) and report["focals"].startswith("tracks with a short past")
+    # each row is answered by its scene's fold model: the same as that model scoring it directly
+    from eqdrive_ros.core.scene_builder import SceneConfig
+    from eqdrive_ros.data.directory import list_scene_sources
+    from eqdrive_ros.training.samples import build_samples
+
+    samples = build_samples(list_scene_sources(scenes), synthetic / "hd_map", SceneConfig(), workers=1, progress=False)
+    fold_of_scene = folds_of_cells(samples.cities, samples.focal_origins(),
+                                   json.loads((cv_run / "cv.json").read_text())["cells"], CELL_M)
+    fold_of = dict(zip(samples.scene_ids, fold_of_scene))
+    checked = 0
+    for k in range(2):
+        direct_csv = tmp_path / f"direct{k}.csv"
+        assert eval_cli.main(["--model", str(cv_run / f"fold{k}" / "final.pt"), "--data", str(scenes),
+                              "--map", str(synthetic / "hd_map"), "--cache-dir", str(tmp_path / "cache"),
+                              "--focals", "new", "--csv", str(direct_csv), "--workers", "1", "--no-progress"]) == 0
+        direct = {r["scene_id"]: r for r in csv.DictReader(open(direct_csv))}
+        assert sorted(direct) == sorted(r["scene_id"] for r in rows)
+        for r in rows:
+            if fold_of[r["scene_id"].split("/")[0]] == k:
+                assert float(r["model.minFDE"]) == pytest.approx(float(direct[r["scene_id"]]["model.minFDE"]), abs=1e-5)
+                checked += 1
+    assert checked == len(rows) and {r["scene_id"].split("/")[1] for r in rows} >= {"late-1", "late-2"}
 
 
 def test_cv_errors_are_clear(cv_run: Path, synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

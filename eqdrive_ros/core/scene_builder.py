@@ -61,7 +61,7 @@ class SceneConfig:
     heading_moving_m: float = 1.0
 
     def __post_init__(self) -> None:
-        shifts = tuple(int(v) for v in self.train_t0_shifts)  # a list from asdict / YAML
+        shifts = tuple(sorted(int(v) for v in self.train_t0_shifts))  # a list from asdict / YAML; any order
         bad = [v for v in shifts if not 0 < v <= self.t_in - self.min_valid_steps]
         if bad or len(set(shifts)) != len(shifts):
             raise ValueError(f"train_t0_shifts must be distinct steps in 1..{self.t_in - self.min_valid_steps}, "

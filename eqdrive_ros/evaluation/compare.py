@@ -55,10 +55,17 @@ class MetricComparison:
 
 
 def read_scene_values(side: Side, metrics: Sequence[str]) -> dict[str, np.ndarray]:
-    """{scene id order, metric -> [N]} of one side; clear errors for a missing file,
-    method or metric."""
+    """{"scene_id" -> [N] ids, metric -> [N]} of one side; clear errors for a missing or
+    unreadable file, method, metric or value."""
     if not side.path.is_file():
         raise UsageError(f"{side.path}: no such file (eqdrive-eval --json OUT writes OUT.scenes.csv)")
+    try:
+        return _read(side, metrics)
+    except (OSError, EOFError, UnicodeDecodeError, csv.Error) as exc:  # unreadable, corrupt gzip, not text
+        raise UsageError(f"{side.path}: cannot be read as a per-scene CSV: {exc}") from None
+
+
+def _read(side: Side, metrics: Sequence[str]) -> dict[str, np.ndarray]:
     opener = gzip.open if side.path.suffix == ".gz" else open
     with opener(side.path, "rt", newline="") as f:  # type: ignore[operator]
         reader = csv.DictReader(f)
@@ -78,14 +85,27 @@ def read_scene_values(side: Side, metrics: Sequence[str]) -> dict[str, np.ndarra
         raise UsageError(f"{side.path}: scene ids repeat; one row per scene is needed")
     out: dict[str, np.ndarray] = {SCENE_COLUMN: np.asarray(ids)}
     for m in metrics:
-        out[m] = np.asarray([float(r[f"{side.method}.{m}"]) for r in rows], dtype=np.float64)
+        column = f"{side.method}.{m}"
+        try:
+            out[m] = np.asarray([float(r[column]) for r in rows], dtype=np.float64)
+        except (TypeError, ValueError):
+            bad = next(r[SCENE_COLUMN] for r in rows if not _is_number(r[column]))
+            raise UsageError(f"{side.path}: {column} of scene {bad} is not a number") from None
     return out
+
+
+def _is_number(text: str | None) -> bool:
+    try:
+        float(text)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def compare(a: Side, b: Side, metrics: Sequence[str] = DEFAULT_METRICS,
             intersect: bool = False) -> tuple[list[MetricComparison], int]:
-    """``a`` against ``b`` per metric on their common scenes; (comparisons, scenes).
-    Both must hold the same scenes unless ``intersect``."""
+    """``a`` against ``b`` per metric on their common rows; (comparisons, scenes). Both
+    must hold the same rows (scenes, or <scene>/<track>) unless ``intersect``."""
     va, vb = read_scene_values(a, metrics), read_scene_values(b, metrics)
     ids_a, ids_b = va[SCENE_COLUMN], vb[SCENE_COLUMN]
     common = np.intersect1d(ids_a, ids_b)
@@ -98,13 +118,18 @@ def compare(a: Side, b: Side, metrics: Sequence[str] = DEFAULT_METRICS,
     ib = {s: i for i, s in enumerate(ids_b)}
     rows_a = np.asarray([ia[s] for s in common])
     rows_b = np.asarray([ib[s] for s in common])
-    out = [MetricComparison(m, mean_se(va[m][rows_a]), mean_se(vb[m][rows_b]),
-                            paired_difference(va[m][rows_a], vb[m][rows_b])) for m in metrics]
-    return out, len(common)
+    # rows named <scene>/<track> (eqdrive-eval --focals new): several per scene, not
+    # independent, so the standard errors cluster by scene
+    clusters = np.asarray([s.split("/", 1)[0] for s in common]) if any("/" in s for s in common) else None
+    out = [MetricComparison(m, mean_se(va[m][rows_a], clusters), mean_se(vb[m][rows_b], clusters),
+                            paired_difference(va[m][rows_a], vb[m][rows_b], clusters)) for m in metrics]
+    return out, len(common) if clusters is None else len(np.unique(clusters))
 
 
 def markdown(a: Side, b: Side, rows: Sequence[MetricComparison], scenes: int) -> str:
-    lines = [f"A = {a.label}", f"B = {b.label}", f"{scenes} scenes, paired (± standard errors)", "",
+    n = rows[0].a.n if rows else 0
+    what = f"{n} scenes" if n == scenes else f"{n} tracks in {scenes} scenes (standard errors clustered by scene)"
+    lines = [f"A = {a.label}", f"B = {b.label}", f"{what}, paired (± standard errors)", "",
              "| metric | A | B | A − B (relative) |", "|---|---|---|---|"]
     lines += [f"| {r.metric} | {r.a.fmt()} | {r.b.fmt()} | {r.paired.fmt()} |" for r in rows]
     return "\n".join(lines)

@@ -46,6 +46,9 @@ class EvalReport:
     scene_columns: dict[str, np.ndarray] = field(default_factory=dict)  # speed_mps, candidate_recall, ... [N]
     paired_with: str | None = None  # the paired reference when chosen (eqdrive-eval --reference)
     focals: str = "AGENT only"  # who the rows are, for the table's header
+    # [N] the scene of each row when a scene has several (tracks of one scene are not
+    # independent: standard errors cluster by scene); None = one row per scene
+    clusters: np.ndarray | None = None
 
     @property
     def reference(self) -> str | None:
@@ -61,13 +64,13 @@ class EvalReport:
         """Standard errors, paired differences against :attr:`reference`, MR by speed band
         and the miss attribution (JSON-ready)."""
         out: dict[str, object] = {
-            "se": {m: {k: mean_se(v[k]).se for k in SE_METRICS if k in v} for m, v in self.per_scene.items()}}
+            "se": {m: {k: mean_se(v[k], self.clusters).se for k in SE_METRICS if k in v} for m, v in self.per_scene.items()}}
         ref = self.reference
         if ref is not None:
             out["reference"] = ref
             out["paired"] = {
                 m: {k: {"diff": d.diff.mean, "se": d.diff.se, "relative": d.relative, "relative_se": d.relative_se}
-                    for k in SE_METRICS if k in v for d in [paired_difference(v[k], self.per_scene[ref][k])]}
+                    for k in SE_METRICS if k in v for d in [paired_difference(v[k], self.per_scene[ref][k], self.clusters)]}
                 for m, v in self.per_scene.items() if m != ref}
         if "speed_mps" in self.scene_columns:
             band = speed_band(self.scene_columns["speed_mps"])
@@ -101,13 +104,17 @@ class EvalReport:
         return out
 
     def to_json(self) -> dict[str, object]:
-        return {"scenes": len(self.scene_ids), **self.summary, "statistics": self.statistics()}
+        rows = {} if self.clusters is None else {"rows": len(self.scene_ids), "scenes": int(len(np.unique(self.clusters)))}
+        return {"scenes": len(self.scene_ids), **rows, "focals": self.focals, **self.summary,
+                "statistics": self.statistics()}
 
     def markdown(self) -> str:
         methods = list(self.summary)
         cols = [m for m in MAIN_METRICS if all(m in self.summary[k] for k in methods)]
         lines = [
-            f"Scenes: {len(self.scene_ids)} ({self.focals}, K=6, 3 s horizon; metres)",
+            (f"Scenes: {len(self.scene_ids)}" if self.clusters is None else
+             f"Tracks: {len(self.scene_ids)} in {len(np.unique(self.clusters))} scenes (standard errors clustered by scene)")
+            + f" ({self.focals}, K=6, 3 s horizon; metres)",
             "",
             "| method | " + " | ".join(cols) + " |",
             "|---|" + "---|" * len(cols),
@@ -128,9 +135,9 @@ class EvalReport:
                                                                           if k in se_cols) if ref else "") + " |",
                  "|---|" + "---|" * (len(se_cols) + (sum(k in se_cols for k in ("minFDE", "MR")) if ref else 0))]
         for m, v in self.per_scene.items():
-            cells = [mean_se(v[k]).fmt() for k in se_cols]
+            cells = [mean_se(v[k], self.clusters).fmt() for k in se_cols]
             if ref:
-                cells += ["–" if m == ref else paired_difference(v[k], self.per_scene[ref][k]).fmt()
+                cells += ["–" if m == ref else paired_difference(v[k], self.per_scene[ref][k], self.clusters).fmt()
                           for k in ("minFDE", "MR") if k in se_cols]
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         stats = self.statistics()

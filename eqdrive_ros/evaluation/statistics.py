@@ -37,29 +37,47 @@ class PairedDiff:
                 f"({100 * self.relative:+.1f} ± {100 * self.relative_se:.1f} %)")
 
 
-def mean_se(values: np.ndarray) -> MeanSE:
-    """Mean and its standard error of ``values`` [N] (NaN SE below 2 values)."""
+def _var_of_mean(residuals: np.ndarray, clusters: np.ndarray | None) -> float:
+    """Variance of a mean from its rows' residuals: rows independent (sample variance / n),
+    or rows of one cluster (e.g. several tracks of one scene) correlated: the
+    cluster-robust G/(G-1) sum_g (sum of the cluster's residuals)^2 / n^2."""
+    n = len(residuals)
+    if clusters is None:
+        return float((residuals ** 2).sum() / (n - 1) / n)
+    _, group = np.unique(np.asarray(clusters), return_inverse=True)
+    sums = np.bincount(group.reshape(-1), weights=residuals)
+    g = len(sums)
+    if g < 2:
+        return float("nan")
+    return float(g / (g - 1) * (sums ** 2).sum() / (n * n))
+
+
+def mean_se(values: np.ndarray, clusters: np.ndarray | None = None) -> MeanSE:
+    """Mean and its standard error of ``values`` [N] (NaN SE below 2 values);
+    ``clusters`` [N] (optional) names the rows that are not independent of each other."""
     x = np.asarray(values, dtype=np.float64).reshape(-1)
     n = len(x)
     if n == 0:
         return MeanSE(float("nan"), float("nan"), 0)
-    se = float(x.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    se = float(np.sqrt(_var_of_mean(x - x.mean(), clusters))) if n > 1 else float("nan")
     return MeanSE(float(x.mean()), se, n)
 
 
-def paired_difference(a: np.ndarray, b: np.ndarray) -> PairedDiff:
-    """Paired comparison of per-scene values ``a`` and ``b`` (both [N], same scenes)."""
+def paired_difference(a: np.ndarray, b: np.ndarray, clusters: np.ndarray | None = None) -> PairedDiff:
+    """Paired comparison of per-scene values ``a`` and ``b`` (both [N], same scenes;
+    ``clusters`` as for :func:`mean_se`)."""
     a = np.asarray(a, dtype=np.float64).reshape(-1)
     b = np.asarray(b, dtype=np.float64).reshape(-1)
     if a.shape != b.shape:
         raise ValueError(f"paired values need the same scenes: {a.shape} vs {b.shape}")
-    diff = mean_se(a - b)
+    diff = mean_se(a - b, clusters)
     n = len(a)
     mb = float(b.mean()) if n else float("nan")
     if n < 2 or mb == 0.0:
         return PairedDiff(diff, float("nan") if mb == 0.0 or n == 0 else float(a.mean()) / mb - 1.0, float("nan"))
     ma = float(a.mean())
     ratio = ma / mb
-    cov = np.cov(a, b, ddof=1) / n  # covariance of the two means
-    var = (cov[0, 0] - 2.0 * ratio * cov[0, 1] + ratio * ratio * cov[1, 1]) / (mb * mb)
+    # delta method: the ratio's influence of each row, (a - ma - ratio (b - mb)) / mb
+    influence = (a - ma - ratio * (b - mb)) / mb
+    var = _var_of_mean(influence, clusters)
     return PairedDiff(diff, ratio - 1.0, float(np.sqrt(max(var, 0.0))))

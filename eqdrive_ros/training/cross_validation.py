@@ -95,8 +95,12 @@ RUNTIME_KEYS = ("threads", "device", "eval_batch_size")  # may change when a run
 
 
 def _identity(desc: dict[str, Any]) -> dict[str, Any]:
+    """What makes two runs the same run. Settings a run written before they existed lacks
+    count as their defaults (what that run trained with)."""
     out = {k: json.loads(json.dumps(desc.get(k))) for k in SAME_RUN_KEYS}
-    out["train_config"] = {k: v for k, v in (out["train_config"] or {}).items() if k not in RUNTIME_KEYS}
+    defaults = json.loads(json.dumps(asdict(TrainConfig())))
+    train = {**defaults, **(out["train_config"] or {})}
+    out["train_config"] = {k: v for k, v in train.items() if k not in RUNTIME_KEYS}
     return out
 
 
@@ -189,8 +193,11 @@ def write_cv_curve(out: Path) -> None:
     """``OUT/cv_curve.csv`` from the folds trained so far (nothing before the first epoch)."""
     curve = cv_curve(out)
     if curve:
-        with open(out / "cv_curve.csv", "w") as f:
-            f.write(",".join(curve[0]) + "\n" + "".join(",".join(f"{v:.6g}" for v in r.values()) + "\n" for r in curve))
+        path = out / "cv_curve.csv"
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # atomic: --jobs children write it too
+        tmp.write_text(",".join(curve[0]) + "\n" + "".join(",".join(f"{v:.6g}" for v in r.values()) + "\n"
+                                                         for r in curve))
+        os.replace(tmp, path)
 
 
 def scene_folds(out: Path, samples: Samples) -> np.ndarray:

@@ -173,10 +173,23 @@ def _chunks(items: Sequence[str], size: int) -> Iterator[list[str]]:
         yield list(items[i : i + size])
 
 
+def _key_fields(cfg: SceneConfig) -> dict:
+    """The config as the cache key sees it: the training-sample settings only when they
+    differ from the defaults (the samples then equal those of caches made before the
+    settings existed, and keep their keys); past steps beyond t_in mean every step."""
+    out = asdict(cfg)
+    out["train_min_past_steps"] = min(cfg.train_min_past_steps, cfg.t_in)
+    default = SceneConfig(t_in=cfg.t_in)
+    for name in ("train_min_past_steps", "train_t0_shifts"):
+        if out[name] == asdict(default)[name] or (name == "train_min_past_steps" and out[name] == cfg.t_in):
+            del out[name]
+    return out
+
+
 def cache_key(sources: Sequence[Path], map_dir: Path | None, cfg: SceneConfig) -> str:
     """Hash of everything the samples depend on: files (path, size, mtime), map, config."""
     h = hashlib.sha1()
-    h.update(json.dumps({"format": CACHE_FORMAT, "cfg": asdict(cfg)}, sort_keys=True).encode())
+    h.update(json.dumps({"format": CACHE_FORMAT, "cfg": _key_fields(cfg)}, sort_keys=True).encode())
     files = list(sources)
     if map_dir is not None:
         files += MapStore(map_dir).files()
