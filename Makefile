@@ -29,7 +29,7 @@ help:
 	@echo "make demo-sample - the same demo on the generated junction bag"
 	@echo "make demo-bag - rebuild bags/argoverse_demo from ../shared"
 	@echo "make bench  - run the benchmark scripts under bench/ (prints figures)"
-	@echo "make cv     - 5-fold cross-validation by place of the shipped recipe and its baselines (~75 min here)"
+	@echo "make cv     - 5-fold cross-validation by place of the shipped recipe and its baselines (~80 min here)"
 	@echo "make sample-bag - rebuild bags/sample from generated scenes"
 	@echo "make clean  - remove $(VENV) and build artefacts"
 
@@ -102,7 +102,7 @@ bench: install
 # 5-fold cross-validation by place (models/README.md): every fold trains the shipped
 # recipe, the MLP with lanes and the past-only MLP on the other folds' places (resumable:
 # run it again after a stop), then every scene is scored by the fold that left it out.
-# Two processes of one thread each (--jobs 2: ~75 min here, against ~125 min in one process);
+# Two processes of one thread each (--jobs 2: ~80 min here, against ~130 min in one process);
 # CV_OUT/CV_ARGS choose another run, e.g. CV_ARGS="--set goal_hidden=64".
 CV_OUT ?= runs/cv_goal
 CV_ARGS ?=
