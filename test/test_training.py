@@ -195,9 +195,12 @@ def test_overfits_8_real_scenes(shared_data: Path, tmp_path: Path, goal_decoder:
     # trajectory term must still drop to a third, the total (with the CE) to a half. The
     # goal decoder's terms include the proposal CE over ~300 goals and the offsets, which
     # fall more slowly: below 45 % and 60 % of the first loss in the same 120 steps.
+    # The end is the mean of the last 10 steps: one step's loss jumps by 30 % (seen on one CPU
+    # with one thread: 0.74 at step 90, 0.98 at step 119).
     reg_ratio, total_ratio = (0.45, 0.6) if goal_decoder else (0.35, 0.5)
-    assert losses[-1][1] < reg_ratio * losses[0][1], losses[::30]
-    assert losses[-1][0] < total_ratio * losses[0][0], losses[::30]
+    end_total, end_reg = np.mean(losses[-10:], axis=0)
+    assert end_reg < reg_ratio * losses[0][1], losses[::30]
+    assert end_total < total_ratio * losses[0][0], losses[::30]
 
 
 def test_mlp_baseline_trains_and_is_scored(synthetic: Path, tmp_path: Path) -> None:
