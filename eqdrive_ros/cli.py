@@ -11,7 +11,12 @@ import sys
 from pathlib import Path
 
 from eqdrive_ros import __version__
-from eqdrive_ros.resources import default_model_path, default_params_path, share_dir
+from eqdrive_ros.resources import (
+    default_model_path,
+    default_params_path,
+    default_short_history_model_path,
+    share_dir,
+)
 
 
 def _info(_: argparse.Namespace) -> int:
@@ -20,7 +25,9 @@ def _info(_: argparse.Namespace) -> int:
     params = default_params_path()
     print(f"eqdrive_ros {__version__}")
     print(f"share dir:       {share_dir()}")
+    short = default_short_history_model_path()
     print(f"default model:   {model}{'' if model.exists() else '  (missing)'}")
+    print(f"short history:   {short}{'' if short.exists() else '  (missing)'}")
     print(f"default params:  {params}{'' if params.exists() else '  (missing)'}")
     try:
         from ament_index_python.packages import PackageNotFoundError, get_package_prefix

@@ -38,6 +38,7 @@ from eqdrive_ros.training.device import DEVICE_HELP, resolve_device
 from eqdrive_ros.evaluation.attribution import goal_recall
 from eqdrive_ros.evaluation.evaluator import default_methods, evaluate, model_method, out_of_fold
 from eqdrive_ros.ensemble import DEFAULT_RADIUS_M, SELECTIONS, EnsembleForecaster
+from eqdrive_ros.history_routing import RoutedForecaster
 from eqdrive_ros.inference import Forecaster, scene_config_for
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.baselines.mlp import MlpModel, load_mlp, predict_mlp
@@ -84,6 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, action="append",
                    help="checkpoint (default: the shipped models/eqdrive_av1.pt); repeat it to score an "
                         "ensemble whose modes are chosen from the pooled modes of every member")
+    p.add_argument("--short-history-model", type=Path, metavar="CHECKPOINT",
+                   help="score 'model' as the node runs it with short-history routing: focals observed at "
+                        "fewer than all past steps are forecast by this checkpoint (e.g. the shipped "
+                        "models/eqdrive_av1_short.pt), the others by --model (history_routing.py); "
+                        "matters with --focals new (every AGENT has its full past)")
     p.add_argument("--ensemble-select", choices=SELECTIONS, default="merge",
                    help="how an ensemble's pooled modes are reduced to H (default merge: greedy by "
                         "probability, absorbing modes whose endpoints are within --ensemble-radius; "
@@ -163,9 +169,10 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--limit must be a positive number of scenes")
     settings = parse_settings(args.set)
     if args.cv is not None:
-        if args.model or args.mlp or args.mlp_lanes or args.no_model or args.split != "all":
+        if args.model or args.mlp or args.mlp_lanes or args.no_model or args.split != "all" or args.short_history_model:
             raise UsageError("--cv scores the run's own fold models on all its scenes: drop --model, --mlp, "
-                             "--mlp-lanes, --no-model and --split")
+                             "--mlp-lanes, --no-model, --short-history-model and --split (a short-history "
+                             "recipe cross-validates as a second --cv run: its columns are scored beside)")
         return _run_cv(args, settings)
     if args.cv_ensemble:
         raise UsageError("--cv-ensemble ensembles the fold models of two or more --cv runs: give them")
@@ -190,6 +197,9 @@ def _run(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 raise UsageError(f"--set: {exc}") from None
         path = ", ".join(str(p) for p in paths)
+        if args.short_history_model is not None:
+            forecaster = _routed(forecaster, args.short_history_model, settings, device)
+            path += f" (short histories: {args.short_history_model})"
         mc = forecaster.model.cfg
         scene_cfg = scene_config_for(mc)
         LOG.info("model %s on %s", path, device)
@@ -220,6 +230,19 @@ def _run(args: argparse.Namespace) -> int:
     report.clusters = scene_index if args.focals == "new" else None
     LOG.info("scored %d scenes in %.1f s (%d skipped)", len(rows), time.perf_counter() - t0, len(samples.skipped))
     return _write(report, args)
+
+
+def _routed(forecaster: object, short_path: Path, settings: dict, device: torch.device) -> RoutedForecaster:
+    """``forecaster`` with short-history routing to ``short_path`` (the same --set settings)."""
+    if not isinstance(forecaster, Forecaster):
+        raise UsageError("--short-history-model routes one --model, not an ensemble")
+    short = Forecaster.from_checkpoint(short_path)
+    short.model.to(device)
+    try:
+        short.with_settings(**settings)
+    except ValueError as exc:
+        raise UsageError(f"--set: {exc}") from None
+    return RoutedForecaster(forecaster, short, forecaster.model.cfg.t_in, short_path)
 
 
 def _check_reference(args: argparse.Namespace, methods: dict) -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 PACKAGE = "eqdrive_ros"
 DEFAULT_MODEL_NAME = "eqdrive_av1.pt"
+DEFAULT_SHORT_HISTORY_MODEL_NAME = "eqdrive_av1_short.pt"
 DEFAULT_MLP_NAME = "mlp_baseline_av1.pt"
 DEFAULT_MLP_LANES_NAME = "mlp_lanes_av1.pt"
 DEFAULT_PARAMS_NAME = "predictor.yaml"
@@ -47,6 +48,12 @@ def share_dir() -> Path:
 def default_model_path() -> Path:
     """The shipped weights (``models/eqdrive_av1.pt``)."""
     return share_dir() / "models" / DEFAULT_MODEL_NAME
+
+
+def default_short_history_model_path() -> Path:
+    """The shipped short-history weights (``models/eqdrive_av1_short.pt``): the node's
+    model for tracks seen at fewer than all past steps (history_routing.py)."""
+    return share_dir() / "models" / DEFAULT_SHORT_HISTORY_MODEL_NAME
 
 
 def default_mlp_path() -> Path:

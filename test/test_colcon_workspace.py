@@ -143,7 +143,7 @@ def test_install_has_the_ament_layout(workspace: Workspace, install_base: str) -
     predictor = prefix / "lib" / PKG / "predictor"
     assert predictor.is_file() and os.access(predictor, os.X_OK), f"{predictor}: `ros2 run {PKG} predictor` would fail"
     share = prefix / "share" / PKG
-    for rel in ("package.xml", "config/predictor.yaml", "models/eqdrive_av1.pt"):
+    for rel in ("package.xml", "config/predictor.yaml", "models/eqdrive_av1.pt", "models/eqdrive_av1_short.pt"):
         assert (share / rel).is_file(), f"{share / rel} missing"
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / PKG).is_file()
     assert (workspace.root / install_base / "setup.bash").is_file()
@@ -189,6 +189,7 @@ def test_installed_tools_find_the_installed_share_dir(workspace: Workspace) -> N
     share = workspace.install / PKG / "share" / PKG
     assert f"share dir:       {share}\n" in out.stdout
     assert f"default model:   {share / 'models' / 'eqdrive_av1.pt'}\n" in out.stdout  # "(missing)" otherwise
+    assert f"short history:   {share / 'models' / 'eqdrive_av1_short.pt'}\n" in out.stdout
     assert f"default params:  {share / 'config' / 'predictor.yaml'}\n" in out.stdout
 
 

@@ -117,6 +117,28 @@ def test_eval_scores_the_tracks_that_just_appeared(tiny_model: Path, tmp_path: P
     assert eval_cli.main(common + ["--json", str(tmp_path / "agent.json")]) == 0
     rows = list(csv.DictReader(open(tmp_path / "agent.scenes.csv")))
     assert sorted(r["scene_id"] for r in rows) == sorted(late)
+    # --short-history-model: the node's routing; every new track has a short past, so 'model'
+    # is then the short-history checkpoint's forecast, and every AGENT (full past) the main one's
+    import torch
+
+    from eqdrive_ros.model.checkpoint import save_checkpoint
+    from eqdrive_ros.model.config import EqDriveConfig
+    from eqdrive_ros.model.eqdrive import EqDrive
+
+    torch.manual_seed(7)
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1,
+                                                 node_hidden=32, prob_hidden=32, map_ffn=32, relation_hidden=8)), {})
+    routed = common + ["--short-history-model", str(other)]
+    only_other = [a if a != str(tiny_model) else str(other) for a in common]
+    for focals, alone in (("new", only_other), ("agent", common)):
+        assert eval_cli.main(routed + ["--focals", focals, "--json", str(tmp_path / f"r_{focals}.json")]) == 0
+        assert eval_cli.main(alone + ["--focals", focals, "--json", str(tmp_path / f"a_{focals}.json")]) == 0
+        got, want = (json.loads((tmp_path / f"{k}_{focals}.json").read_text())["model"] for k in ("r", "a"))
+        for metric in ("minADE", "minFDE", "MR"):
+            assert got[metric] == pytest.approx(want[metric], abs=1e-4), (focals, metric)
+    first = json.loads((tmp_path / "new.json").read_text())["model"]["minADE"]
+    assert first != pytest.approx(json.loads((tmp_path / "r_new.json").read_text())["model"]["minADE"], abs=1e-4)
 
 
 def test_eval_pairs_against_a_chosen_reference(synthetic: Path, tiny_model: Path, tmp_path: Path,

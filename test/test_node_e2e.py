@@ -25,7 +25,10 @@ WARM_UP_S = 1.5  # the first steps: tracks still filling their history
 
 
 def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -> None:
-    node = NodeProcess(log=tmp_path / "node.log")
+    # input_settle_ms 100 instead of 20: under the whole suite's load the tracker's burst of 32
+    # messages once took longer than 20 ms, and the node rightly predicted the 19 that had
+    # arrived; this test is about complete cycles reaching the planner, not the settle time
+    node = NodeProcess("-p", "input_settle_ms:=100.0", log=tmp_path / "node.log")
     out = tmp_path / "planner.json"
     planner = subprocess.Popen([sys.executable, str(BENCH), "planner", "--mode", "paths", "--out", str(out)])
     tracker = subprocess.Popen([sys.executable, str(BENCH), "tracker", "--agents", str(AGENTS), "--seconds",
@@ -58,4 +61,8 @@ def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -
     assert after_warm_up[-1]["skipped_ticks"] == after_warm_up[0]["skipped_ticks"]
     assert after_warm_up[-1]["failed_cycles"] == "0"
     assert int(after_warm_up[-1]["input_cycles"]) > 0
+    # the shipped pair: every track is new at the start, so the short-history model answered
+    # the first 2 s of cycles (history_routing.py)
+    assert after_warm_up[-1]["short_history_below_steps"] == "20"
+    assert int(after_warm_up[-1]["short_history_forecasts"]) >= AGENTS
     assert "warm-up cycle" in node.output()

@@ -80,19 +80,16 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     from eqdrive_ros.bags.writer import BagWriter
     from eqdrive_ros.core.params import check_model, core_config, defaults, load_params_file
     from eqdrive_ros.core.predictor_core import PredictorCore
-    from eqdrive_ros.inference import Forecaster
-    from eqdrive_ros.resources import default_model_path
+    from eqdrive_ros.history_routing import forecaster_from_params
 
     if args.rate is not None:
         raise UsageError("--rate applies to DDS replay; --offline runs as fast as the CPU allows")
     if args.spawn:
         raise UsageError("--spawn starts a node for DDS replay; --offline runs the node's logic in-process")
     values = load_params_file(args.params_file) if args.params_file else defaults()
-    model = args.model or (Path(values["model_path"]) if values["model_path"] else default_model_path())
     if values["torch_threads"]:
         torch.set_num_threads(int(values["torch_threads"]))
-    forecaster = Forecaster.from_checkpoint(model, backend=values["backend"],
-                                            threads=max(int(values["torch_threads"]), 1))
+    forecaster, model = forecaster_from_params(values, args.model)
     check_model(values, forecaster.model.cfg.t_in, model)
     core = PredictorCore(forecaster, core_config(values))
     if values["cycle_budget_ms"] > 0:

@@ -31,7 +31,7 @@ from eqdrive_ros.core.lane_map import LaneMap, clean_polyline
 from eqdrive_ros.core.scene_builder import AgentWindow, SceneBuilder
 from eqdrive_ros.core.track_buffer import BufferConfig, TrackBuffer
 from eqdrive_ros.data.records import Centerline
-from eqdrive_ros.inference import Forecaster, scene_config_for
+from eqdrive_ros.inference import Forecaster, scene_config_for  # or a RoutedForecaster (history_routing.py)
 
 LOG = logging.getLogger(__name__)
 
@@ -464,7 +464,8 @@ def warm_up(forecaster: Forecaster, cfg: CoreConfig, agents: int) -> float:
     """One full cycle (scene with lane candidates + forward) on a generated scene of
     ``agents`` cars on parallel straight lanes, in a scratch core: the first forward of a
     process is several times slower than the next, so a node warms up before live data.
-    Returns the cycle's wall time in ms."""
+    Every second car has only the last half of the history, so a short-history model
+    (history_routing.py) warms up too. Returns the cycle's wall time in ms."""
     scratch = PredictorCore(forecaster, replace(cfg, max_agents=agents, max_tracks=max(agents, 2)))
     t0 = 10 * NS_PER_S
     step_ns = int(round(cfg.step_s * NS_PER_S))
@@ -472,7 +473,7 @@ def warm_up(forecaster: Forecaster, cfg: CoreConfig, agents: int) -> float:
     for a in range(agents):
         y = WARM_UP_LANE_GAP_M * a
         scratch.set_lane("warm_up", a, np.array([[-100.0, y], [200.0, y]]), cfg.frame_id)
-        for k in range(steps):
+        for k in range(steps // 2 if a % 2 else 0, steps):
             x = WARM_UP_SPEED_MPS * cfg.step_s * (k - steps + 1)
             scratch.on_track(f"warm_up_{a}", t0 - (steps - 1 - k) * step_ns, x, y, cfg.frame_id)
     start = time.perf_counter()

@@ -30,7 +30,6 @@ import threading
 import time
 import traceback
 from collections import deque
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -54,10 +53,9 @@ from eqdrive_ros.core.cycle_worker import CycleWorker
 from eqdrive_ros.core.forecast_kinds import PRIORITY_RECENT
 from eqdrive_ros.core.lane_map import LaneMap
 from eqdrive_ros.core.predictor_core import LIMIT_BUDGET, CycleInput, CycleResult, PredictorCore, Selection, warm_up
-from eqdrive_ros.inference import Forecaster
+from eqdrive_ros.history_routing import RoutedForecaster, forecaster_from_params
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
-from eqdrive_ros.resources import default_model_path
 from eqdrive_ros.ros.encoders import encode_result
 from eqdrive_ros.ros.executable import StartupError, descriptor, run_executable
 from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
@@ -148,10 +146,8 @@ class _Predictor:
             configure_cpu(int(values["torch_threads"]))  # threads + malloc tuned for a service
         else:
             tune_malloc()
-        model_path = Path(values["model_path"]) if values["model_path"] else default_model_path()
         try:
-            forecaster = Forecaster.from_checkpoint(model_path, backend=values["backend"],
-                                                    threads=max(int(values["torch_threads"]), 1))
+            forecaster, model_path = forecaster_from_params(values)
         except CheckpointError as exc:
             raise StartupError(f"cannot load the model: {exc}") from None
         except UsageError as exc:
@@ -204,6 +200,9 @@ class _Predictor:
         self.get_logger().info(f"model {model_path} ({sum(p.numel() for p in forecaster.model.parameters()):,} "
                                f"parameters); frame '{self.frame_id}', {values['rate_hz']} Hz; warm-up cycle "
                                f"({min(cfg.max_agents, WARM_UP_AGENTS)} agents) {self.warm_up_ms:.0f} ms")
+        if isinstance(forecaster, RoutedForecaster):
+            self.get_logger().info(f"agents seen at fewer than {forecaster.below_steps} of {forecaster.model.cfg.t_in} past "
+                                   f"steps: short-history model {forecaster.short_path}")
 
     def _own(self, destroy: Callable[[object], object], entity):
         """Remember an entity :meth:`_configure` made, for :meth:`_release`; returns it."""
@@ -456,6 +455,7 @@ class _Predictor:
             "predicted_agents": str(self.last_agents), "evicted_tracks": str(self.core.buffer.evicted),
             "clock_resets": str(self.core.clock_resets), "settled_cycles": str(self.core.settled_cycles),
             "truncated_agents": str(self.core.truncated_agents),
+            **self._routing_values(),
             **{k: f"{v:.2f}" for k, v in self._last_timings.items()},
             **{f"dropped_{k}": str(v) for k, v in sorted(self.core.dropped.items())},
         }
@@ -463,6 +463,16 @@ class _Predictor:
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
+
+
+    def _routing_values(self) -> dict[str, str]:
+        """Diagnostics of short-history routing (history_routing.py)."""
+        fc = self.core.forecaster
+        if not isinstance(fc, RoutedForecaster):
+            return {"short_history_below_steps": "0 (off)"}
+        return {"short_history_below_steps": str(fc.below_steps),
+                "short_history_agents_last_cycle": str(fc.last_short),
+                "short_history_forecasts": str(fc.short_total)}
 
 
 class PredictorNode(_Predictor, Node):

@@ -1,0 +1,124 @@
+"""Each agent forecast by the model trained for its history: short-history routing.
+
+The shipped model trained on tracks observed at every one of the ``t_in`` past steps. A
+track the node picked up during the last 2 s has fewer, and on such tracks a model
+trained on them too (``eqdrive-train --min-past-steps 2``, shipped as
+``models/eqdrive_av1_short.pt``) is much better: out of fold on 7,331 such tracks of the
+Argoverse 1 scenes, minFDE 1.832 -> 1.368 m and MR 0.224 -> 0.147 (model card). On
+tracks with a full history it is worse in MR (+6.7 % on the AGENT), so each agent goes to
+one of the two by its number of observed steps: the batch is split, never doubled.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eqdrive_ros.core.scene_builder import SceneBatch
+from eqdrive_ros.errors import CheckpointError, UsageError
+from eqdrive_ros.inference import Forecast, Forecaster, scene_config_for
+from eqdrive_ros.resources import default_model_path, default_short_history_model_path
+
+LOG = logging.getLogger(__name__)
+
+OFF = 0  # short_history_below_steps: every agent by the main model
+
+
+def observed_steps(batch: SceneBatch) -> np.ndarray:
+    """[B] int: observed past steps of each row's focal agent (slot 0)."""
+    return batch.agent_mask[:, 0, :].sum(axis=1)
+
+
+def check_compatible(main: Forecaster, short: Forecaster) -> None:
+    """Both models must read the same scenes and answer the same modes and horizon
+    (UsageError naming what differs)."""
+    a, b = main.model.cfg, short.model.cfg
+    differs = [name for name, x, y in (("scene inputs", scene_config_for(a), scene_config_for(b)),
+                                       ("num_modes", a.num_modes, b.num_modes), ("t_out", a.t_out, b.t_out))
+               if x != y]
+    if differs:
+        raise UsageError(f"the short-history model does not fit the main model ({', '.join(differs)} differ); "
+                         "give a short-history model trained with the main model's config, or set "
+                         "short_history_below_steps: 0")
+
+
+class RoutedForecaster:
+    """Agents with fewer than ``below_steps`` observed steps are forecast by ``short``,
+    the others by ``main``; the answer keeps the batch's row order. Quacks like a
+    Forecaster for the node (``model`` and ``backend_name`` are the main model's)."""
+
+    def __init__(self, main: Forecaster, short: Forecaster, below_steps: int, short_path: Path | None = None) -> None:
+        t_in = main.model.cfg.t_in
+        if not 1 <= below_steps <= t_in:
+            raise UsageError(f"short_history_below_steps must be in 1..{t_in} (the model's history) or 0 = off; "
+                             f"got {below_steps}")
+        check_compatible(main, short)
+        self.main = main
+        self.short = short
+        self.below_steps = below_steps
+        self.short_path = short_path  # where ``short`` came from (for logs)
+        self.last_short = 0  # rows the short-history model answered in the last predict
+        self.short_total = 0
+
+    @property
+    def model(self):  # the main model: its config sizes the node's scenes and outputs
+        return self.main.model
+
+    @property
+    def backend_name(self) -> str:
+        return self.main.backend_name
+
+    def predict(self, batch: SceneBatch) -> Forecast:
+        is_short = observed_steps(batch) < self.below_steps  # [B]
+        count = int(is_short.sum())
+        self.last_short = count
+        self.short_total += count
+        if count == 0:
+            return self.main.predict(batch)
+        if count == len(batch):
+            return self.short.predict(batch)
+        rows_short, rows_main = np.flatnonzero(is_short), np.flatnonzero(~is_short)
+        fc_main = self.main.predict(batch.select(rows_main))
+        fc_short = self.short.predict(batch.select(rows_short))
+        traj = np.empty((len(batch),) + fc_main.traj_centred.shape[1:], dtype=fc_main.traj_centred.dtype)
+        probs = np.empty((len(batch),) + fc_main.probs.shape[1:], dtype=fc_main.probs.dtype)
+        traj[rows_main], traj[rows_short] = fc_main.traj_centred, fc_short.traj_centred
+        probs[rows_main], probs[rows_short] = fc_main.probs, fc_short.probs
+        return Forecast(list(batch.focal_ids), batch.origin, traj, probs)
+
+
+def forecaster_from_params(values: dict[str, Any], model: Path | None = None) -> tuple[Forecaster | RoutedForecaster, Path]:
+    """The forecaster the predictor's parameters ask for (node and offline replay): the
+    main model (``model``, else ``model_path``, else the shipped one) and, unless
+    ``short_history_below_steps`` is 0, the short-history model beside it
+    (``short_history_model_path``; empty = the shipped one, used only beside the shipped
+    main model). Returns it and the main model's path. CheckpointError / UsageError."""
+    main_path = model or (Path(values["model_path"]) if values["model_path"] else default_model_path())
+    threads = max(int(values["torch_threads"]), 1)
+    main = Forecaster.from_checkpoint(main_path, backend=values["backend"], threads=threads)
+    below = int(values["short_history_below_steps"])
+    if below == OFF:
+        return main, main_path
+    if values["short_history_model_path"]:
+        short_path = Path(values["short_history_model_path"])
+    elif _same_file(main_path, default_model_path()):
+        short_path = default_short_history_model_path()
+    else:
+        LOG.info("short-history routing off: model_path is not the shipped model and short_history_model_path "
+                 "is empty (the shipped short-history model pairs with the shipped model only)")
+        return main, main_path
+    try:
+        short = Forecaster.from_checkpoint(short_path, backend=values["backend"], threads=threads)
+    except CheckpointError as exc:
+        raise CheckpointError(f"short-history model: {exc}") from None
+    return RoutedForecaster(main, short, below, short_path), main_path
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
