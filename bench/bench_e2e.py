@@ -298,7 +298,9 @@ class Row:
     forecasts: str = ""  # agents per cycle by forecast kind (mean over the measured cycles)
 
 
-BASELINE_MODEL = "models/eqdrive_av1.pt"  # the baseline node runs the model shipped at its revision
+# the baseline node runs the model shipped at its revision, given as model_path (a revision
+# with short-history routing then runs without its short-history model: the main model alone)
+BASELINE_MODEL = "models/eqdrive_av1.pt"
 
 
 def baseline_tree(rev: str, into: Path) -> Path:

@@ -45,7 +45,7 @@ def node_batch(forecaster, agents: int, data: Path, map_dir: Path) -> SceneBatch
         rows += len(focal)
         if rows >= agents:
             break
-    return SceneBatch.concat(parts).select(np.arange(agents))
+    return SceneBatch.concat(parts).select(np.arange(min(agents, rows)))
 
 
 def main() -> None:

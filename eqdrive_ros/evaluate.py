@@ -179,6 +179,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
+    if args.no_model and args.short_history_model:
+        raise UsageError("--short-history-model routes the model's focals: drop --no-model")
     forecaster = None
     scene_cfg = SceneConfig()
     if not args.no_model:
@@ -225,6 +227,8 @@ def _run(args: argparse.Namespace) -> int:
     methods = default_methods(forecaster, scene_cfg.t_out, mlp, mlp_lanes)
     diagnoses = {} if forecaster is None or not isinstance(forecaster, Forecaster) else \
         {"model": lambda b: goal_recall(forecaster, b)}
+    if isinstance(forecaster, RoutedForecaster):
+        LOG.info("--short-history-model: proposal recall and goal mass are not reported for a routed pair")
     _check_reference(args, methods)
     report = evaluate(agent.batch, names, [samples.sources[i] for i in scene_index], methods, diagnoses)
     report.clusters = scene_index if args.focals == "new" else None
@@ -236,13 +240,17 @@ def _routed(forecaster: object, short_path: Path, settings: dict, device: torch.
     """``forecaster`` with short-history routing to ``short_path`` (the same --set settings)."""
     if not isinstance(forecaster, Forecaster):
         raise UsageError("--short-history-model routes one --model, not an ensemble")
-    short = Forecaster.from_checkpoint(short_path)
+    try:
+        short = Forecaster.from_checkpoint(short_path)
+    except CheckpointError as exc:
+        raise UsageError(f"--short-history-model: {exc}") from None
     short.model.to(device)
     try:
         short.with_settings(**settings)
     except ValueError as exc:
         raise UsageError(f"--set: {exc}") from None
-    return RoutedForecaster(forecaster, short, forecaster.model.cfg.t_in, short_path)
+    return RoutedForecaster(forecaster, short, forecaster.model.cfg.t_in, short_path,
+                            hint="give --short-history-model a checkpoint trained with --model's config")
 
 
 def _check_reference(args: argparse.Namespace, methods: dict) -> None:

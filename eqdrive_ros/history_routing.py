@@ -11,6 +11,7 @@ one of the two by its number of observed steps: the batch is split, never double
 
 from __future__ import annotations
 
+import filecmp
 import logging
 from pathlib import Path
 from typing import Any
@@ -32,17 +33,18 @@ def observed_steps(batch: SceneBatch) -> np.ndarray:
     return batch.agent_mask[:, 0, :].sum(axis=1)
 
 
-def check_compatible(main: Forecaster, short: Forecaster) -> None:
+NODE_HINT = "give a short-history model trained with the main model's config, or set short_history_below_steps: 0"
+
+
+def check_compatible(main: Forecaster, short: Forecaster, hint: str = NODE_HINT) -> None:
     """Both models must read the same scenes and answer the same modes and horizon
-    (UsageError naming what differs)."""
+    (UsageError naming what differs, then ``hint``)."""
     a, b = main.model.cfg, short.model.cfg
     differs = [name for name, x, y in (("scene inputs", scene_config_for(a), scene_config_for(b)),
                                        ("num_modes", a.num_modes, b.num_modes), ("t_out", a.t_out, b.t_out))
                if x != y]
     if differs:
-        raise UsageError(f"the short-history model does not fit the main model ({', '.join(differs)} differ); "
-                         "give a short-history model trained with the main model's config, or set "
-                         "short_history_below_steps: 0")
+        raise UsageError(f"the short-history model does not fit the main model ({', '.join(differs)} differ); {hint}")
 
 
 class RoutedForecaster:
@@ -50,17 +52,23 @@ class RoutedForecaster:
     the others by ``main``; the answer keeps the batch's row order. Quacks like a
     Forecaster for the node (``model`` and ``backend_name`` are the main model's)."""
 
-    def __init__(self, main: Forecaster, short: Forecaster, below_steps: int, short_path: Path | None = None) -> None:
+    def __init__(self, main: Forecaster, short: Forecaster, below_steps: int, short_path: Path | None = None,
+                 hint: str = NODE_HINT) -> None:
         t_in = main.model.cfg.t_in
         if not 1 <= below_steps <= t_in:
             raise UsageError(f"short_history_below_steps must be in 1..{t_in} (the model's history) or 0 = off; "
                              f"got {below_steps}")
-        check_compatible(main, short)
+        check_compatible(main, short, hint)
         self.main = main
         self.short = short
         self.below_steps = below_steps
         self.short_path = short_path  # where ``short`` came from (for logs)
         self.last_short = 0  # rows the short-history model answered in the last predict
+        self.short_total = 0
+
+    def reset_counts(self) -> None:
+        """Forget what the warm-up routed: the counts describe live cycles."""
+        self.last_short = 0
         self.short_total = 0
 
     @property
@@ -104,21 +112,27 @@ def forecaster_from_params(values: dict[str, Any], model: Path | None = None) ->
         return main, main_path
     if values["short_history_model_path"]:
         short_path = Path(values["short_history_model_path"])
-    elif _same_file(main_path, default_model_path()):
-        short_path = default_short_history_model_path()
-    else:
-        LOG.info("short-history routing off: model_path is not the shipped model and short_history_model_path "
-                 "is empty (the shipped short-history model pairs with the shipped model only)")
+    elif not _same_content(main_path, default_model_path()):
+        LOG.warning("short-history routing off: model_path is not the shipped model and short_history_model_path "
+                    "is empty (the shipped short-history model pairs with the shipped model only)")
         return main, main_path
+    elif not default_short_history_model_path().is_file():
+        LOG.warning("short-history routing off: the shipped %s is missing (an install without it); every agent is "
+                    "forecast by %s", default_short_history_model_path(), main_path)
+        return main, main_path
+    else:
+        short_path = default_short_history_model_path()
     try:
         short = Forecaster.from_checkpoint(short_path, backend=values["backend"], threads=threads)
     except CheckpointError as exc:
-        raise CheckpointError(f"short-history model: {exc}") from None
+        raise CheckpointError(f"cannot load the short-history model ({exc}); fix short_history_model_path, or set "
+                              "short_history_below_steps: 0 to forecast every agent with model_path") from None
     return RoutedForecaster(main, short, below, short_path), main_path
 
 
-def _same_file(a: Path, b: Path) -> bool:
+def _same_content(a: Path, b: Path) -> bool:
+    """The same checkpoint: one file, or a copy of it (an installed and a source-tree copy)."""
     try:
-        return a.resolve() == b.resolve()
+        return a.resolve() == b.resolve() or filecmp.cmp(a, b, shallow=False)
     except OSError:
         return False

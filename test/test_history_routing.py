@@ -75,6 +75,7 @@ def test_each_agent_gets_the_model_for_its_history_in_batch_order() -> None:
     np.testing.assert_array_equal(fc.origin, batch.origin)
     result = core.compute(inp)  # the whole cycle through the routed forecaster
     assert result.kinds == ["model"] * 7 and result.xy.shape == (7, 6, 31, 2)
+    assert result.short_history_agents == 3
 
 
 def test_the_threshold_decides_and_one_model_alone_takes_one_call() -> None:
@@ -95,9 +96,12 @@ def _batch(core: PredictorCore, full: int, short: int):
 
 def test_warm_up_runs_both_models() -> None:
     main, short = Counting(_model(0)), Counting(_model(1))
-    routed = RoutedForecaster(main, short, below_steps=20)
+    routed = RoutedForecaster(main, short, below_steps=3)  # the warm-up's short cars have 2 steps
     warm_up(routed, CoreConfig(), 6)
     assert main.sizes == [3] and short.sizes == [3]
+    assert routed.short_total == 3
+    routed.reset_counts()
+    assert (routed.last_short, routed.short_total) == (0, 0)
 
 
 def test_bad_thresholds_and_mismatched_models_are_clear_errors() -> None:
@@ -106,8 +110,7 @@ def test_bad_thresholds_and_mismatched_models_are_clear_errors() -> None:
         RoutedForecaster(main, Forecaster(_model(1)), below_steps=21)
     with pytest.raises(UsageError, match="scene inputs"):
         RoutedForecaster(main, Forecaster(_model(1, num_lanes=6)), below_steps=20)
-    with pytest.raises(UsageError, match="at most 20"):
-        check_model(validate({"short_history_below_steps": 30}), 20, Path("m.pt"))
+    check_model(validate({"history_steps": 10}), 10, Path("m.pt"))  # routing off: any history length starts
 
 
 def test_params_choose_the_models(tmp_path: Path) -> None:
@@ -122,8 +125,27 @@ def test_params_choose_the_models(tmp_path: Path) -> None:
     fc, _ = forecaster_from_params({**values, "short_history_model_path": str(short_path),
                                     "short_history_below_steps": 0})
     assert isinstance(fc, Forecaster)
-    with pytest.raises(CheckpointError, match="short-history model: checkpoint not found"):
+    with pytest.raises(CheckpointError, match="short-history model .*not found.*short_history_below_steps: 0"):
         forecaster_from_params({**values, "short_history_model_path": str(tmp_path / "missing.pt")})
+    with pytest.raises(UsageError, match="1..20"):
+        forecaster_from_params({**values, "short_history_model_path": str(short_path),
+                                "short_history_below_steps": 30})
+
+
+def test_a_copy_of_the_shipped_model_pairs_and_a_missing_partner_only_warns(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    import shutil
+
+    from eqdrive_ros import history_routing
+
+    copy = tmp_path / "copy.pt"
+    shutil.copyfile(default_model_path(), copy)
+    values = {**defaults(), "backend": "torch", "model_path": str(copy)}
+    fc, path = forecaster_from_params(values)
+    assert isinstance(fc, RoutedForecaster) and path == copy  # the same weights as the shipped model
+    monkeypatch.setattr(history_routing, "default_short_history_model_path", lambda: tmp_path / "gone.pt")
+    fc, _ = forecaster_from_params(values)
+    assert isinstance(fc, Forecaster) and "gone.pt is missing" in caplog.text
 
 
 def test_the_shipped_models_pair_by_default() -> None:

@@ -62,7 +62,7 @@ def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -
     assert after_warm_up[-1]["failed_cycles"] == "0"
     assert int(after_warm_up[-1]["input_cycles"]) > 0
     # the shipped pair: every track is new at the start, so the short-history model answered
-    # the first 2 s of cycles (history_routing.py)
+    # the first 2 s of cycles (history_routing.py; the warm-up's are not counted)
     assert after_warm_up[-1]["short_history_below_steps"] == "20"
     assert int(after_warm_up[-1]["short_history_forecasts"]) >= AGENTS
     assert "warm-up cycle" in node.output()

@@ -24,7 +24,7 @@ PARAMS = (
     Param("short_history_below_steps", 20, "agents observed at fewer past steps than this (tracks picked up during "
           "the last history_steps) are forecast by the short-history model, the others by model_path; 0 = off. "
           "Default: every track without a full history (out of fold on Argoverse 1 tracks with a short past: "
-          "minFDE -25 %, MR -34 %; model card)", 0, 200),
+          "minFDE -25 %, MR -34 %; model card); at most history_steps", 0, 200),
     Param("short_history_model_path", "", "checkpoint for the short-history agents; empty = the shipped "
           "share/eqdrive_ros/models/eqdrive_av1_short.pt, used only when model_path is the shipped model"),
     Param("frame_id", "map", "the fixed frame: inputs in any other frame are dropped, outputs use it"),
@@ -125,6 +125,3 @@ def check_model(values: dict[str, Any], t_in: int, model_path: Path) -> None:
     if values["history_steps"] != t_in:
         raise UsageError(f"history_steps={values['history_steps']} but the model {model_path} was trained with "
                          f"{t_in} steps; set history_steps: {t_in}")
-    if values["short_history_below_steps"] > t_in:
-        raise UsageError(f"short_history_below_steps={values['short_history_below_steps']} is more than the model's "
-                         f"{t_in} history steps; set it to at most {t_in} (or 0 = off)")

@@ -38,6 +38,7 @@ LOG = logging.getLogger(__name__)
 NS_PER_S = 1_000_000_000
 WARM_UP_LANE_GAP_M = 3.5
 WARM_UP_SPEED_MPS = 10.0
+WARM_UP_SHORT_STEPS = 2  # every second warm-up car: seen at its last 2 steps only (the node's minimum)
 BURST_QUIET_S = 0.002  # a complete step is ready once no observation of it came for this long
 COST_EMA_ALPHA = 0.2  # weight of the newest cycle in the moving average of the cost per predicted agent
 MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents than this
@@ -114,6 +115,7 @@ class CycleResult:
     kinds: list[str]  # [A] MODEL (the network; listed first), PREVIOUS (a recent model forecast, re-based), CV
     timings_ms: dict[str, float] = field(default_factory=dict)
     selection: Selection | None = None
+    short_history_agents: int = 0  # of the MODEL agents: forecast by the short-history model (history_routing.py)
 
     @property
     def model_agents(self) -> int:
@@ -390,6 +392,7 @@ class PredictorCore:
         built = time.perf_counter()
         fc = self.forecaster.predict(batch)
         predicted = time.perf_counter()
+        short = int(getattr(self.forecaster, "last_short", 0))  # a RoutedForecaster's split of this batch
         traj = fc.traj  # [A, H, T_out, 2] float64 map frame
         current = np.broadcast_to(fc.origin[:, None, None, :], traj.shape[:2] + (1, 2))
         xy = np.concatenate([current, traj], axis=2)
@@ -416,7 +419,7 @@ class PredictorCore:
             kinds += [CV] * len(inp.cheap)
             timings["cv_ms"] = (time.perf_counter() - predicted) * 1e3
         return CycleResult(stamp_ns=inp.t0_ns, track_ids=track_ids, xy=xy, probs=probs, kinds=kinds,
-                           timings_ms=timings, selection=inp.selection)
+                           timings_ms=timings, selection=inp.selection, short_history_agents=short)
 
     def cheap_forecast(self, window: AgentWindow, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Constant-velocity forecasts of ``window`` rows: ([N, H, 1 + T_out, 2] map frame,
@@ -464,7 +467,7 @@ def warm_up(forecaster: Forecaster, cfg: CoreConfig, agents: int) -> float:
     """One full cycle (scene with lane candidates + forward) on a generated scene of
     ``agents`` cars on parallel straight lanes, in a scratch core: the first forward of a
     process is several times slower than the next, so a node warms up before live data.
-    Every second car has only the last half of the history, so a short-history model
+    Every second car has only its last 2 steps, so a short-history model
     (history_routing.py) warms up too. Returns the cycle's wall time in ms."""
     scratch = PredictorCore(forecaster, replace(cfg, max_agents=agents, max_tracks=max(agents, 2)))
     t0 = 10 * NS_PER_S
@@ -473,7 +476,7 @@ def warm_up(forecaster: Forecaster, cfg: CoreConfig, agents: int) -> float:
     for a in range(agents):
         y = WARM_UP_LANE_GAP_M * a
         scratch.set_lane("warm_up", a, np.array([[-100.0, y], [200.0, y]]), cfg.frame_id)
-        for k in range(steps // 2 if a % 2 else 0, steps):
+        for k in range(steps - WARM_UP_SHORT_STEPS if a % 2 else 0, steps):
             x = WARM_UP_SPEED_MPS * cfg.step_s * (k - steps + 1)
             scratch.on_track(f"warm_up_{a}", t0 - (steps - 1 - k) * step_ns, x, y, cfg.frame_id)
     start = time.perf_counter()

@@ -159,6 +159,8 @@ class _Predictor:
         cfg = core_config(values)
         self.core = PredictorCore(forecaster, cfg)
         self.warm_up_ms = warm_up(forecaster, cfg, min(cfg.max_agents, WARM_UP_AGENTS))
+        if isinstance(forecaster, RoutedForecaster):
+            forecaster.reset_counts()  # /diagnostics count live cycles only
         self.step_ns = 100_000_000
         self.frame_id = values["frame_id"]
         self.period_s = 1.0 / values["rate_hz"]
@@ -176,6 +178,7 @@ class _Predictor:
         self._cycle_walls: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._last_timings: dict[str, float] = {}
         self.last_agents = 0  # predicted by the model in the last published cycle
+        self.last_short = 0  # of those: by the short-history model
         self.last_cheap = 0  # given the constant-velocity forecast in the last published cycle
         self.last_reused = 0  # given their recent model forecast ("prev") in the last published cycle
         self.last_truncated = 0
@@ -397,6 +400,7 @@ class _Predictor:
             self.markers_pub.publish(markers)
         done = time.perf_counter()
         self.last_agents = 0 if result is None else result.model_agents
+        self.last_short = 0 if result is None else result.short_history_agents
         self.last_cheap = 0 if result is None else result.cheap_agents
         self.last_reused = 0 if result is None else result.reused_agents
         if result is not None:
@@ -471,7 +475,7 @@ class _Predictor:
         if not isinstance(fc, RoutedForecaster):
             return {"short_history_below_steps": "0 (off)"}
         return {"short_history_below_steps": str(fc.below_steps),
-                "short_history_agents_last_cycle": str(fc.last_short),
+                "short_history_agents_last_cycle": str(self.last_short),
                 "short_history_forecasts": str(fc.short_total)}
 
 
