@@ -202,3 +202,17 @@ def test_compare_pairs_two_per_scene_files(synthetic: Path, tiny_model: Path, tm
     assert "mlp_lanes" in capsys.readouterr().err
     assert cli.main(["compare", str(tmp_path / "none.csv"), str(per_scene)]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_compare_into_a_closed_pipe_is_quiet() -> None:
+    """``eqdrive compare ... | head``: the reader may leave first (here it never reads: the
+    command's imports take far longer than ``true``); no BrokenPipeError traceback."""
+    import subprocess
+    import sys
+
+    stored = Path(__file__).resolve().parents[1] / "models" / "cv" / "shipped_recipe.scenes.csv.gz"
+    code = (f"import sys; from eqdrive_ros import cli; sys.exit(cli.main(['compare', '{stored}#model', "
+            f"'{stored}#mlp_lanes']))")
+    proc = subprocess.run(f"'{sys.executable}' -c \"{code}\" | true", shell=True, capture_output=True,
+                          text=True, timeout=120)
+    assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr, proc.stderr
