@@ -81,6 +81,17 @@ def position(track: tuple[np.ndarray, np.ndarray, float, float], t_s: float) -> 
     return float(np.interp(at, s, xy[:, 0])), float(np.interp(at, s, xy[:, 1]))
 
 
+def track_id(agent: int, step: int, agents: int, churn: float) -> str:
+    """The tracker's id of ``agent`` at ``step``. With ``churn`` > 0 each agent gets a new id
+    ``churn`` times a second (staggered over the agents), as a tracker that loses and
+    re-acquires cars, or cars entering the scene: every new id starts with a short history."""
+    if churn <= 0:
+        return f"agent_{agent}"
+    period = max(int(round(10.0 / churn)), 1)  # steps between two renewals of one agent
+    generation = (step + agent * period // max(agents, 1)) // period
+    return f"agent_{agent}_{generation}"
+
+
 def run_tracker(args: argparse.Namespace) -> int:
     import rclpy
     from nav_msgs.msg import Odometry
@@ -121,7 +132,7 @@ def run_tracker(args: argparse.Namespace) -> int:
             msg = Odometry()  # one message object per agent per step, as trackers do
             msg.header.frame_id = "map"
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, NS)
-            msg.child_frame_id = f"agent_{a}"
+            msg.child_frame_id = track_id(a, k, args.agents, args.churn)
             msg.pose.pose.position.x, msg.pose.pose.position.y = position(track, k * 0.1)
             msg.pose.pose.orientation.w = 1.0
             pub.publish(msg)
@@ -372,7 +383,8 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
     planner = subprocess.Popen([sys.executable, str(BENCH), "planner", "--mode", mode, "--out", str(planner_out)])
     total = args.warmup + args.seconds
     tracker = subprocess.Popen([sys.executable, str(BENCH), "tracker", "--agents", str(agents), "--seconds",
-                                str(total + 0.5), "--seed", str(args.seed)], stdout=subprocess.PIPE, text=True)
+                                str(total + 0.5), "--seed", str(args.seed), "--churn", str(args.churn)],
+                               stdout=subprocess.PIPE, text=True)
     try:
         line = tracker.stdout.readline()
         if not line.startswith("START"):
@@ -411,6 +423,9 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
     measured = [c for key, c in data["cycles"].items() if lo <= int(key) < hi and c["agents"] >= 0]
     forecasts = " / ".join(f"{kind} {np.mean([c.get(kind, 0) for c in measured]):.0f}" for kind in KINDS
                            if measured and any(c.get(kind, 0) for c in measured))
+    short = [int(d["short_history_agents_last_cycle"]) for d in diags if "short_history_agents_last_cycle" in d]
+    if short and any(short):  # of the model's agents: by the short-history model (history_routing.py)
+        forecasts += f" (short-history {np.mean(short):.0f})"
     return Row(variant, mode, agents, complete / args.seconds, float(np.percentile(lat, 50)),
                float(np.percentile(lat, 99)), float(np.mean(lost)) if lost else 0.0, missing, len(data["cycles"]),
                skipped, truncated, share[0], share[1], share[2], late, timings,
@@ -431,7 +446,7 @@ def run_bench(args: argparse.Namespace) -> int:
             variants.insert(0, "baseline")
         print(f"model {args.model}; max_agents {args.max_agents}; {args.warmup:g} s warm-up, {args.seconds:g} s "
               f"measured per row; baseline = node at {args.baseline_rev}; node parameters {args.param or 'defaults'}; "
-              f"{args.load} busy processes beside")
+              f"{args.load} busy processes beside; tracker churn {args.churn:g} new ids per agent per s")
         rows = []
         for agents in args.agents:
             for mode in args.modes:
@@ -476,6 +491,7 @@ def main(argv: list[str] | None = None) -> int:
         t.add_argument("--agents", type=int, required=True)
         t.add_argument("--seconds", type=float, required=True)
         t.add_argument("--seed", type=int, default=0)
+        t.add_argument("--churn", type=float, default=0.0)
         return run_tracker(t.parse_args(argv[1:]))
     if argv[:1] == ["burst-reader"]:
         return run_burst_reader(argparse.Namespace())
@@ -505,6 +521,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", type=int, default=0,
                     help="also run this many busy processes (other software wanting a core each)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--churn", type=float, default=0.0, metavar="PER_S",
+                    help="new tracker ids per agent per second (0 = every agent keeps its id): 0.1 gives ~20 %% "
+                         "of the tracks a short history at any time, about what the Argoverse scenes have")
     ap.add_argument("--json", help="also write the rows here")
     return run_bench(ap.parse_args(argv))
 

@@ -64,7 +64,9 @@ def main() -> None:
     short = int((observed_steps(batch) < routed.below_steps).sum())
     print(f"{len(batch)} agents of real Argoverse 1 scenes, {short} ({short / len(batch):.0%}) with fewer than "
           f"{routed.below_steps} observed steps; backend {args.backend}, 1 thread")
-    runs = {"shipped model alone": routed.main.predict, "routed (main + short-history)": routed.predict}
+    parallel = RoutedForecaster(routed.main, routed.short, routed.below_steps, parallel=True)
+    runs = {"shipped model alone": routed.main.predict, "routed (main + short-history)": routed.predict,
+            "routed, short rows on a 2nd thread": parallel.predict}
     for fn in runs.values():  # warm up both sessions
         for _ in range(3):
             fn(batch)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import filecmp
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +54,7 @@ class RoutedForecaster:
     Forecaster for the node (``model`` and ``backend_name`` are the main model's)."""
 
     def __init__(self, main: Forecaster, short: Forecaster, below_steps: int, short_path: Path | None = None,
-                 hint: str = NODE_HINT) -> None:
+                 hint: str = NODE_HINT, parallel: bool = False) -> None:
         t_in = main.model.cfg.t_in
         if not 1 <= below_steps <= t_in:
             raise UsageError(f"short_history_below_steps must be in 1..{t_in} (the model's history) or 0 = off; "
@@ -65,6 +66,21 @@ class RoutedForecaster:
         self.short_path = short_path  # where ``short`` came from (for logs)
         self.last_short = 0  # rows the short-history model answered in the last predict
         self.short_total = 0
+        # parallel: the short-history rows run on a second thread beside the main rows (ONNX
+        # Runtime releases the GIL), so a cycle waits for the longer of the two, not their sum
+        self.parallel = parallel
+        self._executor: ThreadPoolExecutor | None = None
+
+    def _pool(self) -> ThreadPoolExecutor:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="short-history")
+        return self._executor
+
+    def close(self) -> None:
+        """Stop the helper thread (parallel mode); predict starts it again when needed."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
 
     def reset_counts(self) -> None:
         """Forget what the warm-up routed: the counts describe live cycles."""
@@ -89,8 +105,10 @@ class RoutedForecaster:
         if count == len(batch):
             return self.short.predict(batch)
         rows_short, rows_main = np.flatnonzero(is_short), np.flatnonzero(~is_short)
+        short_batch = batch.select(rows_short)
+        pending = self._pool().submit(self.short.predict, short_batch) if self.parallel else None
         fc_main = self.main.predict(batch.select(rows_main))
-        fc_short = self.short.predict(batch.select(rows_short))
+        fc_short = pending.result() if pending is not None else self.short.predict(short_batch)
         traj = np.empty((len(batch),) + fc_main.traj_centred.shape[1:], dtype=fc_main.traj_centred.dtype)
         probs = np.empty((len(batch),) + fc_main.probs.shape[1:], dtype=fc_main.probs.dtype)
         traj[rows_main], traj[rows_short] = fc_main.traj_centred, fc_short.traj_centred
@@ -127,7 +145,7 @@ def forecaster_from_params(values: dict[str, Any], model: Path | None = None) ->
     except CheckpointError as exc:
         raise CheckpointError(f"cannot load the short-history model ({exc}); fix short_history_model_path, or set "
                               "short_history_below_steps: 0 to forecast every agent with model_path") from None
-    return RoutedForecaster(main, short, below, short_path), main_path
+    return RoutedForecaster(main, short, below, short_path, parallel=bool(values["short_history_parallel"])), main_path
 
 
 def _same_content(a: Path, b: Path) -> bool:

@@ -78,6 +78,22 @@ def test_each_agent_gets_the_model_for_its_history_in_batch_order() -> None:
     assert result.short_history_agents == 3
 
 
+def test_parallel_routing_answers_the_same() -> None:
+    """short_history_parallel: the short rows on a helper thread; the same forecasts."""
+    main, short = Forecaster(_model(0)), Forecaster(_model(1))
+    serial = RoutedForecaster(main, short, below_steps=20)
+    parallel = RoutedForecaster(main, short, below_steps=20, parallel=True)
+    batch = _batch(PredictorCore(serial, CoreConfig(max_agents=16)), full=3, short=4)
+    a, b = serial.predict(batch), parallel.predict(batch)
+    assert parallel.last_short == 4 and parallel._executor is not None
+    np.testing.assert_allclose(b.traj_centred, a.traj_centred, atol=1e-5)
+    np.testing.assert_allclose(b.probs, a.probs, atol=1e-6)
+    parallel.close()
+    assert parallel._executor is None
+    np.testing.assert_allclose(parallel.predict(batch).traj_centred, a.traj_centred, atol=1e-5)  # restarts
+    parallel.close()
+
+
 def test_the_threshold_decides_and_one_model_alone_takes_one_call() -> None:
     main, short = Counting(_model(0)), Counting(_model(1))
     core = PredictorCore(RoutedForecaster(main, short, below_steps=5), CoreConfig(max_agents=16))
@@ -152,7 +168,7 @@ def test_the_shipped_models_pair_by_default() -> None:
     assert default_short_history_model_path().is_file(), "models/eqdrive_av1_short.pt is shipped"
     fc, path = forecaster_from_params({**defaults(), "backend": "torch"})
     assert path == default_model_path()
-    assert isinstance(fc, RoutedForecaster) and fc.below_steps == fc.model.cfg.t_in == 20
+    assert isinstance(fc, RoutedForecaster) and fc.below_steps == fc.model.cfg.t_in == 20 and fc.parallel
     main_cfg, short_cfg = fc.main.model.cfg, fc.short.model.cfg
     # the short-history model answers with the shipped model's selection settings
     for key in ("goal_select_r", "goal_cover_m", "goal_select_temperature", "goal_select_refine",

@@ -25,6 +25,8 @@ PARAMS = (
           "the last history_steps) are forecast by the short-history model, the others by model_path; 0 = off. "
           "Default: every track without a full history (out of fold on Argoverse 1 tracks with a short past: "
           "minFDE -25 %, MR -34 %; model card); at most history_steps", 0, 200),
+    Param("short_history_parallel", True, "run the short-history agents on a second thread beside the others "
+          "(ONNX Runtime releases the GIL): a cycle waits for the longer of the two forwards, not their sum"),
     Param("short_history_model_path", "", "checkpoint for the short-history agents; empty = the shipped "
           "share/eqdrive_ros/models/eqdrive_av1_short.pt, used only when model_path is the shipped model"),
     Param("frame_id", "map", "the fixed frame: inputs in any other frame are dropped, outputs use it"),
