@@ -77,10 +77,12 @@ class RoutedForecaster:
         return self._executor
 
     def close(self) -> None:
-        """Stop the helper thread (parallel mode); predict starts it again when needed."""
+        """Stop the helper threads (parallel mode, the models' splits); predict starts them again."""
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None
+        self.main.close()
+        self.short.close()
 
     def reset_counts(self) -> None:
         """Forget what the warm-up routed: the counts describe live cycles."""
@@ -124,7 +126,8 @@ def forecaster_from_params(values: dict[str, Any], model: Path | None = None) ->
     main model). Returns it and the main model's path. CheckpointError / UsageError."""
     main_path = model or (Path(values["model_path"]) if values["model_path"] else default_model_path())
     threads = max(int(values["torch_threads"]), 1)
-    main = Forecaster.from_checkpoint(main_path, backend=values["backend"], threads=threads)
+    split = int(values["model_split"])
+    main = Forecaster.from_checkpoint(main_path, backend=values["backend"], threads=threads, split=split)
     below = int(values["short_history_below_steps"])
     if below == OFF:
         return main, main_path

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,6 +13,8 @@ from eqdrive_ros.core.scene_builder import SceneBatch, SceneConfig
 from eqdrive_ros.model.checkpoint import load_checkpoint
 from eqdrive_ros.model.config import INFERENCE_KEYS, EqDriveConfig
 from eqdrive_ros.model.eqdrive import EqDrive, EqDriveOutput
+
+MIN_SPLIT_ROWS = 16  # Forecaster.split: a part smaller than this is not worth a thread
 
 
 def scene_config_for(cfg: EqDriveConfig, **overrides: float) -> SceneConfig:
@@ -104,18 +107,24 @@ class Forecaster:
     for the goal selection); either predicts the focal slot only. A model that is not an
     EqDrive (an ensemble) runs its full forward in torch."""
 
-    def __init__(self, model: torch.nn.Module, max_batch: int = 256, backend: str = "torch", threads: int = 1):
+    def __init__(self, model: torch.nn.Module, max_batch: int = 256, backend: str = "torch", threads: int = 1,
+                 split: int = 1):
         from eqdrive_ros.backends import make_backend
 
         self.model = model.eval()
         self.max_batch = max_batch
         self.threads = threads
         self.backend = make_backend(backend, model, threads) if isinstance(model, EqDrive) else None
+        # split > 1: a batch of at least split * MIN_SPLIT_ROWS rows runs as ``split`` parts on
+        # as many threads (ONNX Runtime releases the GIL: the parts run at once)
+        self.split = max(int(split), 1)
+        self._executor: ThreadPoolExecutor | None = None
 
     @classmethod
-    def from_checkpoint(cls, path: Path, max_batch: int = 256, backend: str = "torch", threads: int = 1) -> "Forecaster":
+    def from_checkpoint(cls, path: Path, max_batch: int = 256, backend: str = "torch", threads: int = 1,
+                        split: int = 1) -> "Forecaster":
         model, _ = load_checkpoint(path)
-        return cls(model, max_batch, backend, threads)
+        return cls(model, max_batch, backend, threads, split)
 
     @property
     def backend_name(self) -> str:
@@ -139,8 +148,25 @@ class Forecaster:
         out = run_model(self.model, inputs)
         return out.traj[:, 0], out.probs
 
-    @torch.inference_mode()
     def predict(self, batch: SceneBatch) -> Forecast:
+        if self.split == 1 or len(batch) < self.split * MIN_SPLIT_ROWS:
+            return self._predict(batch)
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=self.split - 1, thread_name_prefix="forecast-split")
+        parts = [batch.select(rows) for rows in np.array_split(np.arange(len(batch)), self.split)]
+        pending = [self._executor.submit(self._predict, part) for part in parts[1:]]
+        done = [self._predict(parts[0])] + [p.result() for p in pending]
+        return Forecast(list(batch.focal_ids), batch.origin, np.concatenate([f.traj_centred for f in done]),
+                        np.concatenate([f.probs for f in done]))
+
+    def close(self) -> None:
+        """Stop the split's helper threads (predict starts them again when needed)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    @torch.inference_mode()
+    def _predict(self, batch: SceneBatch) -> Forecast:
         trajs, probs = [], []
         device = next(self.model.parameters()).device
         for start in range(0, len(batch), self.max_batch):

@@ -94,6 +94,24 @@ def test_parallel_routing_answers_the_same() -> None:
     parallel.close()
 
 
+def test_a_split_forward_answers_the_same() -> None:
+    """model_split: a batch as parts on threads; the same forecasts, in the batch's order."""
+    from eqdrive_ros.inference import MIN_SPLIT_ROWS
+
+    model = _model(0)
+    whole, split = Forecaster(model), Forecaster(model, split=3)
+    core = PredictorCore(whole, CoreConfig(max_agents=64))
+    batch = _batch(core, full=3 * MIN_SPLIT_ROWS + 2, short=0)
+    a, b = whole.predict(batch), split.predict(batch)
+    assert split._executor is not None and b.focal_ids == batch.focal_ids
+    np.testing.assert_allclose(b.traj_centred, a.traj_centred, atol=1e-4)
+    np.testing.assert_allclose(b.probs, a.probs, atol=1e-5)
+    split.close()
+    small = batch.select(np.arange(MIN_SPLIT_ROWS))  # too small to split: one call, no thread
+    split.predict(small)
+    assert split._executor is None
+
+
 def test_the_threshold_decides_and_one_model_alone_takes_one_call() -> None:
     main, short = Counting(_model(0)), Counting(_model(1))
     core = PredictorCore(RoutedForecaster(main, short, below_steps=5), CoreConfig(max_agents=16))

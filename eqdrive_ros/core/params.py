@@ -25,6 +25,10 @@ PARAMS = (
           "the last history_steps) are forecast by the short-history model, the others by model_path; 0 = off. "
           "Default: every track without a full history (out of fold on Argoverse 1 tracks with a short past: "
           "minFDE -25 %, MR -34 %; model card); at most history_steps", 0, 200),
+    Param("model_split", 2, "the main model's agents run as this many parts on as many threads at once (ONNX "
+          "Runtime releases the GIL; parts of at least 16 agents; 1 = one forward). Default 2: at 128 agents "
+          "beside a tracker and a planner on 2 cores, model time 64-65 -> 46-51 ms, latency p99 188-232 -> "
+          "153-163 ms (bench/bench_e2e.py)", 1, 8),
     Param("short_history_parallel", True, "run the short-history agents on a second thread beside the others "
           "(ONNX Runtime releases the GIL): a cycle waits for the longer of the two forwards, not their sum"),
     Param("short_history_model_path", "", "checkpoint for the short-history agents; empty = the shipped "

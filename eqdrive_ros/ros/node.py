@@ -238,8 +238,8 @@ class _Predictor:
         owned, self._owned = self._owned, []
         for destroy, entity in reversed(owned):
             destroy(entity)
-        if self.core is not None and isinstance(self.core.forecaster, RoutedForecaster):
-            self.core.forecaster.close()  # its helper thread (short_history_parallel)
+        if self.core is not None:
+            self.core.forecaster.close()  # helper threads (short_history_parallel, model_split)
         self.core = None
 
     def destroy_node(self) -> None:
