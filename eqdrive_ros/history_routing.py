@@ -21,20 +21,19 @@ import numpy as np
 
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.errors import CheckpointError, UsageError
-from eqdrive_ros.inference import Forecast, Forecaster, scene_config_for
+from eqdrive_ros.inference import Forecast, Forecaster, merge_forecasts, scene_config_for
 from eqdrive_ros.resources import default_model_path, default_short_history_model_path
 
 LOG = logging.getLogger(__name__)
 
 OFF = 0  # short_history_below_steps: every agent by the main model
+NODE_HINT = "give a short-history model trained with the main model's config, or set short_history_below_steps: 0"
 
 
 def observed_steps(batch: SceneBatch) -> np.ndarray:
     """[B] int: observed past steps of each row's focal agent (slot 0)."""
     return batch.agent_mask[:, 0, :].sum(axis=1)
 
-
-NODE_HINT = "give a short-history model trained with the main model's config, or set short_history_below_steps: 0"
 
 
 def check_compatible(main: Forecaster, short: Forecaster, hint: str = NODE_HINT) -> None:
@@ -111,11 +110,7 @@ class RoutedForecaster:
         pending = self._pool().submit(self.short.predict, short_batch) if self.parallel else None
         fc_main = self.main.predict(batch.select(rows_main))
         fc_short = pending.result() if pending is not None else self.short.predict(short_batch)
-        traj = np.empty((len(batch),) + fc_main.traj_centred.shape[1:], dtype=fc_main.traj_centred.dtype)
-        probs = np.empty((len(batch),) + fc_main.probs.shape[1:], dtype=fc_main.probs.dtype)
-        traj[rows_main], traj[rows_short] = fc_main.traj_centred, fc_short.traj_centred
-        probs[rows_main], probs[rows_short] = fc_main.probs, fc_short.probs
-        return Forecast(list(batch.focal_ids), batch.origin, traj, probs)
+        return merge_forecasts(batch, [rows_main, rows_short], [fc_main, fc_short])
 
 
 def forecaster_from_params(values: dict[str, Any], model: Path | None = None) -> tuple[Forecaster | RoutedForecaster, Path]:

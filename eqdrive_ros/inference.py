@@ -80,6 +80,17 @@ class Forecast:
         return self.traj_centred.astype(np.float64) + self.origin[:, None, None, :]
 
 
+def merge_forecasts(batch: SceneBatch, rows: list[np.ndarray], parts: list[Forecast]) -> Forecast:
+    """One Forecast for ``batch`` from the forecasts of its row subsets (``rows[i]`` answered
+    by ``parts[i]``; together every row once), in the batch's row order."""
+    first = parts[0]
+    traj = np.empty((len(batch),) + first.traj_centred.shape[1:], dtype=first.traj_centred.dtype)
+    probs = np.empty((len(batch),) + first.probs.shape[1:], dtype=first.probs.dtype)
+    for r, fc in zip(rows, parts):
+        traj[r], probs[r] = fc.traj_centred, fc.probs
+    return Forecast(list(batch.focal_ids), batch.origin, traj, probs)
+
+
 def apply_inference_settings(model: torch.nn.Module, overrides: dict[str, object]) -> EqDriveConfig:
     """Change inference-only config fields of ``model`` and of every submodule holding its
     config (validated; ``ValueError`` for other keys or bad values). Returns the new config."""
@@ -153,11 +164,10 @@ class Forecaster:
             return self._predict(batch)
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=self.split - 1, thread_name_prefix="forecast-split")
-        parts = [batch.select(rows) for rows in np.array_split(np.arange(len(batch)), self.split)]
-        pending = [self._executor.submit(self._predict, part) for part in parts[1:]]
-        done = [self._predict(parts[0])] + [p.result() for p in pending]
-        return Forecast(list(batch.focal_ids), batch.origin, np.concatenate([f.traj_centred for f in done]),
-                        np.concatenate([f.probs for f in done]))
+        rows = np.array_split(np.arange(len(batch)), self.split)
+        pending = [self._executor.submit(self._predict, batch.select(r)) for r in rows[1:]]
+        done = [self._predict(batch.select(rows[0]))] + [p.result() for p in pending]
+        return merge_forecasts(batch, rows, done)
 
     def close(self) -> None:
         """Stop the split's helper threads (predict starts them again when needed)."""
