@@ -35,7 +35,6 @@ def observed_steps(batch: SceneBatch) -> np.ndarray:
     return batch.agent_mask[:, 0, :].sum(axis=1)
 
 
-
 def check_compatible(main: Forecaster, short: Forecaster, hint: str = NODE_HINT) -> None:
     """Both models must read the same scenes and answer the same modes and horizon
     (UsageError naming what differs, then ``hint``)."""
