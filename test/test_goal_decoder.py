@@ -321,3 +321,83 @@ def test_reach_pruning_scores_only_reachable_proposals() -> None:
     model.train()
     out = model(*scene, focal_future=scene[0][:, 0, -30:])  # training: no pruning
     assert torch.isfinite(out.goal.logits).sum() == torch.isfinite(ref_logits).sum()
+
+
+def test_lane_midpoints_halve_the_spacing_and_keep_the_mass() -> None:
+    """lane_midpoints: one point halfway between each pair of neighbouring lane proposals
+    (refined positions and anchors averaged, the mean probability), valid only where both
+    are, and the lanes' total probability as before up to the ends of each candidate."""
+    from eqdrive_ros.model.goal_decoder import lane_midpoints
+
+    g = torch.Generator().manual_seed(4)
+    B, L, P = 3, 2, 5
+    logits = torch.randn(B, L, P, generator=g, dtype=torch.float64)
+    valid = torch.ones(B, L, P, dtype=torch.bool)
+    valid[0, 1] = False  # an invalid candidate
+    valid[1, 0, 3:] = False  # beyond reach
+    logits = logits.masked_fill(~valid, float("-inf"))
+    pos = torch.randn(B, L, P, 2, generator=g, dtype=torch.float64)
+    anchor = torch.randn(B, L, P, 2, generator=g, dtype=torch.float64)
+    lg, ps, an, va = lane_midpoints(logits, pos, anchor, valid)
+    n = L * P
+    assert lg.shape == (B, L * (2 * P - 1)) and ps.shape == an.shape == (B, L * (2 * P - 1), 2)
+    # the original proposals first, in order, each at half its probability
+    assert torch.allclose(lg[:, :n].exp(), logits.reshape(B, n).exp() / 2)
+    assert torch.equal(ps[:, :n], pos.reshape(B, n, 2)) and torch.equal(va[:, :n], valid.reshape(B, n))
+    mid_p, mid_v = lg[:, n:].view(B, L, P - 1).exp(), va[:, n:].view(B, L, P - 1)
+    expect = (logits[..., 1:].exp() + logits[..., :-1].exp()) / 4  # the mean, halved
+    both = valid[..., 1:] & valid[..., :-1]
+    assert torch.equal(mid_v, both) and torch.isneginf(lg[:, n:].view(B, L, P - 1)[~both]).all()
+    assert torch.allclose(mid_p[both], expect[both])
+    assert torch.allclose(ps[:, n:].view(B, L, P - 1, 2), (pos[..., 1:, :] + pos[..., :-1, :]) / 2)
+    assert torch.allclose(an[:, n:].view(B, L, P - 1, 2), (anchor[..., 1:, :] + anchor[..., :-1, :]) / 2)
+    # total lane mass: the interior points' mass is kept exactly, each end keeps half of its own
+    p = logits.exp() * valid
+    total = lg.exp().nan_to_num(0.0).sum(-1)
+    assert torch.allclose(total[2], p[2].sum() - (p[2, :, 0] + p[2, :, -1]).sum() / 4)
+
+
+def test_midpoints_are_inference_only_and_reach_the_modes() -> None:
+    """goal_select_midpoints: the selection sees 2P - 1 points per candidate at inference
+    (the grid untouched), training keeps the trained proposals; the modes end at points the
+    selection saw, and their probabilities still sum to 1."""
+    from eqdrive_ros.inference import apply_inference_settings
+
+    model = make_model(torch.float64, goal_decoder=True)
+    with torch.no_grad():  # no completion residual: the Bezier ends at the refined goal
+        model.goal_decoder.complete[-1].weight.zero_()
+        model.goal_decoder.complete[-1].bias.zero_()
+    agents, mask, lanes, lane_mask = random_scene(seed=21)
+    with torch.no_grad():
+        before = model(agents, mask, lanes, lane_mask).goal
+        apply_inference_settings(model, {"goal_select_midpoints": True})
+        out = model(agents, mask, lanes, lane_mask)
+    G = model.goal_decoder.grid.shape[0]
+    P = model.goal_decoder.lane_index.numel()
+    L = (before.logits.shape[1] - G) // P
+    goal = out.goal
+    assert goal.logits.shape[1] == L * (2 * P - 1) + G
+    assert torch.equal(goal.logits[:, -G:], before.logits[:, -G:])
+    ends = (out.traj[:, 0, :, -1] - agents[:, :1, -1]).norm(dim=-1)  # [B, H] metres from the agent
+    radius = goal.pos.norm(dim=-1) * model.cfg.scale  # [B, N']
+    gap = (ends[..., None] - radius[:, None]).abs()  # [B, H, N']
+    assert gap.amin(-1).max().item() < 1e-9, "every mode ends at a point the selection saw"
+    assert torch.allclose(out.probs.sum(-1), torch.ones(out.probs.shape[0], dtype=out.probs.dtype))
+    model.train()
+    trained = model(agents, mask, lanes, lane_mask, focal_future=agents[:, 0, -30:])
+    assert trained.goal.logits.shape == before.logits.shape
+
+
+def test_a_midpoint_can_cover_two_proposals_neither_covers() -> None:
+    """Two equally likely proposals 2 m apart and a 1 m disc: each covers only itself (and
+    the midpoint), the midpoint covers all three, so the selection takes it."""
+    from eqdrive_ros.model.goal_decoder import lane_midpoints
+
+    logits = torch.log(torch.tensor([[[0.5, 0.5]]], dtype=torch.float64))  # [1, 1, 2]
+    pos = torch.tensor([[[[0.0, 0.0], [2.0, 0.0]]]], dtype=torch.float64)
+    lg, ps, _, va = lane_midpoints(logits, pos, pos, torch.ones(1, 1, 2, dtype=torch.bool))
+    prob = torch.softmax(lg.masked_fill(~va, float("-inf")), dim=-1)
+    idx, mass = select_goals(prob, ps, num=1, pool=8, radius=1.0)
+    assert ps[0, idx[0, 0]].tolist() == pytest.approx([1.0, 0.0]) and mass[0, 0].item() == pytest.approx(1.0)
+    idx, mass = select_goals(torch.softmax(logits.view(1, 2), -1), pos.view(1, 2, 2), num=1, pool=8, radius=1.0)
+    assert mass[0, 0].item() == pytest.approx(0.5)

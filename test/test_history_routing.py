@@ -189,6 +189,7 @@ def test_the_shipped_models_pair_by_default() -> None:
     assert isinstance(fc, RoutedForecaster) and fc.below_steps == fc.model.cfg.t_in == 20 and fc.parallel
     main_cfg, short_cfg = fc.main.model.cfg, fc.short.model.cfg
     # the short-history model answers with the shipped model's selection settings
-    for key in ("goal_select_r", "goal_cover_m", "goal_select_temperature", "goal_select_refine",
-                "goal_select_moves", "goal_reach_m", "goal_reach_speed_factor", "goal_max_candidates"):
+    from eqdrive_ros.model.config import INFERENCE_KEYS
+
+    for key in INFERENCE_KEYS:
         assert getattr(short_cfg, key) == getattr(main_cfg, key), key

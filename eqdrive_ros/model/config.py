@@ -17,7 +17,7 @@ from typing import Any, Mapping
 # scored with other values (eqdrive-eval --set, the node's model parameters).
 INFERENCE_KEYS = ("goal_select_r", "goal_cover_m", "goal_select_refine", "goal_select_temperature",
                   "goal_select_pool", "goal_select_moves", "goal_select_miss_cost_m", "goal_max_candidates",
-                  "goal_reach_m", "goal_reach_speed_factor", "goal_select_blur_m")
+                  "goal_reach_m", "goal_reach_speed_factor", "goal_select_blur_m", "goal_select_midpoints")
 
 
 @dataclass(frozen=True)
@@ -123,6 +123,9 @@ class EqDriveConfig:
     # inference only, > 0: the selection sees the pool's heatmap smoothed in space, each
     # proposal's mass spread over its pool neighbours by a Gaussian of this width (metres)
     goal_select_blur_m: float = 0.0
+    # inference only: the selection also sees the midpoints between neighbouring lane proposals
+    # (goal_decoder.lane_midpoints: goals 1 m apart along a lane instead of goal_lane_stride 2 m)
+    goal_select_midpoints: bool = False
     goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
     # choice: each proposal also sees the neighbours (goal_decoder.py): its distance to the
     # nearest neighbour now and to the nearest neighbour's constant-velocity 3 s endpoint,

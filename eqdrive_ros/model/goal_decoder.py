@@ -20,7 +20,9 @@ proposals, N = L * P + G proposals, H modes, T = T_out steps, E = goal_hidden.
    the scene context [G in F; h; m; pooled pairs] go
    through one MLP (the first layer split by input, so the context is embedded once per
    scene) -> a score and an offset [B, N, 3]: refined proposal = proposal + offset;
-3. selection (no gradient): among the ``goal_select_pool`` most likely proposals, H times
+3. selection (no gradient): with ``goal_select_midpoints`` (inference) the lane proposals
+   first gain the midpoints between neighbours (:func:`lane_midpoints`: 1 m apart instead
+   of 2 m, no extra scoring); among the ``goal_select_pool`` most likely proposals, H times
    the one whose ``goal_cover_m`` disc holds the most remaining probability (greedy
    coverage: the miss rate rewards covering, not the mode); at inference then
    ``goal_select_refine`` rounds that move each choice in turn to where the expected cost
@@ -35,6 +37,7 @@ proposals, N = L * P + G proposals, H modes, T = T_out steps, E = goal_hidden.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -88,6 +91,32 @@ def selection_cost(dist: Tensor, radius: float, r: float) -> Tensor:
     rate (r = 1), in units of the miss radius so that r alone sets the trade-off."""
     miss = (dist > radius).to(dist.dtype)
     return dist * ((1.0 - r) / radius) + miss * r if r < 1.0 else miss
+
+
+def lane_midpoints(logits: Tensor, pos: Tensor, anchor: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The lane heatmap at twice its resolution along each candidate (inference only,
+    ``goal_select_midpoints``): logits [B, L, P], refined pos and anchor [B, L, P, 2], valid
+    [B, L, P] -> the same with the L (P - 1) midpoints appended, flat: [B, L (2P - 1)] and
+    [B, L (2P - 1), 2]. A midpoint lies halfway between two neighbouring proposals (their
+    refined positions averaged) with the mean of their probabilities, valid where both are;
+    then every lane logit drops by log 2, so the lanes hold about the mass they were
+    trained to hold against the grid (only the selection sees finer positions)."""
+    B = logits.shape[0]
+    mid_valid = valid[..., 1:] & valid[..., :-1]  # [B, L, P - 1]
+    a = torch.where(mid_valid, logits[..., :-1], 0.0)  # finite where used (no -inf - -inf)
+    b = torch.where(mid_valid, logits[..., 1:], 0.0)
+    top = torch.maximum(a, b)
+    mean = top + torch.log(0.5 * (torch.exp(a - top) + torch.exp(b - top)))  # log((e^a + e^b) / 2)
+    mid_logits = torch.where(mid_valid, mean, float("-inf"))
+    half = math.log(2.0)
+
+    def join(x: Tensor, mid: Tensor) -> Tensor:
+        return torch.cat([x.reshape((B, -1) + x.shape[3:]), mid.reshape((B, -1) + mid.shape[3:])], dim=1)
+
+    return (join(logits, mid_logits) - half,
+            join(pos, 0.5 * (pos[..., :-1, :] + pos[..., 1:, :])),
+            join(anchor, 0.5 * (anchor[..., :-1, :] + anchor[..., 1:, :])),
+            join(valid, mid_valid))
 
 
 def stable_descending_order(x: Tensor) -> Tensor:
@@ -359,4 +388,10 @@ class GoalDecoder(nn.Module):
                            lane_valid.new_ones(B, G)], dim=1)  # [B, N]
         if reached is not None:
             valid = valid & reached
+        if not self.training and cfg.goal_select_midpoints and P > 1:
+            n = L * P
+            lane = lane_midpoints(logits[:, :n].view(B, L, P), refined[:, :n].view(B, L, P, 2),
+                                  pos[:, :n].view(B, L, P, 2), valid[:, :n].view(B, L, P))
+            logits, refined, pos, valid = (torch.cat([x, t[:, n:]], dim=1)
+                                           for x, t in zip(lane, (logits, refined, pos, valid)))
         return GoalOutput(logits=logits, anchor=pos, pos=refined, valid=valid, ctx=ctx, vel=vel)
