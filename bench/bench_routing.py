@@ -66,7 +66,7 @@ def main() -> None:
           f"{routed.below_steps} observed steps; backend {args.backend}, 1 thread")
     parallel = RoutedForecaster(routed.main, routed.short, routed.below_steps, parallel=True)
     runs = {"shipped model alone": routed.main.predict, "routed (main + short-history)": routed.predict,
-            "routed, short rows on a 2nd thread": parallel.predict}
+            "routed, balanced over 2 threads": parallel.predict}
     for fn in runs.values():  # warm up both sessions
         for _ in range(3):
             fn(batch)

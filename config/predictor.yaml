@@ -8,7 +8,7 @@
     model_path: ""               # "" = the shipped share/eqdrive_ros/models/eqdrive_av1.pt
     short_history_below_steps: 20  # agents seen at fewer past steps: the short-history model (0 = off) [0, 200]
     short_history_model_path: ""   # "" = the shipped models/eqdrive_av1_short.pt (only beside the shipped model_path)
-    short_history_parallel: true   # the short-history agents on a second thread beside the others
+    short_history_parallel: true   # both models' rows at once, balanced over max(model_split, 2) threads
     model_split: 2               # the main model's agents as N parts on N threads at once (1 = one forward) [1, 8]
     frame_id: map                # the fixed frame; inputs in any other frame are dropped
     rate_hz: 10.0                # prediction cycles per second [0.1, 50]

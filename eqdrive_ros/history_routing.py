@@ -64,14 +64,17 @@ class RoutedForecaster:
         self.short_path = short_path  # where ``short`` came from (for logs)
         self.last_short = 0  # rows the short-history model answered in the last predict
         self.short_total = 0
-        # parallel: the short-history rows run on a second thread beside the main rows (ONNX
-        # Runtime releases the GIL), so a cycle waits for the longer of the two, not their sum
+        # parallel: the rows run on max(main.split, 2) threads at once (ONNX Runtime releases
+        # the GIL), the short-history rows and as many main rows as balance the load on this
+        # thread, the other main rows in equal parts on the helpers: never more calls at once
+        # than the main model's split alone would make (more would only contend for the cores)
         self.parallel = parallel
+        self.workers = max(main.split, 2)
         self._executor: ThreadPoolExecutor | None = None
 
     def _pool(self) -> ThreadPoolExecutor:
         if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="short-history")
+            self._executor = ThreadPoolExecutor(max_workers=self.workers - 1, thread_name_prefix="routed-forecast")
         return self._executor
 
     def close(self) -> None:
@@ -105,11 +108,18 @@ class RoutedForecaster:
         if count == len(batch):
             return self.short.predict(batch)
         rows_short, rows_main = np.flatnonzero(is_short), np.flatnonzero(~is_short)
-        short_batch = batch.select(rows_short)
-        pending = self._pool().submit(self.short.predict, short_batch) if self.parallel else None
-        fc_main = self.main.predict(batch.select(rows_main))
-        fc_short = pending.result() if pending is not None else self.short.predict(short_batch)
-        return merge_forecasts(batch, [rows_main, rows_short], [fc_main, fc_short])
+        if not self.parallel:
+            parts = [self.main.predict(batch.select(rows_main)), self.short.predict(batch.select(rows_short))]
+            return merge_forecasts(batch, [rows_main, rows_short], parts)
+        share = -(-len(batch) // self.workers)  # rows per thread (the two models cost about alike per row)
+        lead = max(share - count, 0)  # main rows that follow the short rows on this thread
+        rest = [r for r in np.array_split(rows_main[lead:], self.workers - 1) if len(r)]
+        pending = [self._pool().submit(self.main.predict_one_call, batch.select(r)) for r in rest]
+        rows, parts = [rows_short], [self.short.predict_one_call(batch.select(rows_short))]
+        if lead:
+            rows.append(rows_main[:lead])
+            parts.append(self.main.predict_one_call(batch.select(rows_main[:lead])))
+        return merge_forecasts(batch, rows + rest, parts + [p.result() for p in pending])
 
 
 def forecaster_from_params(values: dict[str, Any], model: Path | None = None) -> tuple[Forecaster | RoutedForecaster, Path]:

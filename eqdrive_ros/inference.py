@@ -159,6 +159,11 @@ class Forecaster:
         out = run_model(self.model, inputs)
         return out.traj[:, 0], out.probs
 
+    def predict_one_call(self, batch: SceneBatch) -> Forecast:
+        """The batch in one call of the network on this thread (no split): for a caller
+        that schedules the parts itself (history_routing.py)."""
+        return self._predict(batch)
+
     def predict(self, batch: SceneBatch) -> Forecast:
         if self.split == 1 or len(batch) < self.split * MIN_SPLIT_ROWS:
             return self._predict(batch)

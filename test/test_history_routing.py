@@ -94,6 +94,36 @@ def test_parallel_routing_answers_the_same() -> None:
     parallel.close()
 
 
+def test_parallel_routing_balances_its_calls_over_the_splits_threads() -> None:
+    """With the main model split over N threads, the routed batch runs on N threads too
+    (not N + 1): the short rows and enough main rows to fill one thread's share on the
+    calling thread, the other main rows in equal parts on N - 1 helpers; the same answer."""
+    import threading
+
+    main, short = Forecaster(_model(0), split=2), Forecaster(_model(1))
+    calls: list[tuple[str, int, str]] = []
+    for name, fc in (("main", main), ("short", short)):
+        inner = fc.predict_one_call
+
+        def record(batch, name=name, inner=inner):
+            calls.append((name, len(batch), threading.current_thread().name))
+            return inner(batch)
+        fc.predict_one_call = record
+    parallel = RoutedForecaster(main, short, below_steps=20, parallel=True)
+    serial = RoutedForecaster(Forecaster(_model(0)), Forecaster(_model(1)), below_steps=20)
+    batch = _batch(PredictorCore(serial, CoreConfig(max_agents=64)), full=30, short=6)
+    assert len(batch) == 36 and parallel.workers == 2
+    got, want = parallel.predict(batch), serial.predict(batch)
+    here = threading.current_thread().name
+    assert sorted((n, k) for n, k, _ in calls) == [("main", 12), ("main", 18), ("short", 6)]
+    assert {t for n, k, t in calls if k != 18} == {here}  # the short rows + 12 main rows: 18 on this thread
+    assert [t for n, k, t in calls if k == 18][0] != here
+    assert got.focal_ids == batch.focal_ids
+    np.testing.assert_allclose(got.traj_centred, want.traj_centred, atol=1e-4)
+    np.testing.assert_allclose(got.probs, want.probs, atol=1e-5)
+    parallel.close()
+
+
 def test_a_split_forward_answers_the_same() -> None:
     """model_split: a batch as parts on threads; the same forecasts, in the batch's order."""
     from eqdrive_ros.inference import MIN_SPLIT_ROWS

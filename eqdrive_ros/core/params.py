@@ -29,8 +29,8 @@ PARAMS = (
           "Runtime releases the GIL; parts of at least 16 agents; 1 = one forward). Default 2: at 128 agents "
           "beside a tracker and a planner on 2 cores, model time 64-65 -> 46-51 ms, latency p99 188-232 -> "
           "153-163 ms (bench/bench_e2e.py)", 1, 8),
-    Param("short_history_parallel", True, "run the short-history agents on a second thread beside the others "
-          "(ONNX Runtime releases the GIL): a cycle waits for the longer of the two forwards, not their sum"),
+    Param("short_history_parallel", True, "run the two models' rows at once on max(model_split, 2) threads "
+          "(ONNX Runtime releases the GIL), balanced by rows: a cycle waits for the longest thread, not the sum"),
     Param("short_history_model_path", "", "checkpoint for the short-history agents; empty = the shipped "
           "share/eqdrive_ros/models/eqdrive_av1_short.pt, used only when model_path is the shipped model"),
     Param("frame_id", "map", "the fixed frame: inputs in any other frame are dropped, outputs use it"),
