@@ -29,7 +29,7 @@ help:
 	@echo "make demo-sample - the same demo on the generated junction bag"
 	@echo "make demo-bag - rebuild bags/argoverse_demo from ../shared"
 	@echo "make bench  - run the benchmark scripts under bench/ (prints figures)"
-	@echo "make cv     - 5-fold cross-validation by place of the shipped recipe and its baselines (~80 min here)"
+	@echo "make cv     - 5-fold cross-validation by place of the shipped recipe and its baselines (~100 min here)"
 	@echo "make sample-bag - rebuild bags/sample from generated scenes"
 	@echo "make clean  - remove $(VENV) and build artefacts"
 
@@ -102,15 +102,19 @@ bench: install
 # 5-fold cross-validation by place (models/README.md): every fold trains the shipped
 # recipe, the MLP with lanes and the past-only MLP on the other folds' places (resumable:
 # run it again after a stop), then every scene is scored by the fold that left it out.
-# Two processes of one thread each (--jobs 2: ~80 min here, against ~130 min in one process);
+# Two processes of one thread each (--jobs 2: ~100 min here with the time-shifted recipe);
 # CV_OUT/CV_ARGS choose another run, e.g. CV_ARGS="--set goal_hidden=64".
+# The fold models are scored with the shipped checkpoint's goal selection (SELECTION: the
+# settings `eqdrive configure` wrote into models/eqdrive_av1.pt, config/train_av1.yaml).
 CV_OUT ?= runs/cv_goal
 CV_ARGS ?=
+SELECTION ?= goal_select_r=0.25 goal_cover_m=2.0 goal_select_temperature=1.25 goal_select_refine=2 \
+	goal_select_moves=64 goal_select_midpoints=true goal_reach_m=30 goal_reach_speed_factor=1.5
 cv: install
 	@test -d $(SHARED_AV1)/forecasting || { echo "make cv needs the real data in $(SHARED_AV1)"; exit 1; }
 	$(VENV)/bin/eqdrive-train --config config/train_av1.yaml --folds 5 --out $(CV_OUT) --jobs 2 --threads 1 $(CV_ARGS)
 	$(VENV)/bin/eqdrive-eval --cv $(CV_OUT) --data $(SHARED_AV1)/forecasting --map $(SHARED_AV1)/hd_map \
-		--json $(CV_OUT)/eval.json
+		$(addprefix --set ,$(SELECTION)) --json $(CV_OUT)/eval.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info

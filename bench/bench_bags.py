@@ -23,10 +23,10 @@ from eqdrive_ros.bags.reader import SceneBag
 from eqdrive_ros.bags.scoring import METHOD, score
 from eqdrive_ros.bags.topics import PREDICTIONS
 from eqdrive_ros.bags.writer import BagWriter
+from eqdrive_ros.core.params import core_config, defaults
 from eqdrive_ros.core.predictor_core import PredictorCore
 from eqdrive_ros.data.directory import list_scene_sources
-from eqdrive_ros.inference import Forecaster
-from eqdrive_ros.resources import default_model_path
+from eqdrive_ros.history_routing import forecaster_from_params
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "argoverse1"
 
@@ -53,7 +53,8 @@ def main() -> int:
         t0 = time.perf_counter()
         result = convert([scenes], bag, args.data / "navmap", concat=True, progress=False)
         t1 = time.perf_counter()
-        core = PredictorCore(Forecaster.from_checkpoint(default_model_path()))
+        values = defaults()  # as `eqdrive-bag replay --offline` with the node's defaults (short-history routing)
+        core = PredictorCore(forecaster_from_params(values)[0], core_config(values))
         with SceneBag(bag) as b, BagWriter(rec, [PREDICTIONS]) as w:
             stats = replay_offline(b, core, w, ticks=args.ticks, progress=False)
         t2 = time.perf_counter()

@@ -32,7 +32,7 @@ from eqdrive_ros.evaluation.statistics import mean_se, paired_difference
 from eqdrive_ros.inference import scene_config_for
 from eqdrive_ros.metrics import forecast_errors
 from eqdrive_ros.overrides import parse_settings
-from eqdrive_ros.training.cross_validation import load_fold_models, scene_folds
+from eqdrive_ros.training.cross_validation import load_fold_models, read_cv, scene_folds
 from eqdrive_ros.training.samples import cached_samples
 
 
@@ -53,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--cv", type=Path, required=True, help="cross-validation run (eqdrive-train --folds K --out RUN)")
+    p.add_argument("--baselines", type=Path,
+                   help="the MLP with lanes from this run instead (same folds; for a run trained with --no-baselines)")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--map", type=Path)
     p.add_argument("--r", type=floats, default=floats("0,0.25,0.5,0.615,0.75,0.9,1"), help="r values (comma list)")
@@ -79,10 +81,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     batch = samples.subset(rows).batch
     gt = batch.future[:, 0]
-    if any(m is None for m in folds.mlp_lanes):
-        print("the run has no MLP with lanes in every fold", file=sys.stderr)
+    mlp_lanes = folds.mlp_lanes
+    if args.baselines is not None:
+        if read_cv(args.baselines)["cells"] != read_cv(args.cv)["cells"]:
+            print(f"{args.baselines} is cut into other folds than {args.cv}", file=sys.stderr)
+            return 2
+        mlp_lanes = load_fold_models(args.baselines).mlp_lanes
+    if any(m is None for m in mlp_lanes):
+        print("no MLP with lanes in every fold (train them, or take another run's: --baselines RUN)", file=sys.stderr)
         return 2
-    ref = forecast_errors(*out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in folds.mlp_lanes])(batch), gt)
+    ref = forecast_errors(*out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in mlp_lanes])(batch), gt)
     print(f"{len(rows)} scenes, {folds.folds} folds; MLP with lanes: minFDE {mean_se(ref['minFDE']).fmt()}, "
           f"MR {mean_se(ref['MR']).fmt()}")
     print("| midpoints | r | cover (m) | refine | T | blur (m) | minFDE | MR | brier | Δ minFDE vs MLP+lanes | Δ MR vs MLP+lanes | s |")

@@ -112,8 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "from 2 steps on). Validation scores the AGENT either way")
     p.add_argument("--t0-shift", dest="t0_shifts", type=int, action="append", metavar="S",
                    help="also train on windows that end S steps before each scene's t0 (repeatable; "
-                        "time-shift augmentation: steps before the scene's first are masked). Validation "
-                        "scores the scenes' own t0")
+                        "time-shift augmentation: steps before the scene's first are masked; 0 alone: none, "
+                        "overriding the config's t0_shifts). Validation scores the scenes' own t0")
     p.add_argument("--ema-decay", type=float, help="validate and keep an exponential moving average of the "
                    "weights with this decay per step (e.g. 0.999; 0 = off, the raw weights)")
     p.add_argument("--threads", type=int, help="torch threads per process (0 = cores / processes)")
@@ -160,6 +160,8 @@ def resolve_settings(args: argparse.Namespace) -> tuple[dict[str, Any], TrainCon
     for attr, key in flag_map.items():
         if getattr(args, attr) is not None:
             settings[key] = getattr(args, attr)
+    if settings.get("t0_shifts") == [0]:  # --t0-shift 0: no time-shifted windows (the config may have some)
+        settings["t0_shifts"] = []
     model = dict(settings.pop("model", {}) or {})
     model.update(parse_settings(args.set))
     try:

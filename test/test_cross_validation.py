@@ -444,3 +444,25 @@ def test_the_stored_reference_holds_every_shared_scene_out_of_fold(shared_data: 
     model = np.mean([float(r["model.minFDE"]) for r in rows])
     lanes = np.mean([float(r["mlp_lanes.minFDE"]) for r in rows])
     assert 1.0 < model < lanes < 2.5  # the goal model ahead of the MLP with lanes, both plausible
+
+
+def test_make_cv_scores_with_the_shipped_selection() -> None:
+    """The Makefile's SELECTION (what `make cv` scores the fold models with) is the goal
+    selection written into the shipped checkpoint, setting for setting."""
+    import re
+
+    from eqdrive_ros.model import load_checkpoint
+    from eqdrive_ros.resources import default_model_path
+
+    makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
+    block = re.search(r"^SELECTION \?=((?:.*\\\n)*.*)$", makefile, re.M)
+    assert block, "Makefile defines SELECTION"
+    pairs = dict(item.split("=") for item in block.group(1).replace("\\\n", " ").split())
+    cfg = load_checkpoint(default_model_path())[0].cfg
+    for key, value in pairs.items():
+        shipped = getattr(cfg, key)
+        parsed = (value == "true") if isinstance(shipped, bool) else type(shipped)(value)
+        assert parsed == shipped, key
+    for key in ("goal_select_r", "goal_cover_m", "goal_select_temperature", "goal_select_refine",
+                "goal_select_moves", "goal_select_midpoints", "goal_reach_m"):
+        assert key in pairs, key

@@ -169,11 +169,18 @@ def test_goal_loss_terms() -> None:
     assert empty.ce.item() == pytest.approx(terms.ce.item(), rel=1e-5)
 
 
-def test_modes_end_at_the_selected_goals() -> None:
+def _model_ending_at_its_goals() -> EqDrive:
+    """A float64 goal-decoder model without completion residual: each mode's Bezier ends
+    exactly at its refined goal."""
     model = make_model(torch.float64, goal_decoder=True)
-    with torch.no_grad():  # no completion residual: the Bezier ends at the refined goal
+    with torch.no_grad():
         model.goal_decoder.complete[-1].weight.zero_()
         model.goal_decoder.complete[-1].bias.zero_()
+    return model
+
+
+def test_modes_end_at_the_selected_goals() -> None:
+    model = _model_ending_at_its_goals()
     agents, mask, lanes, lane_mask = random_scene(seed=21)
     with torch.no_grad():
         out = model(agents, mask, lanes, lane_mask)
@@ -363,10 +370,7 @@ def test_midpoints_are_inference_only_and_reach_the_modes() -> None:
     selection saw, and their probabilities still sum to 1."""
     from eqdrive_ros.inference import apply_inference_settings
 
-    model = make_model(torch.float64, goal_decoder=True)
-    with torch.no_grad():  # no completion residual: the Bezier ends at the refined goal
-        model.goal_decoder.complete[-1].weight.zero_()
-        model.goal_decoder.complete[-1].bias.zero_()
+    model = _model_ending_at_its_goals()
     agents, mask, lanes, lane_mask = random_scene(seed=21)
     with torch.no_grad():
         before = model(agents, mask, lanes, lane_mask).goal

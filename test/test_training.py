@@ -284,3 +284,17 @@ def test_time_shifted_training_windows() -> None:
     with pytest.raises(ValueError, match="train_t0_shifts"):
         SceneConfig(train_t0_shifts=(19,))
     assert SceneConfig(train_t0_shifts=[5]) == SceneConfig(train_t0_shifts=(5,))  # lists from YAML / asdict
+
+
+def test_the_shipped_recipe_and_t0_shift_zero() -> None:
+    """config/train_av1.yaml is the shipped model's recipe (time-shifted windows, 12 epochs);
+    ``--t0-shift 0`` trains without them (the short-history model's recipe), others replace them."""
+    config = Path(__file__).resolve().parents[1] / "config" / "train_av1.yaml"
+    parse = train_cli.build_parser().parse_args
+    _, cfg = train_cli.resolve_settings(parse(["--config", str(config)]))
+    assert cfg.t0_shifts == [5] and cfg.epochs == 12
+    _, cfg = train_cli.resolve_settings(parse(["--config", str(config), "--t0-shift", "0", "--epochs", "20",
+                                               "--min-past-steps", "2"]))
+    assert cfg.t0_shifts == [] and cfg.epochs == 20 and cfg.min_past_steps == 2
+    _, cfg = train_cli.resolve_settings(parse(["--config", str(config), "--t0-shift", "3", "--t0-shift", "7"]))
+    assert cfg.t0_shifts == [3, 7]
