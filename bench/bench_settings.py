@@ -26,26 +26,18 @@ from bench_routing import DATA, node_batch
 from eqdrive_ros.backends import make_backend
 from eqdrive_ros.inference import Forecaster, apply_inference_settings
 from eqdrive_ros.model import load_checkpoint
-from eqdrive_ros.model.config import INFERENCE_KEYS, EqDriveConfig
+from eqdrive_ros.model.config import INFERENCE_KEYS
+from eqdrive_ros.overrides import parse_settings
 from eqdrive_ros.resources import default_model_path
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, object]]:
-    """'name:key=value,key=value' -> (name, typed overrides of inference settings)."""
+    """'name:key=value,key=value' -> (name, the inference settings; values as ``--set`` reads them)."""
     name, _, body = text.partition(":")
-    defaults = EqDriveConfig()
-    overrides: dict[str, object] = {}
-    for item in filter(None, body.split(",")):
-        key, _, value = item.partition("=")
-        if key not in INFERENCE_KEYS:
-            raise SystemExit(f"--variant {text}: {key} is not an inference setting ({', '.join(INFERENCE_KEYS)})")
-        default = getattr(defaults, key)
-        if isinstance(default, bool):
-            overrides[key] = value.lower() in ("1", "true", "yes")
-        elif default is None:
-            overrides[key] = float(value)
-        else:
-            overrides[key] = type(default)(value)
+    overrides = parse_settings([item for item in body.split(",") if item])
+    bad = sorted(set(overrides) - set(INFERENCE_KEYS))
+    if bad:
+        raise SystemExit(f"--variant {text}: {bad} are not inference settings ({', '.join(INFERENCE_KEYS)})")
     return name, overrides
 
 

@@ -452,17 +452,16 @@ def test_make_cv_scores_with_the_shipped_selection() -> None:
     import re
 
     from eqdrive_ros.model import load_checkpoint
+    from eqdrive_ros.overrides import parse_settings
     from eqdrive_ros.resources import default_model_path
 
     makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
     block = re.search(r"^SELECTION \?=((?:.*\\\n)*.*)$", makefile, re.M)
     assert block, "Makefile defines SELECTION"
-    pairs = dict(item.split("=") for item in block.group(1).replace("\\\n", " ").split())
+    pairs = parse_settings(block.group(1).replace("\\\n", " ").split())  # as `--set` reads them
     cfg = load_checkpoint(default_model_path())[0].cfg
     for key, value in pairs.items():
-        shipped = getattr(cfg, key)
-        parsed = (value == "true") if isinstance(shipped, bool) else type(shipped)(value)
-        assert parsed == shipped, key
+        assert value == getattr(cfg, key), key
     for key in ("goal_select_r", "goal_cover_m", "goal_select_temperature", "goal_select_refine",
                 "goal_select_moves", "goal_select_midpoints", "goal_reach_m"):
         assert key in pairs, key
