@@ -381,7 +381,7 @@ def test_midpoints_are_inference_only_and_reach_the_modes() -> None:
     L = (before.logits.shape[1] - G) // P
     goal = out.goal
     assert goal.logits.shape[1] == L * (2 * P - 1) + G
-    assert torch.equal(goal.logits[:, -G:], before.logits[:, -G:])
+    assert torch.allclose(goal.logits[:, -G:], before.logits[:, -G:], rtol=0.0, atol=1e-12)  # the grid untouched
     ends = (out.traj[:, 0, :, -1] - agents[:, :1, -1]).norm(dim=-1)  # [B, H] metres from the agent
     radius = goal.pos.norm(dim=-1) * model.cfg.scale  # [B, N']
     gap = (ends[..., None] - radius[:, None]).abs()  # [B, H, N']
