@@ -25,6 +25,8 @@ from test_node import NS, START_TIMEOUT, TOPIC, Client
 
 CALL_TIMEOUT = 30.0  # configure loads and warms the model before it answers
 QUIET_S = 1.5  # > 10 periods at 10 Hz and a diagnostics period
+RESEND_S = 2.0  # a request without effect is sent again after so long without a reply
+NO_TRANSITION = 255  # a transition id no state has: refused, no effect
 
 
 class Lifecycle:
@@ -38,13 +40,34 @@ class Lifecycle:
         self.transitions_client = n.create_client(GetAvailableTransitions, f"{node}/get_available_transitions")
 
     def wait_ready(self) -> bool:
-        clients = (self.get_state_client, self.change_state_client, self.transitions_client)
-        return self.h.spin_until(lambda: all(c.service_is_ready() for c in clients), START_TIMEOUT)
+        """The services are discovered and each client has had a reply.
 
-    def _call(self, client, request):
-        future = client.call_async(request)
-        assert self.h.spin_until(future.done, CALL_TIMEOUT), f"no reply from {client.srv_name}"
-        return future.result()
+        ``service_is_ready`` only says that the server's request reader is matched; the
+        reply can still be dropped if the server has not yet matched this client's reply
+        reader (Fast DDS waits 100 ms for it: ros2/rmw_fastrtps#392, #418). So each client
+        is sent a request without effect, again until one reply arrives; after it the
+        reply path is matched and the real calls are sent once."""
+        clients = (self.get_state_client, self.change_state_client, self.transitions_client)
+        if not self.h.spin_until(lambda: all(c.service_is_ready() for c in clients), START_TIMEOUT):
+            return False
+        no_such_transition = ChangeState.Request(transition=Transition(id=NO_TRANSITION))
+        for client, request in ((self.get_state_client, GetState.Request()),
+                                (self.transitions_client, GetAvailableTransitions.Request()),
+                                (self.change_state_client, no_such_transition)):
+            self._call(client, request, resend_s=RESEND_S)
+        return True
+
+    def _call(self, client, request, resend_s: float | None = None):
+        """One reply within CALL_TIMEOUT; ``resend_s``: send again after so long without
+        one (only for requests without effect)."""
+        deadline = time.monotonic() + CALL_TIMEOUT
+        while True:
+            future = client.call_async(request)
+            wait = deadline - time.monotonic() if resend_s is None else min(resend_s, deadline - time.monotonic())
+            if self.h.spin_until(future.done, max(wait, 0.0)):
+                return future.result()
+            client.remove_pending_request(future)
+            assert time.monotonic() < deadline, f"no reply from {client.srv_name}"
 
     def state(self) -> str:
         return self._call(self.get_state_client, GetState.Request()).current_state.label
