@@ -109,7 +109,7 @@ bench: install
 CV_OUT ?= runs/cv_goal
 CV_ARGS ?=
 SELECTION ?= goal_select_r=0.25 goal_cover_m=2.0 goal_select_temperature=1.25 goal_select_refine=2 \
-	goal_select_moves=64 goal_select_midpoints=true goal_reach_m=30 goal_reach_speed_factor=1.5
+	goal_select_moves=64 goal_select_midpoints=true goal_select_centroid=1.0 goal_reach_m=30 goal_reach_speed_factor=1.5
 cv: install
 	@test -d $(SHARED_AV1)/forecasting || { echo "make cv needs the real data in $(SHARED_AV1)"; exit 1; }
 	$(VENV)/bin/eqdrive-train --config config/train_av1.yaml --folds 5 --out $(CV_OUT) --jobs 2 --threads 1 $(CV_ARGS)

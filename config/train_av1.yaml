@@ -4,7 +4,8 @@
 #   eqdrive-train --config config/train_av1.yaml --val-fraction 0 --out runs/eqdrive_all
 #   eqdrive configure runs/eqdrive_all/best.pt --set goal_select_r=0.25 --set goal_cover_m=2.0 \
 #       --set goal_select_temperature=1.25 --set goal_select_refine=2 --set goal_select_moves=64 \
-#       --set goal_select_midpoints=true --set goal_reach_m=30 --set goal_reach_speed_factor=1.5 \
+#       --set goal_select_midpoints=true --set goal_select_centroid=1.0 --set goal_reach_m=30 \
+#       --set goal_reach_speed_factor=1.5 \
 #       -o models/eqdrive_av1.pt
 # The short-history model models/eqdrive_av1_short.pt: the same with
 #   --t0-shift 0 --epochs 20 --min-past-steps 2 (no time-shifted windows; the same configure).

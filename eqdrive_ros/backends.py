@@ -147,5 +147,5 @@ def _np(x: torch.Tensor, dtype: type) -> np.ndarray:
 
 
 def _quiet_exporter_logs() -> None:
-    for name in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
+    for name in ("torch.onnx", "torch.export", "torch._export", "onnxscript", "onnx_ir"):
         logging.getLogger(name).setLevel(logging.ERROR)

@@ -143,6 +143,24 @@ def test_the_graph_is_cached_by_weights_and_config(shipped, onnx_backend: OnnxBa
     assert graph_key(other) != graph_key(shipped)
 
 
+def test_the_graph_is_cached_by_the_model_code(shipped, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A changed model module (a new release's selection) exports a new graph: the cache
+    must not answer with the old code's graph for the same weights and config."""
+    import shutil
+
+    from eqdrive_ros.model import export
+
+    package = Path(export.__file__).parent
+    copy = tmp_path / "model"
+    shutil.copytree(package, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    before = graph_key(shipped)
+    monkeypatch.setattr(export, "__file__", str(copy / "export.py"))
+    assert graph_key(shipped) == before  # the same code
+    decoder = copy / "goal_decoder.py"
+    decoder.write_text(decoder.read_text() + "\n# a change\n")
+    assert graph_key(shipped) != before
+
+
 def test_backend_choice_errors_and_fallback(caplog: pytest.LogCaptureFixture) -> None:
     with pytest.raises(UsageError, match="unknown backend 'tensorrt'"):
         make_backend("tensorrt", make_model(torch.float32))

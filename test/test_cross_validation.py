@@ -332,6 +332,17 @@ def test_configure_writes_inference_settings_into_a_checkpoint(cv_run: Path, tmp
     assert "not found" in capsys.readouterr().err
 
 
+def test_configure_help_names_every_inference_setting(capsys: pytest.CaptureFixture[str]) -> None:
+    from eqdrive_ros import cli
+    from eqdrive_ros.model.config import INFERENCE_KEYS
+
+    with pytest.raises(SystemExit):
+        cli.main(["configure", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    legacy = {"goal_select_miss_cost_m"}  # kept for old checkpoints, not advertised
+    assert [k for k in INFERENCE_KEYS if k not in legacy and k not in text] == []
+
+
 def torch_equal(a, b) -> bool:  # type: ignore[no-untyped-def]
     import torch
 
@@ -463,5 +474,5 @@ def test_make_cv_scores_with_the_shipped_selection() -> None:
     for key, value in pairs.items():
         assert value == getattr(cfg, key), key
     for key in ("goal_select_r", "goal_cover_m", "goal_select_temperature", "goal_select_refine",
-                "goal_select_moves", "goal_select_midpoints", "goal_reach_m"):
+                "goal_select_moves", "goal_select_midpoints", "goal_select_centroid", "goal_reach_m"):
         assert key in pairs, key

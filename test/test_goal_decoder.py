@@ -405,3 +405,66 @@ def test_a_midpoint_can_cover_two_proposals_neither_covers() -> None:
     assert ps[0, idx[0, 0]].tolist() == pytest.approx([1.0, 0.0]) and mass[0, 0].item() == pytest.approx(1.0)
     idx, mass = select_goals(torch.softmax(logits.view(1, 2), -1), pos.view(1, 2, 2), num=1, pool=8, radius=1.0)
     assert mass[0, 0].item() == pytest.approx(0.5)
+
+
+def test_centroid_step_moves_each_goal_to_the_mass_it_covers() -> None:
+    """Written out by hand: goal 0 covers the two points of mass 0.3 and 0.1 within its
+    1 m disc (the point 0.8 m from goal 1 is goal 1's, the far one nobody's); goal 1 covers
+    one point; goal 2 covers nothing and stays; share 0.5 goes half the way."""
+    from eqdrive_ros.model.goal_decoder import centroid_step
+
+    prob = torch.tensor([[0.3, 0.1, 0.2, 0.25, 0.15]], dtype=torch.float64)
+    pos = torch.tensor([[[0.5, 0.0], [-0.5, 0.0], [2.2, 0.0], [9.0, 0.0], [3.0, 0.0]]], dtype=torch.float64)
+    goals = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [-20.0, 0.0]]], dtype=torch.float64)
+    moved = centroid_step(prob, pos, goals, pool=5, radius=1.0, share=1.0)
+    c0 = (0.3 * 0.5 + 0.1 * -0.5) / 0.4
+    c1 = (0.2 * 2.2 + 0.15 * 3.0) / 0.35
+    assert moved[0].tolist() == [pytest.approx([c0, 0.0]), pytest.approx([c1, 0.0]), [-20.0, 0.0]]
+    half = centroid_step(prob, pos, goals, pool=5, radius=1.0, share=0.5)
+    assert half[0, 0].tolist() == pytest.approx([c0 / 2, 0.0]) and half[0, 1].tolist() == pytest.approx([3.0 + (c1 - 3.0) / 2, 0.0])
+    # only the pool's most likely proposals count: with a pool of 3, the 0.1 and 0.15 points drop out
+    pooled = centroid_step(prob, pos, goals, pool=3, radius=1.0, share=1.0)
+    assert pooled[0, :2].tolist() == [pytest.approx([0.5, 0.0]), pytest.approx([2.2, 0.0])]
+    # a proposal halfway between two goals (a lane midpoint) counts half to each
+    tie = centroid_step(torch.tensor([[0.5, 0.25, 0.25]], dtype=torch.float64),
+                        torch.tensor([[[1.0, 0.0], [0.0, 0.0], [2.0, 0.0]]], dtype=torch.float64),
+                        torch.tensor([[[0.0, 0.0], [2.0, 0.0]]], dtype=torch.float64), pool=3, radius=1.5, share=1.0)
+    assert tie[0].tolist() == [pytest.approx([0.5, 0.0]), pytest.approx([1.5, 0.0])]
+
+
+def test_centroid_step_is_inference_only_and_moves_the_modes_ends() -> None:
+    """goal_select_centroid: at inference the modes end at the moved goals (no longer all at
+    a refined proposal), their probabilities unchanged; training ignores it."""
+    from eqdrive_ros.inference import apply_inference_settings
+    from eqdrive_ros.model.goal_decoder import centroid_step
+
+    model = _model_ending_at_its_goals()
+    agents, mask, lanes, lane_mask = random_scene(seed=21)
+    with torch.no_grad():
+        before = model(agents, mask, lanes, lane_mask)
+        apply_inference_settings(model, {"goal_select_centroid": 1.0})
+        out = model(agents, mask, lanes, lane_mask)
+    assert torch.allclose(out.probs, before.probs, rtol=0.0, atol=1e-12)
+    cfg = model.cfg
+    prob = torch.softmax(before.goal.logits / cfg.goal_select_temperature, dim=-1)
+    start = before.traj[:, 0, :, -1] - agents[:, :1, -1]  # [B, H, 2] the unmoved ends, metres from the agent
+    ends = out.traj[:, 0, :, -1] - agents[:, :1, -1]
+    # the proposals in the map frame: frame F is centred on the agent and turned by its
+    # heading, found from the proposal the first mode ended at (the one at its distance)
+    pos_f = before.goal.pos * cfg.scale  # [B, N, 2]
+    j = (start[:, :1].norm(dim=-1) - pos_f.norm(dim=-1)).abs().argmin(-1)  # [B]
+    at = pos_f[torch.arange(len(j)), j]  # [B, 2]
+    turn = torch.atan2(start[:, 0, 1], start[:, 0, 0]) - torch.atan2(at[:, 1], at[:, 0])  # [B]
+    c, s_ = torch.cos(turn)[:, None], torch.sin(turn)[:, None]
+    pos_map = torch.stack([c * pos_f[..., 0] - s_ * pos_f[..., 1], s_ * pos_f[..., 0] + c * pos_f[..., 1]], -1)
+    moved = centroid_step(prob, pos_map, start, cfg.goal_select_pool, cfg.goal_cover_m, 1.0)
+    assert torch.allclose(ends, moved, atol=1e-6)
+    assert (ends - start).norm(dim=-1).amax() > 1e-3, "some goal moved"
+    assert ((ends - start).norm(dim=-1) <= cfg.goal_cover_m + 1e-9).all(), "within its disc"
+    model.train()
+    torch.manual_seed(0)
+    a = model(agents, mask, lanes, lane_mask, focal_future=agents[:, 0, -30:]).traj
+    apply_inference_settings(model, {"goal_select_centroid": 0.0})
+    torch.manual_seed(0)
+    b = model(agents, mask, lanes, lane_mask, focal_future=agents[:, 0, -30:]).traj
+    assert torch.allclose(a, b, rtol=0.0, atol=1e-12)

@@ -17,7 +17,8 @@ from typing import Any, Mapping
 # scored with other values (eqdrive-eval --set, the node's model parameters).
 INFERENCE_KEYS = ("goal_select_r", "goal_cover_m", "goal_select_refine", "goal_select_temperature",
                   "goal_select_pool", "goal_select_moves", "goal_select_miss_cost_m", "goal_max_candidates",
-                  "goal_reach_m", "goal_reach_speed_factor", "goal_select_blur_m", "goal_select_midpoints")
+                  "goal_reach_m", "goal_reach_speed_factor", "goal_select_blur_m", "goal_select_midpoints",
+                  "goal_select_centroid")
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,9 @@ class EqDriveConfig:
     # inference only: the selection also sees the midpoints between neighbouring lane proposals
     # (goal_decoder.lane_midpoints: goals 1 m apart along a lane instead of goal_lane_stride 2 m)
     goal_select_midpoints: bool = False
+    # inference only, in [0, 1]: after the selection each goal moves this share of the way to
+    # the centroid of the pool mass it covers (goal_decoder.centroid_step; 0 = off)
+    goal_select_centroid: float = 0.0
     goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
     # choice: each proposal also sees the neighbours (goal_decoder.py): its distance to the
     # nearest neighbour now and to the nearest neighbour's constant-velocity 3 s endpoint,
@@ -199,6 +203,8 @@ class EqDriveConfig:
             raise ValueError("EqDriveConfig.goal_decoder needs use_map=True (its proposals are lane points)")
         if self.goal_hit_weight < 0:
             raise ValueError("EqDriveConfig.goal_hit_weight must be >= 0")
+        if not 0.0 <= self.goal_select_centroid <= 1.0:
+            raise ValueError(f"EqDriveConfig.goal_select_centroid must be in [0, 1], got {self.goal_select_centroid!r}")
         if self.goal_select_blur_m < 0:
             raise ValueError(f"EqDriveConfig.goal_select_blur_m must be >= 0, got {self.goal_select_blur_m!r}")
         if self.goal_reach_m < 0 or self.goal_reach_speed_factor < 0:

@@ -76,10 +76,14 @@ def example_inputs(model: EqDrive, batch: int = EXAMPLE_BATCH) -> tuple[Tensor, 
 
 
 def graph_key(model: EqDrive) -> str:
-    """A hex digest of what the exported graph depends on: the graph format, weights,
-    config, torch version."""
+    """A hex digest of what the exported graph depends on: the graph format, the model
+    code (every module of this package: a changed selection must not reuse a graph of the
+    old one from the cache), weights, config, torch version."""
     h = hashlib.sha256()
     h.update(f"format {GRAPH_FORMAT} opset {OPSET}".encode())
+    for source in sorted(Path(__file__).parent.glob("*.py")):  # the code that computes the graph
+        h.update(source.name.encode())
+        h.update(source.read_bytes())
     h.update(repr(model.cfg).encode())
     h.update(torch.__version__.encode())
     for name, tensor in sorted(model.state_dict().items()):

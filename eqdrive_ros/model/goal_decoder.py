@@ -214,6 +214,34 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
         return idx, mass
 
 
+# centroid_step: distances (squared) this close count as a tie, far above float32 rounding
+TIE_RELATIVE = 1e-4
+TIE_ABSOLUTE = 1e-12
+
+
+def centroid_step(prob: Tensor, pos: Tensor, goals: Tensor, pool: int, radius: float, share: float) -> Tensor:
+    """Each goal moved ``share`` of the way to the centroid of the mass it covers: prob
+    [B, N], pos [B, N, 2], goals [B, H, 2] -> [B, H, 2]. A goal covers the ``pool`` most
+    likely proposals within ``radius`` of it that are nearer to it than to any other goal
+    (one Lloyd step of the expected distance, kept inside the goal's disc, so the mass it
+    answers for stays about the same); a goal covering nothing stays. A proposal as near
+    to two goals (a lane midpoint between two chosen proposals is) counts half to each,
+    whatever the rounding. Inference only."""
+    with torch.no_grad():
+        B, N = prob.shape
+        m = min(pool, N)
+        p, top = prob.topk(m, dim=-1)  # [B, M]
+        pts = pos.gather(1, top.unsqueeze(-1).expand(B, m, 2))  # [B, M, 2]
+        d2 = (pts.unsqueeze(1) - goals.unsqueeze(2)).square().sum(-1)  # [B, H, M]
+        nearest = d2.amin(1, keepdim=True)  # [B, 1, M]
+        own = (d2 <= nearest * (1.0 + TIE_RELATIVE) + TIE_ABSOLUTE).to(p.dtype)  # [B, H, M] 1 for the nearest goal(s)
+        share_of = own / own.sum(1, keepdim=True)  # [B, H, M] a tie splits the proposal
+        w = share_of * (d2 <= radius * radius).to(p.dtype) * p.unsqueeze(1)  # [B, H, M]
+        total = w.sum(-1, keepdim=True)  # [B, H, 1]
+        centroid = torch.matmul(w, pts) / total.clamp_min(1e-12)  # [B, H, 2]
+        return torch.where(total > 0, goals + share * (centroid - goals), goals)
+
+
 def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, members: int = 1) -> tuple[Tensor, Tensor]:
     """:func:`select_goals` with ``cfg``'s settings: plain greedy coverage in training (the
     winner-takes-all term trains the completion of what it picks), refined at inference;
@@ -311,8 +339,11 @@ class GoalDecoder(nn.Module):
         B = logits.shape[0]
         prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
         idx, mass = choose_goals(prob, pos, cfg, self.training)
-        goals = pos.gather(1, idx.unsqueeze(-1).expand(B, H, 2)).transpose(0, 1)  # [H, B, 2]
-        traj = self.complete_to(ctx, goals, vel)  # [H, B, T, 2]
+        goals = pos.gather(1, idx.unsqueeze(-1).expand(B, H, 2))  # [B, H, 2]
+        if not self.training and cfg.goal_select_centroid > 0:
+            goals = centroid_step(prob, pos, goals, cfg.goal_select_pool, cfg.goal_cover_m / cfg.scale,
+                                  cfg.goal_select_centroid)
+        traj = self.complete_to(ctx, goals.transpose(0, 1), vel)  # [H, B, T, 2]
         return traj, torch.log(mass.clamp_min(cfg.goal_min_mass))
 
     def propose(self, g_shared: Tensor, h_focal: Tensor, m_focal: Tensor, lanes_f: Tensor, lane_valid: Tensor,
