@@ -28,7 +28,8 @@ proposals, N = L * P + G proposals, H modes, T = T_out steps, E = goal_hidden.
    ``goal_select_refine`` rounds that move each choice in turn to where the expected cost
    of the nearest choice, (1 - r) distance / goal_cover_m + r [miss], is least, with
    r = ``goal_select_r`` from minFDE-optimal (0) to MR-optimal (1), as DenseTNT; a
-   choice's probability is the mass it covers;
+   choice's probability is the mass it covers; with ``goal_select_centroid`` (inference)
+   each chosen goal then moves towards the centroid of that mass (:func:`centroid_step`);
 4. completion [H, B, T, 2]: a quadratic Bezier from the agent (its constant velocity as
    the start tangent) to the refined goal, plus a residual MLP of [context; goal; velocity].
    In training the true endpoint is completed too (teacher forcing, TNT) and the proposal
@@ -251,6 +252,18 @@ def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, 
                         0.0 if training else cfg.goal_select_blur_m / cfg.scale)
 
 
+def place_goals(prob: Tensor, pos: Tensor, idx: Tensor, cfg: EqDriveConfig, training: bool,
+                members: int = 1) -> Tensor:
+    """The chosen proposals idx [B, H] of pos [B, N, 2] as goals [B, H, 2]; at inference
+    with ``goal_select_centroid`` moved towards the mass each covers (:func:`centroid_step`,
+    over the selection's pool, ``members`` times it for a pooled ensemble)."""
+    goals = pos.gather(1, idx.unsqueeze(-1).expand(idx.shape + (2,)))  # [B, H, 2]
+    if training or cfg.goal_select_centroid <= 0:
+        return goals
+    return centroid_step(prob, pos, goals, cfg.goal_select_pool * members, cfg.goal_cover_m / cfg.scale,
+                         cfg.goal_select_centroid)
+
+
 def _scatter_rows(values: Tensor, keep: Tensor, width: int) -> Tensor:
     """values [n, width] of the True entries of keep [R, P] (row-major) -> [R, P, width]:
     score -inf and offsets 0 where keep is False."""
@@ -335,14 +348,10 @@ class GoalDecoder(nn.Module):
         """Steps 3-4: logits [B, N] and refined proposals pos [B, N, 2] (:meth:`propose`), ctx
         [B, E], vel [B, 2] -> trajectories [H, B, T, 2] in F and mode logits [B, H] (the log
         of the mass each choice covers)."""
-        cfg, H = self.cfg, self.H
-        B = logits.shape[0]
+        cfg = self.cfg
         prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
-        idx, mass = choose_goals(prob, pos, cfg, self.training)
-        goals = pos.gather(1, idx.unsqueeze(-1).expand(B, H, 2))  # [B, H, 2]
-        if not self.training and cfg.goal_select_centroid > 0:
-            goals = centroid_step(prob, pos, goals, cfg.goal_select_pool, cfg.goal_cover_m / cfg.scale,
-                                  cfg.goal_select_centroid)
+        idx, mass = choose_goals(prob, pos, cfg, self.training)  # [B, H] each
+        goals = place_goals(prob, pos, idx, cfg, self.training)  # [B, H, 2]
         traj = self.complete_to(ctx, goals.transpose(0, 1), vel)  # [H, B, T, 2]
         return traj, torch.log(mass.clamp_min(cfg.goal_min_mass))
 
