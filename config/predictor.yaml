@@ -22,7 +22,7 @@
     lane_search_radius_m: 20.0   # lanes farther than this from an agent are never its candidates
     input_settle_ms: 20.0        # longest wait for a step's burst (until every track of the previous step reported)
     cycle_on_input: true         # predict a step as soon as its burst is complete (else: at the next timer tick)
-    backend: onnx                # onnx (ONNX Runtime, measured faster in the node; a new model's first start exports it, ~30 s, cached) | torch
+    backend: onnx                # onnx (ONNX Runtime, measured faster in the node; a new model's or release's first start exports it, ~30 s, cached) | torch
     torch_threads: 1             # 0 = torch's default; 1 leaves a core to the tracker and planner
     managed: false               # true = lifecycle node: starts unconfigured, `ros2 lifecycle set` configures/activates
     use_sim_time: false          # true when replaying bags that publish /clock

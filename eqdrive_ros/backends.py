@@ -84,7 +84,7 @@ class OnnxBackend:
         self.model = model.eval()
         path = Path(cache_dir or onnx_cache_dir()) / f"focal-{graph_key(model)}.onnx"
         if not path.is_file():
-            LOG.info("exporting the model to ONNX (once per model): %s", path)
+            LOG.info("exporting the model to ONNX (once per model and release): %s", path)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 _quiet_exporter_logs()
