@@ -132,6 +132,13 @@ def stable_descending_order(x: Tensor) -> Tensor:
     return torch.empty_like(rank).scatter_(1, rank, idx.expand_as(rank))
 
 
+def likeliest(prob: Tensor, pos: Tensor, pool: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The ``pool`` most likely proposals: prob [B, N], pos [B, N, 2] -> their probabilities
+    [B, M] (descending), indices [B, M] and positions [B, M, 2], M = min(pool, N)."""
+    p, top = prob.topk(min(pool, prob.shape[1]), dim=-1)
+    return p, top, pos.gather(1, top.unsqueeze(-1).expand(top.shape + (2,)))
+
+
 def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
                  refine: int = 0, r: float = 1.0, moves: int = 32, blur: float = 0.0) -> tuple[Tensor, Tensor]:
     """Choose ``num`` goals: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num]
@@ -148,10 +155,9 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
     by a Gaussian of that width (p <- K p, the pool's total kept), so the objective sees a
     smoothed heatmap. Vectorised over B, without gradient."""
     with torch.no_grad():
-        B, N = prob.shape
-        m = min(pool, N)
-        p, top = prob.topk(m, dim=-1)  # [B, M] descending
-        pts = pos.gather(1, top.unsqueeze(-1).expand(B, m, 2))  # [B, M, 2]
+        B = prob.shape[0]
+        p, top, pts = likeliest(prob, pos, pool)  # [B, M] descending, [B, M], [B, M, 2]
+        m = p.shape[1]
         px, py = pts.unbind(-1)  # [B, M] each
         d2 = (px.unsqueeze(2) - px.unsqueeze(1)).square_()  # [B, M, M]
         dy = py.unsqueeze(2) - py.unsqueeze(1)
@@ -229,10 +235,7 @@ def centroid_step(prob: Tensor, pos: Tensor, goals: Tensor, pool: int, radius: f
     to two goals (a lane midpoint between two chosen proposals is) counts half to each,
     whatever the rounding. Inference only."""
     with torch.no_grad():
-        B, N = prob.shape
-        m = min(pool, N)
-        p, top = prob.topk(m, dim=-1)  # [B, M]
-        pts = pos.gather(1, top.unsqueeze(-1).expand(B, m, 2))  # [B, M, 2]
+        p, _, pts = likeliest(prob, pos, pool)  # [B, M], [B, M, 2]
         d2 = (pts.unsqueeze(1) - goals.unsqueeze(2)).square().sum(-1)  # [B, H, M]
         nearest = d2.amin(1, keepdim=True)  # [B, 1, M]
         own = (d2 <= nearest * (1.0 + TIE_RELATIVE) + TIE_ABSOLUTE).to(p.dtype)  # [B, H, M] 1 for the nearest goal(s)
