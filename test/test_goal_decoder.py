@@ -65,6 +65,29 @@ def test_refinement_lowers_the_stated_expected_cost(r: float) -> None:
     assert all(len(set(row.tolist())) == 6 for row in refined)
 
 
+@pytest.mark.parametrize("r", [0.0, 0.25, 1.0])
+def test_refinement_converges_to_a_point_no_single_move_improves(r: float) -> None:
+    """Run to convergence, the coordinate descent leaves no goal that one move to another of
+    the ``moves`` likeliest proposals would improve: checks the vectorised gains against the
+    expected cost written out for every single move."""
+    g = torch.Generator().manual_seed(5)
+    prob = torch.rand(16, 30, generator=g, dtype=torch.float64) ** 3
+    prob = prob / prob.sum(-1, keepdim=True)
+    pos = torch.randn(16, 30, 2, generator=g, dtype=torch.float64) * 3.0
+    moves = 20
+    idx, _ = select_goals(prob, pos, num=4, pool=30, radius=2.0, refine=20, r=r, moves=moves)
+    base = _expected_cost(prob, pos, idx, r, 2.0)  # [B]
+    likeliest = prob.topk(moves, dim=-1).indices  # [B, moves] the moves the refinement considers
+    for b in range(prob.shape[0]):
+        for k in range(idx.shape[1]):
+            for cand in likeliest[b].tolist():
+                if cand in idx[b].tolist():
+                    continue
+                moved = idx[b:b + 1].clone()
+                moved[0, k] = cand
+                assert _expected_cost(prob[b:b + 1], pos[b:b + 1], moved, r, 2.0)[0] >= base[b] - 1e-6
+
+
 def test_r_trades_expected_distance_for_coverage() -> None:
     """The two ends of the objective do what they say on the heatmap itself: r = 0 gives the
     lower expected distance, r = 1 the lower expected miss (averaged over many scenes)."""

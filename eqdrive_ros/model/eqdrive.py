@@ -41,7 +41,7 @@ from .config import EqDriveConfig
 from .decoder import ModeDecoder
 from .feature_layer import FeatureLayer, LayerContext, pair_distances
 from .features import Tracks, constant_velocity, dct_matrix, fill_tracks, speeds, turning_angles, velocities
-from .frame import focal_heading, to_frame
+from .frame import focal_heading, to_frame, translate
 from .interaction import InteractionReasoning
 from .layers import GroupMLP, masked_mean_vectors, safe_norm
 from .goal_decoder import GoalDecoder, GoalOutput
@@ -135,7 +135,7 @@ class EqDrive(nn.Module):
 
         with self._section("kinematics"):  # 1./2. model coordinates (xy-major), filling, kinematics
             origin = agents[:, 0, T - 1]  # [B, 2] input dtype
-            xs = ((agents - origin[:, None, None]) / s).to(dtype).permute(3, 0, 1, 2)  # [2, B, A, T]
+            xs = (translate(agents, -origin) / s).to(dtype).permute(3, 0, 1, 2)  # [2, B, A, T]
             tracks = fill_tracks(xs, agent_mask)  # garbage never read
             xf = tracks.x  # [2, B, A, T]
             vel = velocities(xf)  # [2, B, A, T]
@@ -147,7 +147,7 @@ class EqDrive(nn.Module):
             tokens = lanes_f = token_valid = None
             if self.map_encoder is not None:
                 # lanes in metres relative to the origin; garbage of invalid lanes -> 0
-                lanes_m = torch.where(lane_mask[:, :, None, None], lanes - origin[:, None, None], 0.0).to(dtype)
+                lanes_m = torch.where(lane_mask[:, :, None, None], translate(lanes, -origin), 0.0).to(dtype)
                 heading = focal_heading(disp, lanes_m, lane_mask, cfg, self.branch_free)  # [B, 2]
                 lanes_f = to_frame(lanes_m, heading, 1.0 / s)  # [B, L, K, 2] frame F, model units
                 tokens, token_valid = self.map_encoder(lanes_f, lane_mask)  # [B, 1 + L, D], [B, 1 + L]
@@ -229,12 +229,15 @@ class EqDrive(nn.Module):
         focal agents' last positions (input frame) -> focal trajectories [B, H, T_out, 2]
         (metres, input frame, as ``forward().traj[:, 0]``) and probabilities [B, H]."""
         with self._section("select"):
-            focal_f, mode_logits = self.goal_decoder.decode(p.logits, p.pos, p.ctx, p.vel)  # [H, B, T_out, 2]
+            focal_f, mode_logits = self.goal_decoder.decode(p.logits, p.pos, p.ctx, p.vel)  # [H, B, 2, T_out]
             c, sn = p.heading.t()[:, None, :, None]  # [1, B, 1] each
-            fx, fy = focal_f.unbind(-1)  # [H, B, T_out]
-            xy = torch.stack([c * fx - sn * fy, sn * fx + c * fy], dim=-1)  # [H, B, T_out, 2] model frame
-            traj = torch.addcmul(origin.to(xy.dtype)[:, None, None], xy.transpose(0, 1),
-                                 torch.full((), self.cfg.scale, dtype=xy.dtype))
+            fx, fy = focal_f.unbind(-2)  # [H, B, T_out]
+            ox, oy = origin.to(fx.dtype).t()[:, None, :, None]  # [1, B, 1] each
+            scale = torch.full((), self.cfg.scale, dtype=fx.dtype)
+            # metres, input frame, one coordinate at a time (no broadcast over a trailing axis of 2)
+            x = torch.addcmul(ox, c * fx - sn * fy, scale).transpose(0, 1)  # [B, H, T_out]
+            y = torch.addcmul(oy, sn * fx + c * fy, scale).transpose(0, 1)
+            traj = torch.stack([x, y], dim=-1)  # [B, H, T_out, 2]
         return traj, F.softmax(mode_logits, dim=-1)
 
     def forward_focal(self, agents: Tensor, agent_mask: Tensor, lanes: Tensor, lane_mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -272,6 +275,7 @@ class EqDrive(nn.Module):
                 if self.goal_decoder is not None:
                     goal = self._propose(bb, gs, cv, vel_f)
                     focal_f, goal_logits = self.goal_decoder.decode(goal.logits, goal.pos, goal.ctx, vel_f)
+                    focal_f = focal_f.transpose(-1, -2)  # [H, B, T_out, 2]
                     if focal_future is not None:
                         rel = torch.nan_to_num((focal_future - origin[:, None]) / s, 0.0, 0.0, 0.0).to(dtype)
                         goal.target = to_frame(rel, heading)  # [B, T_out, 2] in F

@@ -201,7 +201,8 @@ class FeatureLayer(nn.Module):
         # 4. inner-agent attention: G_i += sigma(W h_i) * (G_i - mean G)
         if self.groups > 1:  # mode-major memory for att => G (and everything after) too: no copies later
             att = att.contiguous()
-        att = act(att, inplace=True) if inplace else act(att)  # [M, B, A, C]
+        att = act(att)  # [M, B, A, C]; not in place: att is a view of node_in's output, and an
+        # in-place write into it exports as a slice_scatter (two transposes of that output in ONNX)
         G = torch.addcmul(G, att.unsqueeze(1), G - masked_mean_vectors(G, ctx.agent_weight))  # [M, 2, B, A, C]
         # 5. equivariant aggregation sum_j m_ij f_ij (G_i - G_j); 6. velocity injection
         G = G.add_(weighted_pair_sum(f.unsqueeze(1), diff)).add_(self.vel(ctx.V0))

@@ -16,6 +16,8 @@ in F (lane tokens, the probability head's input) is exactly SE(2) invariant:
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -80,16 +82,24 @@ def focal_heading(displacement: Tensor, lanes: Tensor | None, lane_mask: Tensor 
     return torch.where(u_len > cfg.eps_direction, u / u_len, fallback)
 
 
-def to_frame(p: Tensor, heading: Tensor, scale: float = 1.0, xy_major: bool = False) -> Tensor:
-    """Rotate points ``p`` [B, ..., 2] (already relative to the frame origin) into the frame
-    whose x axis is ``heading`` [B, 2] (unit), times ``scale``. Returns [B, ..., 2], or
-    with ``xy_major`` [B, ..., 2 * n] = [x'_1..x'_n, y'_1..y'_n] over the last point axis
-    (flattened features without an interleaving copy)."""
-    shape = (heading.shape[0],) + (1,) * (p.dim() - 2)
-    c = (heading[:, 0] * scale).view(shape)
-    s = (heading[:, 1] * scale).view(shape)
-    x, y = p.unbind(-1)
-    xr = torch.addcmul(c * x, s, y)
-    yr = torch.addcmul(c * y, s, x, value=-1.0)
-    return torch.cat([xr, yr], dim=-1) if xy_major else torch.stack([xr, yr], dim=-1)
+def translate(p: Tensor, offset: Tensor) -> Tensor:
+    """``p + offset`` for points p [B, ..., 2] and one offset per row [B, 2]. In a graph
+    export on a flat view (the same values: ONNX Runtime broadcasts over a trailing axis
+    of 2 one element at a time, ~20x slower on the lanes [B, L, K, 2] than the flat form,
+    which torch in turn runs ~4x slower than its own broadcast)."""
+    if not torch.compiler.is_exporting():
+        return p + offset.view((p.shape[0],) + (1,) * (p.dim() - 2) + (2,))
+    B, n = p.shape[0], math.prod(p.shape[1:-1])
+    flat = p.reshape(B, 2 * n)
+    return (flat + offset[:, None, :].expand(B, n, 2).reshape(B, 2 * n)).view(p.shape)
 
+
+def to_frame(p: Tensor, heading: Tensor, scale: float = 1.0) -> Tensor:
+    """Rotate points ``p`` [B, ..., 2] (already relative to the frame origin) into the frame
+    whose x axis is ``heading`` [B, 2] (unit), times ``scale``. Returns [B, ..., 2]."""
+    B = heading.shape[0]
+    c, s = (heading * scale).unbind(-1)  # [B] each
+    # p @ R with R = [[c, -s], [s, c]]: x' = c x + s y, y' = c y - s x, one matmul over the
+    # points as rows (ONNX Runtime takes a trailing axis of 2 apart one element at a time)
+    rot = torch.stack([torch.stack([c, -s], dim=-1), torch.stack([s, c], dim=-1)], dim=-2)  # [B, 2, 2]
+    return torch.matmul(p.reshape(B, math.prod(p.shape[1:-1]), 2), rot).view(p.shape)

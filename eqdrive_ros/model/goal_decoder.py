@@ -174,7 +174,7 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
         taken = torch.zeros(B, m, dtype=torch.bool, device=prob.device)
         picks = []
         for _ in range(min(num, m)):
-            cover = torch.matmul(near, left.unsqueeze(-1)).squeeze(-1)  # [B, M]
+            cover = (near * left.unsqueeze(1)).sum(-1)  # [B, M] (a batched mat-vec: slow in torch)
             j = (cover.masked_fill(taken, -1.0) + tie).argmax(-1)  # [B]
             picks.append(j)
             taken[rows, j] = True
@@ -183,20 +183,22 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
         if refine > 0:
             mc = min(moves, m)
             cost = selection_cost(d2.sqrt_(), radius, r) if r < 1.0 else 1.0 - near  # [B, M, M], symmetric
+            # cost of goal c for an endpoint at m, weighted by the endpoint's probability: the
+            # expected cost of a goal set is then sum_m min over its goals (p >= 0 commutes with min)
+            weighted = cost.mul_(p.unsqueeze(1))  # [B, M (c), M (m)]
             for _ in range(refine):
                 for k in range(J.shape[1]):
                     others = torch.cat([J[:, :k], J[:, k + 1:]], dim=1)  # [B, H' - 1]
-                    cur_row = cost.gather(1, J[:, k, None, None].expand(-1, 1, m))  # [B, 1, M]
+                    cur_row = weighted.gather(1, J[:, k, None, None].expand(-1, 1, m))  # [B, 1, M]
                     if others.shape[1]:
-                        o_rows = cost.gather(1, others.unsqueeze(-1).expand(-1, -1, m))  # [B, H' - 1, M]
+                        o_rows = weighted.gather(1, others.unsqueeze(-1).expand(-1, -1, m))  # [B, H' - 1, M]
                         best_other = o_rows.amin(1, keepdim=True)  # [B, 1, M]
-                        new = torch.minimum(cost[:, :mc], best_other)  # [B, Mc, M]
+                        new = torch.minimum(weighted[:, :mc], best_other)  # [B, Mc, M]
                         cur_cost = torch.minimum(cur_row, best_other)
                     else:
-                        new, cur_cost = cost[:, :mc], cur_row
-                    # expected cost over the endpoint distribution: one batched matmul
-                    gain = -torch.matmul(new, p.unsqueeze(-1)).squeeze(-1)  # [B, Mc]
-                    cur = -torch.matmul(cur_cost, p.unsqueeze(-1))[:, 0, 0]  # [B]
+                        new, cur_cost = weighted[:, :mc], cur_row
+                    gain = -new.sum(-1)  # [B, Mc] minus the expected cost with candidate c instead
+                    cur = -cur_cost.sum(-1)[:, 0]  # [B]
                     busy = torch.zeros_like(taken).scatter_(1, others, True)[:, :mc]
                     gain = (gain + tie[:, :mc]).masked_fill_(busy, -float("inf"))  # ties: the likelier proposal
                     best = gain.argmax(-1)  # [B]
@@ -236,7 +238,8 @@ def centroid_step(prob: Tensor, pos: Tensor, goals: Tensor, pool: int, radius: f
     whatever the rounding. Inference only."""
     with torch.no_grad():
         p, _, pts = likeliest(prob, pos, pool)  # [B, M], [B, M, 2]
-        d2 = (pts.unsqueeze(1) - goals.unsqueeze(2)).square().sum(-1)  # [B, H, M]
+        (px, py), (gx, gy) = pts.unbind(-1), goals.unbind(-1)  # [B, M], [B, H]
+        d2 = (px.unsqueeze(1) - gx.unsqueeze(2)).square_().add_((py.unsqueeze(1) - gy.unsqueeze(2)).square_())  # [B, H, M]
         nearest = d2.amin(1, keepdim=True)  # [B, 1, M]
         own = (d2 <= nearest * (1.0 + TIE_RELATIVE) + TIE_ABSOLUTE).to(p.dtype)  # [B, H, M] 1 for the nearest goal(s)
         share_of = own / own.sum(1, keepdim=True)  # [B, H, M] a tie splits the proposal
@@ -325,13 +328,18 @@ class GoalDecoder(nn.Module):
 
     def complete_to(self, ctx: Tensor, goal: Tensor, vel: Tensor) -> Tensor:
         """ctx [..., B, E], goal [..., B, 2], vel [B, 2] (F, per step) -> [..., B, T, 2]."""
+        return self.complete_xy(ctx, goal, vel).transpose(-1, -2)
+
+    def complete_xy(self, ctx: Tensor, goal: Tensor, vel: Tensor) -> Tensor:
+        """:meth:`complete_to` coordinate-major: -> [..., B, 2, T] (x steps, then y steps;
+        ONNX Runtime is slow on elementwise ops over a trailing axis of 2)."""
         T = self.T
         v = vel.expand(goal.shape)
         ctrl = v * (T / 2.0)  # Bezier control point: start tangent = velocity
-        tau = self.tau.to(goal.dtype).view(-1, 1)  # [T, 1]
-        anchor = (2.0 * tau * (1.0 - tau)) * ctrl.unsqueeze(-2) + (tau * tau) * goal.unsqueeze(-2)
+        tau = self.tau.to(goal.dtype)  # [T]
+        anchor = ctrl.unsqueeze(-1) * (2.0 * tau * (1.0 - tau)) + goal.unsqueeze(-1) * (tau * tau)  # [..., B, 2, T]
         res = self.complete(torch.cat([ctx.expand(goal.shape[:-1] + ctx.shape[-1:]), goal, v], dim=-1))
-        return anchor + res.view(goal.shape[:-1] + (2, T)).transpose(-1, -2)
+        return anchor + res.view(goal.shape[:-1] + (2, T))
 
     def forward(self, g_shared: Tensor, h_focal: Tensor, m_focal: Tensor, lanes_f: Tensor, lane_valid: Tensor,
                 vel: Tensor, target: Tensor | None = None, tokens: Tensor | None = None,
@@ -342,6 +350,7 @@ class GoalDecoder(nn.Module):
         Returns trajectories [H, B, T, 2] in F, mode logits [B, H] and the GoalOutput."""
         goal = self.propose(g_shared, h_focal, m_focal, lanes_f, lane_valid, vel, tokens, neighbours, neighbour_valid)
         traj, mode_logits = self.decode(goal.logits, goal.pos, goal.ctx, vel)
+        traj = traj.transpose(-1, -2)  # [H, B, T, 2]
         if target is not None:
             goal.teacher = self.complete_to(goal.ctx, target[:, -1], vel)
             goal.target = target
@@ -349,13 +358,13 @@ class GoalDecoder(nn.Module):
 
     def decode(self, logits: Tensor, pos: Tensor, ctx: Tensor, vel: Tensor) -> tuple[Tensor, Tensor]:
         """Steps 3-4: logits [B, N] and refined proposals pos [B, N, 2] (:meth:`propose`), ctx
-        [B, E], vel [B, 2] -> trajectories [H, B, T, 2] in F and mode logits [B, H] (the log
-        of the mass each choice covers)."""
+        [B, E], vel [B, 2] -> trajectories [H, B, 2, T] in F (coordinate-major:
+        :meth:`complete_xy`) and mode logits [B, H] (the log of the mass each choice covers)."""
         cfg = self.cfg
         prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
         idx, mass = choose_goals(prob, pos, cfg, self.training)  # [B, H] each
         goals = place_goals(prob, pos, idx, cfg, self.training)  # [B, H, 2]
-        traj = self.complete_to(ctx, goals.transpose(0, 1), vel)  # [H, B, T, 2]
+        traj = self.complete_xy(ctx, goals.transpose(0, 1), vel)  # [H, B, 2, T]
         return traj, torch.log(mass.clamp_min(cfg.goal_min_mass))
 
     def propose(self, g_shared: Tensor, h_focal: Tensor, m_focal: Tensor, lanes_f: Tensor, lane_valid: Tensor,
