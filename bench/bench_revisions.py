@@ -14,6 +14,7 @@ agents (``bench_routing.py``), both of ``--agents`` rows.
 from __future__ import annotations
 
 import argparse
+import importlib
 import statistics
 import sys
 import tempfile
@@ -39,8 +40,8 @@ def import_tree(root: Path) -> dict[str, ModuleType]:
         del sys.modules[name]
     sys.path.insert(0, str(root))
     try:
-        import eqdrive_ros.backends  # noqa: F401  (what is timed)
-        import eqdrive_ros.model  # noqa: F401
+        importlib.import_module("eqdrive_ros.backends")  # what is timed
+        importlib.import_module("eqdrive_ros.model")
         modules = {k: v for k, v in sys.modules.items() if k == "eqdrive_ros" or k.startswith("eqdrive_ros.")}
     finally:
         sys.path.remove(str(root))
