@@ -97,6 +97,28 @@ def time_backends(model: EqDrive, args: argparse.Namespace) -> None:
             print(f"{B:>5} {p50['full']:>9.2f} " + " ".join(f"{p50[n]:>12.2f}" for n in names) + f"   {ratios}")
 
 
+def print_profile(model: EqDrive, cfg: EqDriveConfig) -> None:
+    """A torch.profiler table of the B=64 inference forward, with the model's stage labels."""
+    from torch.profiler import ProfilerActivity, profile
+    model.eval()
+    model.profile_sections = True
+    batch = synthetic_batch(cfg, 64)
+    n = 10
+    with torch.inference_mode():
+        for _ in range(5):
+            model(*batch[:4])
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(n):
+                model(*batch[:4])
+    model.profile_sections = False
+    events = prof.key_averages()
+    print("\nforward stages at B=64 (torch.profiler, inflated by profiling overhead):")
+    for e in events:
+        if e.key.startswith("eqdrive."):
+            print(f"  {e.key[8:]:12s} {e.cpu_time_total / n / 1e3:6.2f} ms")
+    print(events.table(sort_by="self_cpu_time_total", row_limit=25))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
@@ -178,6 +200,8 @@ def main() -> None:
         print(f"\nensemble of {args.members} at B=64 (forwards + pooled mode selection): p50 "
               f"{statistics.median(ts):.2f} ms, p90 {pct(ts, 0.9):.2f} ms")
 
+    if args.profile:
+        print_profile(model, cfg)
     if args.no_train:
         return
     model.train()
@@ -202,26 +226,6 @@ def main() -> None:
     print(f"\ntraining (train mode, dropout {cfg.dropout}) at B={B}: forward with autograd p50 "
           f"{statistics.median(ts_f):.1f} ms; step (fwd+bwd+clip+AdamW) p50 {p50:.1f} ms, "
           f"p90 {pct(ts, 0.9):.1f} ms  (~{B / p50 * 1e3:.0f} samples/s)")
-
-    if args.profile:
-        from torch.profiler import ProfilerActivity, profile
-        model.eval()
-        model.profile_sections = True
-        batch = synthetic_batch(cfg, 64)
-        n = 10
-        with torch.inference_mode():
-            for _ in range(5):
-                model(*batch[:4])
-            with profile(activities=[ProfilerActivity.CPU]) as prof:
-                for _ in range(n):
-                    model(*batch[:4])
-        model.profile_sections = False
-        events = prof.key_averages()
-        print("\nforward stages at B=64 (torch.profiler, inflated by profiling overhead):")
-        for e in events:
-            if e.key.startswith("eqdrive."):
-                print(f"  {e.key[8:]:12s} {e.cpu_time_total / n / 1e3:6.2f} ms")
-        print(events.table(sort_by="self_cpu_time_total", row_limit=25))
 
 
 if __name__ == "__main__":
