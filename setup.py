@@ -32,8 +32,8 @@ CONSOLE_SCRIPTS = {
     "eqdrive-eval": "eqdrive_ros.evaluate:main",
     "eqdrive-plot": "eqdrive_ros.plot:main",
     "eqdrive-bag": "eqdrive_ros.bags.cli:main",
-    "predictor": "eqdrive_ros.ros.node:main",
-    "map_server": "eqdrive_ros.ros.map_server:main",
+    "predictor": "eqdrive_ros.ros.node:executable",
+    "map_server": "eqdrive_ros.ros.map_server:executable",
 }
 
 # Written into the wheel as <prefix>/lib/eqdrive_ros/<exe> (see module docstring).

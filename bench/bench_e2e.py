@@ -93,12 +93,20 @@ def track_id(agent: int, step: int, agents: int, churn: float) -> str:
 
 
 def run_tracker(args: argparse.Namespace) -> int:
+    """Real time (default): each step's burst at its wall time. ``--lockstep`` (the test's
+    mode, for a node on use_sim_time): each burst, then /clock at the step, then wait
+    until the predictor answered the step, so no step is lost to the machine's speed."""
+    import threading
+
     import rclpy
     from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
     from visualization_msgs.msg import MarkerArray
 
-    from eqdrive_ros.ros.encoders import encode_line_strips
+    from eqdrive_ros.ros.encoders import encode_clock, encode_line_strips
+    from eqdrive_ros.ros.player import marker_array_stamp_ns
 
     lanes, tracks = lane_tracks(args.agents, args.seed)
     rclpy.init()
@@ -108,9 +116,28 @@ def run_tracker(args: argparse.Namespace) -> int:
     lanes_pub = node.create_publisher(MarkerArray, f"{NODE}/input/centerlines",
                                       QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                                  durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    answered = threading.Condition()
+    newest = [-1]
+    if args.lockstep:
+        clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+
+        def on_prediction(raw: bytes) -> None:
+            stamp = marker_array_stamp_ns(raw)
+            with answered:
+                if stamp is not None and stamp > newest[0]:
+                    newest[0] = stamp
+                    answered.notify_all()
+
+        node.create_subscription(MarkerArray, f"{NODE}/output/predictions", on_prediction,
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
     lanes_pub.publish(encode_line_strips([("lanes", i) for i in range(len(lanes))], lanes, time.time_ns(), "map"))
     deadline = time.monotonic() + 60
-    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+    while (pub.get_subscription_count() == 0 or (args.lockstep and clock_pub.get_subscription_count() == 0)) \
+            and time.monotonic() < deadline:
         time.sleep(0.05)
     if pub.get_subscription_count() == 0:
         print("the predictor never subscribed", file=sys.stderr)
@@ -119,14 +146,15 @@ def run_tracker(args: argparse.Namespace) -> int:
     steps = int(round(args.seconds * 10))
     first = (time.time_ns() // STEP_NS + 2) * STEP_NS
     print(f"START {first}", flush=True)
-    late = 0
+    late, code = 0, 0
+    answer_ms: list[float] = []  # lockstep: /clock -> the step's prediction at the tracker
     msg = Odometry()
     for k in range(steps):
         t_ns = first + k * STEP_NS
         wait = (t_ns - time.time_ns()) / NS
-        if wait > 0:
+        if not args.lockstep and wait > 0:
             time.sleep(wait)
-        else:
+        elif not args.lockstep:
             late += 1
         for a, track in enumerate(tracks):
             msg = Odometry()  # one message object per agent per step, as trackers do
@@ -136,11 +164,27 @@ def run_tracker(args: argparse.Namespace) -> int:
             msg.pose.pose.position.x, msg.pose.pose.position.y = position(track, k * 0.1)
             msg.pose.pose.orientation.w = 1.0
             pub.publish(msg)
+        if args.lockstep:
+            time.sleep(0.005)
+            clock_pub.publish(encode_clock(t_ns))
+            asked = time.monotonic()
+            with answered:
+                if not answered.wait_for(lambda: newest[0] >= t_ns, timeout=30.0):
+                    print(f"the predictor did not answer step {k} within 30 s", file=sys.stderr)
+                    code = 1
+                    break
+            answer_ms.append((time.monotonic() - asked) * 1e3)
     print(f"END {late}", flush=True)
+    if answer_ms:
+        print(f"lockstep: {len(answer_ms)} steps answered in {np.median(answer_ms):.0f} ms (median), "
+              f"{max(answer_ms):.0f} ms at most", file=sys.stderr, flush=True)
     time.sleep(0.5)
+    if args.lockstep:
+        executor.shutdown(timeout_sec=1.0)
+        spinner.join(timeout=5.0)  # a spin thread alive at exit aborts the process
     node.destroy_node()
     rclpy.shutdown()
-    return 0
+    return code
 
 
 # --- the planner process --------------------------------------------------------
@@ -492,6 +536,8 @@ def main(argv: list[str] | None = None) -> int:
         t.add_argument("--seconds", type=float, required=True)
         t.add_argument("--seed", type=int, default=0)
         t.add_argument("--churn", type=float, default=0.0)
+        t.add_argument("--lockstep", action="store_true",
+                       help="publish /clock and wait for each step's prediction (a node on use_sim_time)")
         return run_tracker(t.parse_args(argv[1:]))
     if argv[:1] == ["burst-reader"]:
         return run_burst_reader(argparse.Namespace())

@@ -1,11 +1,12 @@
 """``eqdrive-bag replay --spawn``: the sample bag played over localhost DDS into the real
 predictor executable on sim time, its outputs recorded and scored.
 
-Over DDS the node's own timer decides when cycles run. The player sends each /clock half
-a step after its step's tracks, and the node does not predict a step whose burst is
-still arriving (input_settle_ms), so at real time its cycles see complete steps and score
-like the deterministic offline replay: 9 of 9 scenes identical in every run here. The
-test allows one scene to differ (a stalled process on a loaded CI machine).
+Over DDS the node's own timer and its input decide when cycles run. With ``--lockstep``
+the player advances bag time only once the node has answered each step, so every step is
+predicted on its complete burst however slow the machine, and the recording scores like
+the deterministic offline replay, scene by scene. At real time (``--rate``) the node
+does not predict a step whose burst is still arriving (input_settle_ms); a stalled
+process can still make it miss a step, so that test checks that the scenes get scored.
 """
 
 from __future__ import annotations
@@ -32,9 +33,22 @@ def bag_tool(*args: object) -> subprocess.CompletedProcess:
     return proc
 
 
-def test_dds_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -> None:
+def test_marker_array_stamp_is_the_first_markers() -> None:
+    import numpy as np
+
+    from eqdrive_ros.ros.encoders import encode_prediction_markers
+    from eqdrive_ros.ros.player import marker_array_stamp_ns
+
+    stamp = 1_700_000_123_400_000_000
+    raw = encode_prediction_markers(["a"], np.zeros((1, 6, 30, 2)), np.full((1, 6), 1 / 6), stamp, "map")
+    assert marker_array_stamp_ns(raw) == stamp
+    assert marker_array_stamp_ns(b"\x00\x01\x00\x00" + struct.pack("<I", 0)) is None  # no markers
+    assert marker_array_stamp_ns(b"\x00\x01") is None  # truncated
+
+
+def test_dds_lockstep_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -> None:
     live = tmp_path / "live"
-    out = bag_tool("replay", SAMPLE, "--spawn", "--rate", "1", "--record", live, "--record-paths", "--no-progress")
+    out = bag_tool("replay", SAMPLE, "--spawn", "--lockstep", "--record", live, "--record-paths", "--no-progress")
     assert "recorded" in out.stdout
     with SceneBag(live) as rec:
         counts = {topic: sum(1 for _ in rec.messages([topic])) for topic in (PREDICTIONS, PATHS)}
@@ -52,11 +66,16 @@ def test_dds_replay_into_spawned_predictor_scores_like_offline(tmp_path: Path) -
             scores[name] = {r["scene_id"]: r for r in csv.DictReader(f)}
     live_summary = json.loads((tmp_path / "live.json").read_text())
     assert live_summary["scenes"] == 9 and live_summary["not_scored"] == []
-    same = [sid for sid in scores["offline"] if scores["live"][sid] == scores["offline"][sid]]
-    assert len(same) >= 8, f"only scenes {same} scored identically over DDS"
+    assert scores["live"].keys() == scores["offline"].keys()
+    for sid, off in scores["offline"].items():
+        live_row = scores["live"][sid]
+        metrics = [k for k in off if k.startswith("model.")]
+        assert len(metrics) >= 4
+        for k in metrics:  # same code and inputs; a tolerance for the float formatting only
+            assert float(live_row[k]) == pytest.approx(float(off[k]), abs=1e-4), (sid, k)
     method = "model"  # the key eqdrive-eval --json uses too
     offline_summary = json.loads((tmp_path / "offline.json").read_text())
-    assert live_summary[method]["minADE"] == pytest.approx(offline_summary[method]["minADE"], abs=0.1)
+    assert live_summary[method]["minADE"] == pytest.approx(offline_summary[method]["minADE"], abs=1e-4)
 
 
 def test_replay_without_a_predictor_says_what_to_do(tmp_path: Path) -> None:

@@ -298,6 +298,8 @@ def test_cli_help_and_user_errors(tmp_path: Path) -> None:
         (("replay", tmp_path / "missing", "--offline"), "bag not found"),
         (("replay", tmp_path, "--offline"), "not a rosbag2 folder"),
         (("replay", REPO / "bags" / "sample", "--offline", "--rate", "2"), "--rate applies to DDS"),
+        (("replay", REPO / "bags" / "sample", "--offline", "--lockstep"), "--lockstep applies to DDS"),
+        (("replay", REPO / "bags" / "sample", "--lockstep", "--rate", "2"), "leave out --rate"),
         (("score", REPO / "bags" / "sample", "--input", REPO / "bags" / "sample"), "output/predictions"),
         (("replay", REPO / "bags" / "sample", "--offline", "--model", tmp_path / "nope.pt"), "nope.pt"),
     ]:

@@ -444,7 +444,9 @@ def _six_cars_beside_an_ego(client: "Client", proc: NodeProcess, cars: dict, bad
     def at_t0() -> list:
         return [m for m in client.predictions if decode_predictions(m).stamp_ns == now]
 
-    assert client.h.spin_until(lambda: bool(at_t0()), 10.0), proc.output()
+    if not client.h.spin_until(lambda: bool(at_t0()), 10.0):
+        got = [(decode_predictions(m).stamp_ns - now) / 1e6 for m in client.predictions]
+        raise AssertionError(f"no prediction stamped t0; stamps received (ms after t0): {got}\n{proc.output()}")
     return at_t0()[-1]
 
 

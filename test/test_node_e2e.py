@@ -2,7 +2,10 @@
 
 Real DDS on localhost, the installed executable, the shipped model, and the tracker and
 planner of bench/bench_e2e.py (rclpy, one Odometry per agent per 0.1 s step; a planner
-taking the predictions and every Path). Not timed strictly: the checks count messages.
+taking the predictions and every Path). The tracker runs in lockstep: it drives the node's
+sim time (/clock) and sends the next step once the node answered the last, so the checks
+count messages and no step is lost to a slow or stalled machine. At real time the same
+processes are bench/bench_e2e.py's (rate, latency, skipped ticks: figures, not asserts).
 """
 
 from __future__ import annotations
@@ -28,16 +31,16 @@ def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -
     # input_settle_ms 100 instead of 20: under the whole suite's load the tracker's burst of 32
     # messages once took longer than 20 ms, and the node rightly predicted the 19 that had
     # arrived; this test is about complete cycles reaching the planner, not the settle time
-    node = NodeProcess("-p", "input_settle_ms:=100.0", log=tmp_path / "node.log")
+    node = NodeProcess("-p", "input_settle_ms:=100.0", "-p", "use_sim_time:=true", log=tmp_path / "node.log")
     out = tmp_path / "planner.json"
     planner = subprocess.Popen([sys.executable, str(BENCH), "planner", "--mode", "paths", "--out", str(out)])
     tracker = subprocess.Popen([sys.executable, str(BENCH), "tracker", "--agents", str(AGENTS), "--seconds",
-                                str(SECONDS)], stdout=subprocess.PIPE, text=True)
+                                str(SECONDS), "--lockstep"], stdout=subprocess.PIPE, text=True)
     try:
         start = tracker.stdout.readline()
         assert start.startswith("START"), node.output()
         first_ns = int(start.split()[1])
-        assert tracker.wait(timeout=60) == 0
+        assert tracker.wait(timeout=120) == 0, node.output()
         subprocess.run(["sleep", "1.0"])  # the last cycles reach the planner
     finally:
         for p in (planner, tracker):
@@ -48,7 +51,7 @@ def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -
     assert code == 0, node.output()
     data = json.loads(out.read_text())
     cycles = {int(k): v for k, v in data["cycles"].items()}
-    # The last step is left out: once input stops, the timer repeats its prediction each tick.
+    # The last step is left out, as at real time (once input stops, the timer repeats it).
     steps = range(first_ns + int(WARM_UP_S * NS), first_ns + (int(SECONDS * 10) - 1) * STEP_NS, STEP_NS)
     missing = [t for t in steps if t not in cycles]
     assert not missing, f"{len(missing)} of {len(steps)} steps never predicted"
@@ -58,7 +61,6 @@ def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -
         assert c["paths"] == AGENTS * MODES, (t - first_ns, c)
     after_warm_up = [d for t, d in data["diagnostics"] if t >= steps[0]]
     assert len(after_warm_up) >= 2, "no /diagnostics received"
-    assert after_warm_up[-1]["skipped_ticks"] == after_warm_up[0]["skipped_ticks"]
     assert after_warm_up[-1]["failed_cycles"] == "0"
     assert int(after_warm_up[-1]["input_cycles"]) > 0
     # the shipped pair: every track is new at the start, so the short-history model answered

@@ -25,6 +25,7 @@ examples:
   eqdrive-bag convert scenes/ -o all.bag --map navmap/ --concat
   eqdrive-bag replay all.bag --offline --record all.predictions        # deterministic, fast
   eqdrive-bag replay all.bag --spawn --record live.predictions          # over DDS, real node, real time
+  eqdrive-bag replay all.bag --spawn --lockstep --record live.predictions  # over DDS, each step answered
   eqdrive-bag score all.predictions --input all.bag --json score.json
   eqdrive-bag plot all.predictions --input all.bag -o scenes.png
 """
@@ -52,6 +53,8 @@ def _replay(args: argparse.Namespace) -> int:
     record = args.record or _default_record(args.bag)
     if args.rate is not None and not args.rate > 0:
         raise UsageError("--rate must be > 0")
+    if args.lockstep and args.rate is not None:
+        raise UsageError("--lockstep paces the bag by the predictor's answers: leave out --rate")
     if args.offline:
         return _replay_offline(args, record)
     if args.ticks != "all":
@@ -65,7 +68,8 @@ def _replay(args: argparse.Namespace) -> int:
         raise UsageError("--params-file/--model configure a spawned predictor: add --spawn")
     log = record.parent / f"{record.name}.predictor.log" if args.spawn else None
     stats = play(args.bag, record, record_paths=args.record_paths, spawn=args.spawn, predictor_args=ros_args,
-                 cfg=PlayConfig(rate=args.rate or 1.0), progress=not args.no_progress, predictor_log=log)
+                 cfg=PlayConfig(rate=args.rate or 1.0, lockstep=args.lockstep), progress=not args.no_progress,
+                 predictor_log=log)
     print(f"played {stats.published:,} messages ({stats.bag_s:.1f} s of bag time) in {stats.wall_s:.1f} s; "
           f"recorded {stats.recorded:,} outputs into {record}")
     return 0
@@ -82,8 +86,9 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     from eqdrive_ros.core.predictor_core import PredictorCore
     from eqdrive_ros.history_routing import forecaster_from_params
 
-    if args.rate is not None:
-        raise UsageError("--rate applies to DDS replay; --offline runs as fast as the CPU allows")
+    if args.rate is not None or args.lockstep:
+        raise UsageError(f"{'--rate' if args.rate is not None else '--lockstep'} applies to DDS replay; "
+                         "--offline runs as fast as the CPU allows")
     if args.spawn:
         raise UsageError("--spawn starts a node for DDS replay; --offline runs the node's logic in-process")
     values = load_params_file(args.params_file) if args.params_file else defaults()
@@ -167,6 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--offline: a cycle every 0.1 s (all) or only at each scene's observation end (scored; "
                    "same scores, much faster)")
     r.add_argument("--rate", type=float, help="DDS replay speed (bag seconds per second, default 1)")
+    r.add_argument("--lockstep", action="store_true",
+                   help="DDS: advance bag time as soon as the predictor answered each step (instead of real time): "
+                   "every step predicted on its complete input whatever the machine's speed, so the recording "
+                   "scores like --offline")
     r.add_argument("--spawn", action="store_true", help="DDS: start a predictor for the replay (stopped after)")
     r.add_argument("--params-file", type=Path, help="predictor parameters (YAML, as for the node)")
     r.add_argument("--model", type=Path, help="checkpoint (default: the shipped model)")

@@ -1,12 +1,14 @@
 """What the package's ROS executables share: read-only parameter descriptors from a
 :class:`~eqdrive_ros.param_spec.Param` table, the start-up error, and ``main``'s
-init / spin / clean exit (0 on SIGINT, 1 with one ``[FATAL]`` line on a start-up error)."""
+init / spin / clean exit (0 on SIGINT, 1 with one ``[FATAL]`` line on a start-up error),
+and the executables' quick process exit after it (:func:`exit_process`)."""
 
 from __future__ import annotations
 
 import logging
+import os
 import sys
-from typing import Callable, TypeVar
+from typing import Callable, NoReturn, TypeVar
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
@@ -62,3 +64,18 @@ def run_executable(node_name: str, make_node: Callable[[], N], spin: Callable[[N
         if rclpy.ok():
             rclpy.shutdown()
     return 0
+
+
+def exit_process(code: int) -> NoReturn:
+    """End the executable's process with ``code`` once :func:`run_executable` returned (the
+    node destroyed, rclpy shut down, its log files closed): logs and stdio are flushed,
+    and Python's own finalization is skipped. That finalization (torch, ONNX Runtime and
+    the DDS libraries tearing down) took 0.8 s of the predictor's 0.84 s from SIGINT to
+    exit here, and 2.4 s on a slow machine: launch files and supervisors wait for it."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    os._exit(code)

@@ -21,8 +21,8 @@ Topics:
 from __future__ import annotations
 
 import math
-import sys
 import time
+from typing import NoReturn
 
 import numpy as np
 import rclpy
@@ -34,7 +34,7 @@ from visualization_msgs.msg import MarkerArray
 from eqdrive_ros.maps import FORMAT_AUTO, FORMAT_CHOICES, LaneSelector, LoadOptions, MapError, ServedMap, load_lane_map
 from eqdrive_ros.param_spec import Param
 from eqdrive_ros.ros.encoders import encode_line_strips
-from eqdrive_ros.ros.executable import StartupError, descriptor, run_executable
+from eqdrive_ros.ros.executable import StartupError, descriptor, exit_process, run_executable
 
 NODE_NAME = "eqdrive_map_server"
 DEFAULT_CENTERLINES_TOPIC = "/eqdrive_predictor/input/centerlines"  # the predictor's input with its defaults
@@ -151,5 +151,11 @@ def main(args: list[str] | None = None) -> int:
     return run_executable(NODE_NAME, MapServerNode, rclpy.spin, args)
 
 
+
+def executable() -> NoReturn:
+    """The installed ``map_server``: :func:`main`, then the quick exit (``exit_process``)."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    executable()

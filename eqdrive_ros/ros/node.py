@@ -25,12 +25,11 @@ from __future__ import annotations
 
 import gc
 import math
-import sys
 import threading
 import time
 import traceback
 from collections import deque
-from typing import Callable
+from typing import Callable, NoReturn
 
 import numpy as np
 import rclpy
@@ -57,7 +56,7 @@ from eqdrive_ros.history_routing import RoutedForecaster, forecaster_from_params
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
 from eqdrive_ros.ros.encoders import encode_result
-from eqdrive_ros.ros.executable import StartupError, descriptor, run_executable
+from eqdrive_ros.ros.executable import StartupError, descriptor, exit_process, run_executable
 from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
 from eqdrive_ros.ros.drain import drain
 from eqdrive_ros.ros.inputs import apply_centerlines
@@ -397,9 +396,9 @@ class _Predictor:
         with self._publish_lock:  # a deactivation waits for a cycle's whole output
             if not self._active:
                 return
+            self.markers_pub.publish(markers)
             for p in paths:
                 self.paths_pub.publish(p)
-            self.markers_pub.publish(markers)
         done = time.perf_counter()
         self.last_agents = 0 if result is None else result.model_agents
         self.last_short = 0 if result is None else result.short_history_agents
@@ -628,5 +627,11 @@ def main(args: list[str] | None = None) -> int:
                           _spin_predictor, args)
 
 
+
+def executable() -> NoReturn:
+    """The installed ``predictor``: :func:`main`, then the quick exit (``exit_process``)."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    executable()

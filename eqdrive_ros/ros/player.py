@@ -3,6 +3,10 @@
 Real rclpy publishers send the bag's raw CDR bytes (no per-message Python objects) on
 their own topics with the QoS the bag offers, paced by bag time (``rate`` × real time),
 and /clock from the bag, so a predictor with ``use_sim_time:=true`` runs on bag time.
+With ``lockstep`` the bag time advances instead as soon as the predictor has answered
+each step that had tracks (a prediction stamped at or after it): as fast as the node
+goes, and every step predicted on its complete burst whatever the machine's speed, so
+the recording scores like the offline replay.
 The predictor is either already running or spawned here (``spawn``). Its
 ``~/output/predictions`` (and optionally ``~/output/paths``) are recorded into an MCAP,
 stamped with the bag time at which they arrived.
@@ -13,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -54,6 +59,10 @@ class PlayConfig:
     # executor takes one message per subscription per wait, so a clock arriving with a
     # burst of tracks would let the node's timer run on half a burst.
     clock_lag_s: float = 0.05
+    # lockstep: after a step's tracks and /clock, wait for the predictor's answer to it
+    lockstep: bool = False
+    answer_timeout_s: float = 30.0  # lockstep: the predictor must answer a step within this (wall)
+    lockstep_gap_s: float = 0.005  # lockstep: wall time between a step's tracks and its /clock
 
 
 @dataclass
@@ -90,12 +99,24 @@ def stop_predictor(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
+def marker_array_stamp_ns(raw: bytes) -> int | None:
+    """Header stamp of the first marker of a serialized visualization_msgs/MarkerArray
+    (the predictor's DELETEALL, stamped like the cycle), None for an empty array."""
+    if len(raw) < 16 or struct.unpack_from("<I", raw, 4)[0] == 0:
+        return None
+    sec, nanosec = struct.unpack_from("<iI", raw, 8)
+    return sec * 1_000_000_000 + nanosec
+
+
 class _Recorder:
-    """Raw subscriptions that append (bag time, bytes) to a BagWriter from the spin thread."""
+    """Raw subscriptions that append (bag time, bytes) to a BagWriter from the spin thread,
+    and keep the newest prediction stamp (:meth:`wait_for_answer`)."""
 
     def __init__(self, node, writer: BagWriter | None, topics: list[str], clock: list[int]):
         self.writer, self.clock, self.count = writer, clock, 0
         self.lock = threading.Lock()
+        self.answered = threading.Condition(self.lock)
+        self.newest_prediction_ns: int | None = None
         for topic in topics:  # deep queues: a cycle publishes 6 Paths per agent at once
             qos = _qos(topic)
             qos.depth = RECORD_DEPTH
@@ -107,7 +128,18 @@ class _Recorder:
                 self.count += 1
                 if self.writer is not None:
                     self.writer.write(topic, self.clock[0], raw)
+                if topic == PREDICTIONS:
+                    stamp = marker_array_stamp_ns(raw)
+                    if stamp is not None and (self.newest_prediction_ns is None or stamp > self.newest_prediction_ns):
+                        self.newest_prediction_ns = stamp
+                        self.answered.notify_all()
         return on_message
+
+    def wait_for_answer(self, stamp_ns: int, timeout_s: float) -> bool:
+        """Until a prediction stamped at or after ``stamp_ns`` came; False on timeout."""
+        with self.answered:
+            return self.answered.wait_for(
+                lambda: self.newest_prediction_ns is not None and self.newest_prediction_ns >= stamp_ns, timeout_s)
 
 
 def _timeline(bag: SceneBag, lag_ns: int, tail_ns: int, step_ns: int) -> Iterator[tuple[int, str, int, bytes]]:
@@ -131,13 +163,17 @@ def _timeline(bag: SceneBag, lag_ns: int, tail_ns: int, step_ns: int) -> Iterato
             yield t + lag_ns, CLOCK, t, encode_clock(t)
 
 
+def _require_alive(proc: subprocess.Popen | None, bag_path: Path, predictor_log: Path | None) -> None:
+    if proc is not None and proc.poll() is not None:
+        raise BagError(bag_path, f"the spawned predictor exited with code {proc.returncode}"
+                       + (f" (see {predictor_log})" if predictor_log else ""))
+
+
 def _wait_for_predictor(node, pubs: dict, proc: subprocess.Popen | None, bag_path: Path, cfg: PlayConfig,
                         predictor_log: Path | None) -> None:
     deadline = time.monotonic() + cfg.discovery_timeout_s
     while pubs[TRACKS].get_subscription_count() == 0 or node.count_publishers(PREDICTIONS) == 0:
-        if proc is not None and proc.poll() is not None:
-            raise BagError(bag_path, f"the spawned predictor exited with code {proc.returncode}"
-                           + (f" (see {predictor_log})" if predictor_log else ""))
+        _require_alive(proc, bag_path, predictor_log)
         if time.monotonic() > deadline:
             raise BagError(bag_path, f"no predictor subscribed to {TRACKS} within {cfg.discovery_timeout_s:.0f} s: "
                            "start one with use_sim_time:=true, or pass --spawn")
@@ -146,27 +182,51 @@ def _wait_for_predictor(node, pubs: dict, proc: subprocess.Popen | None, bag_pat
 
 
 def _publish_all(bag: SceneBag, pubs: dict, clock_now: list[int], cfg: PlayConfig, stats: PlayStats,
-                 progress: bool) -> None:
+                 progress: bool, recorder: _Recorder, proc: subprocess.Popen | None,
+                 predictor_log: Path | None) -> None:
     step = 100_000_000
     total = sum(bag.topics[t].msgcount for t in INPUT_TOPICS if t in bag.topics)
     bar = tqdm(total=total, desc="play", unit="msg", disable=not progress)
     first = bag.start_ns
     wall0 = time.monotonic()
     last_stamp = first
+    tracks_pending = False  # lockstep: tracks went out since the last /clock
     for due, topic, stamp, raw in _timeline(bag, int(cfg.clock_lag_s * 1e9), int(cfg.tail_s * 1e9), step):
-        wait = wall0 + (due - first) / 1e9 / cfg.rate - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
+        if cfg.lockstep:
+            if topic == CLOCK:
+                time.sleep(cfg.lockstep_gap_s)
+        else:
+            wait = wall0 + (due - first) / 1e9 / cfg.rate - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
         if topic == CLOCK:
             clock_now[0] = stamp
         pubs[topic].publish(raw)
         stats.published += 1
         last_stamp = stamp
         bar.update()
+        if topic == TRACKS:
+            tracks_pending = True
+        elif topic == CLOCK and cfg.lockstep and tracks_pending:
+            tracks_pending = False
+            _await_answer(recorder, stamp, cfg, bag.path, proc, predictor_log)
     bar.close()
     time.sleep(cfg.drain_s)
     stats.wall_s = time.monotonic() - wall0
     stats.bag_s = (last_stamp - first) / 1e9
+
+
+def _await_answer(recorder: _Recorder, stamp_ns: int, cfg: PlayConfig, bag_path: Path,
+                  proc: subprocess.Popen | None, predictor_log: Path | None) -> None:
+    """Lockstep: wait for the prediction of the step at ``stamp_ns`` (a clear error if the
+    predictor died or stays silent)."""
+    deadline = time.monotonic() + cfg.answer_timeout_s
+    while not recorder.wait_for_answer(stamp_ns, 0.5):
+        _require_alive(proc, bag_path, predictor_log)
+        if time.monotonic() > deadline:
+            raise BagError(bag_path, f"--lockstep: the predictor did not answer the step at bag time "
+                           f"{stamp_ns / 1e9:.1f} s within {cfg.answer_timeout_s:.0f} s (is it running on "
+                           "use_sim_time:=true and publishing ~/output/predictions?)")
 
 
 def play(bag_path: Path, record: Path | None = None, record_paths: bool = False, spawn: bool = False,
@@ -204,7 +264,7 @@ def play(bag_path: Path, record: Path | None = None, record_paths: bool = False,
 
         stack.callback(stop_spinning)
         _wait_for_predictor(node, pubs, proc, bag_path, cfg, predictor_log)
-        _publish_all(bag, pubs, clock_now, cfg, stats, progress)
+        _publish_all(bag, pubs, clock_now, cfg, stats, progress, recorder, proc, predictor_log)
         with recorder.lock:
             stats.recorded = recorder.count
     return stats
