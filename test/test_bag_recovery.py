@@ -121,7 +121,8 @@ def test_bag_commands_read_a_cut_recording(tmp_path: Path) -> None:
     """replay -> a recording; cut it; score, plot and eval read it with one warning line."""
     venv_bin = Path(sys.executable).parent
     rec = tmp_path / "rec"
-    proc = _run(venv_bin / "eqdrive-bag", "replay", SAMPLE, "--offline", "--record", rec, "--no-progress")
+    proc = _run(venv_bin / "eqdrive-bag", "replay", SAMPLE, "--offline", "--ticks", "scored", "--record", rec,
+                "--no-progress")
     assert proc.returncode == 0, proc.stderr
     whole = _run(venv_bin / "eqdrive-bag", "score", rec, "--input", SAMPLE, "--json", tmp_path / "whole.json")
     assert whole.returncode == 0, whole.stderr
@@ -142,8 +143,8 @@ def test_bag_commands_read_a_cut_recording(tmp_path: Path) -> None:
     proc = _run(venv_bin / "eqdrive-eval", "--data", scene_cut, "--no-progress", "--json", tmp_path / "e.json")
     assert proc.returncode == 0, proc.stderr
     assert json.loads((tmp_path / "e.json").read_text())["scenes"] > 0
-    proc = _run(venv_bin / "eqdrive-bag", "replay", scene_cut, "--offline", "--record", tmp_path / "rec2",
-                "--no-progress")
+    proc = _run(venv_bin / "eqdrive-bag", "replay", scene_cut, "--offline", "--ticks", "scored",
+                "--record", tmp_path / "rec2", "--no-progress")
     assert proc.returncode == 0 and "cut off" in proc.stderr, proc.stderr
     # nothing complete: one clear line, exit 2
     hopeless = _cut(rec, tmp_path / "hopeless", 30, keep_metadata=False)

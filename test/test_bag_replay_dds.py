@@ -58,7 +58,7 @@ def test_dds_lockstep_replay_into_spawned_predictor_scores_like_offline(tmp_path
     assert counts[PATHS] == strips > 1000  # none lost on the way to the recording
 
     offline = tmp_path / "offline"
-    bag_tool("replay", SAMPLE, "--offline", "--record", offline, "--no-progress")
+    bag_tool("replay", SAMPLE, "--offline", "--ticks", "scored", "--record", offline, "--no-progress")
     scores = {}
     for name, rec in (("live", live), ("offline", offline)):
         bag_tool("score", rec, "--input", SAMPLE, "--json", tmp_path / f"{name}.json", "--csv", tmp_path / f"{name}.csv")
@@ -87,6 +87,20 @@ def test_replay_without_a_predictor_says_what_to_do(tmp_path: Path) -> None:
         "except BagError as e:\n    print(e); sys.exit(3)\n")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 3, proc.stderr
     assert "no predictor subscribed" in proc.stdout and "--spawn" in proc.stdout
+
+
+def test_lockstep_into_a_predictor_that_skips_steps_says_what_to_do(tmp_path: Path) -> None:
+    """At rate_hz 5 the node predicts every other step: lockstep waits for an answer to a
+    step that never comes, and says so (not a hang, not a traceback)."""
+    proc = subprocess.run([str(BIN / "python"), "-c", (
+        "import sys\n"
+        "from eqdrive_ros.ros.player import PlayConfig, play\n"
+        "from eqdrive_ros.bags.errors import BagError\n"
+        f"try:\n    play({str(SAMPLE)!r}, spawn=True, predictor_args=['-p', 'rate_hz:=5.0'], progress=False,\n"
+        "         cfg=PlayConfig(lockstep=True, answer_timeout_s=3.0))\n"
+        "except BagError as e:\n    print(e); sys.exit(3)\n")], capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert "did not answer the step" in proc.stdout and "rate_hz 10" in proc.stdout
 
 
 def test_replay_into_a_running_predictor(tmp_path: Path) -> None:

@@ -59,10 +59,15 @@ def run_executable(node_name: str, make_node: Callable[[], N], spin: Callable[[N
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        context = node.context if node is not None else None
         if node is not None:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        if context is not None:
+            # the rcl context and its DDS participant go now (the participant says goodbye to
+            # its peers), not at the interpreter's finalization, which exit_process skips
+            context.destroy()
     return 0
 
 

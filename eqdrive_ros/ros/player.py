@@ -225,8 +225,8 @@ def _await_answer(recorder: _Recorder, stamp_ns: int, cfg: PlayConfig, bag_path:
         _require_alive(proc, bag_path, predictor_log)
         if time.monotonic() > deadline:
             raise BagError(bag_path, f"--lockstep: the predictor did not answer the step at bag time "
-                           f"{stamp_ns / 1e9:.1f} s within {cfg.answer_timeout_s:.0f} s (is it running on "
-                           "use_sim_time:=true and publishing ~/output/predictions?)")
+                           f"{stamp_ns / 1e9:.1f} s within {cfg.answer_timeout_s:.0f} s: lockstep needs a predictor on "
+                           "use_sim_time:=true that predicts every step (rate_hz 10) on ~/output/predictions")
 
 
 def play(bag_path: Path, record: Path | None = None, record_paths: bool = False, spawn: bool = False,
