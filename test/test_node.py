@@ -388,6 +388,45 @@ def test_in_process_node_declares_described_ranged_parameters_and_skips_ticks_on
         rclpy.shutdown(context=context)
 
 
+def test_timer_does_not_repeat_the_last_step_while_the_next_is_arriving(tiny_model: Path) -> None:
+    """A timer tick that comes while the next step's burst is incomplete (on sim time each
+    step's /clock comes right after its tracks) predicts nothing, and the next step is
+    predicted once complete; with nothing arriving the timer repeats the last step."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from eqdrive_ros.ros.node import PredictorNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = PredictorNode(context=context, parameter_overrides=[Parameter("model_path", value=str(tiny_model))])
+    try:
+        node.timer.cancel()  # the test calls the planning step itself, and records what it asks the worker
+        requests: list[tuple[str, float | None]] = []
+        node.worker.request = lambda reason, at=None: requests.append((reason, at))
+        step, t0 = NS // 10, 1_000 * NS
+        cars = ("a", "b", "c")
+        for k in range(20):
+            for car in cars:
+                node.core.on_track(car, t0 + k * step, k * 1.0, 0.0, "map", received_s=time.monotonic())
+        last = t0 + 19 * step
+        wall = time.monotonic() + 1.0  # the burst is long complete
+        assert node._plan(frozenset({"timer"}), last, wall).t0_ns == last
+        node.core.on_track("a", last + step, 20.0, 0.0, "map", received_s=time.monotonic())  # b, c still to come
+        now = time.monotonic()
+        assert node._plan(frozenset({"timer"}), last + step, now) is False
+        assert requests == [("input", pytest.approx(now + node.settle_s, abs=0.05))]
+        for car in cars[1:]:
+            node.core.on_track(car, last + step, 20.0, 0.0, "map", received_s=time.monotonic())
+        later = time.monotonic() + 1.0
+        assert node._plan(frozenset({"input"}), last + step, later).t0_ns == last + step
+        # input stopped: after TIMER_QUIET periods the timer repeats the last step
+        assert node._plan(frozenset({"timer"}), last + 3 * step, later + 1.0).t0_ns == last + step
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
 def test_shipped_params_file_and_latched_lanes_for_a_late_node(tiny_model: Path, tmp_path: Path) -> None:
     """Lanes published before the node starts reach it (transient_local), and the node
     starts with the shipped config/predictor.yaml."""

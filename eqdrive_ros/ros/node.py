@@ -359,7 +359,9 @@ class _Predictor:
         periods after the last t0 (rate_hz caps the rate); not ready yet: look again when
         it will be. Timer: as ``PredictorCore.tick`` (also empty results, clock jumps),
         except that while input-triggered cycles are flowing it only takes a step they
-        have not predicted (e.g. one that came while the clock lagged behind it)."""
+        have not predicted (e.g. one that came while the clock lagged behind it), and that
+        it does not predict the last step again while the next one is still arriving
+        (with ``cycle_on_input``: the next is predicted once complete)."""
         core = self.core
         if "input" in reasons:
             t0 = core.prediction_time(now_ns, wall, self.settle_s)
@@ -377,6 +379,12 @@ class _Predictor:
         since_input = None if self._last_input_cycle_ns is None else now_ns - self._last_input_cycle_ns
         if since_input is not None and 0 <= since_input < TIMER_QUIET * self.period_ns and t0 == self._last_t0:
             return False  # input-triggered cycles are flowing and have this step already
+        newest = core.newest_step_ns
+        if self.cycle_on_input and t0 is not None and t0 == self._last_t0 and newest is not None and newest > t0:
+            # the next step's burst is still arriving (on sim time every cycle is the timer's: a
+            # step's /clock comes after its tracks): predict it once complete, not this one again
+            self.worker.request("input", at=core.ready_at_s(self.settle_s))
+            return False
         return None if t0 is None else self._prepare(t0)
 
     def _prepare(self, t0: int) -> CycleInput:
