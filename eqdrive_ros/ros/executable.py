@@ -12,7 +12,7 @@ from typing import Callable, NoReturn, TypeVar
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from eqdrive_ros.param_spec import Param
@@ -43,23 +43,36 @@ def descriptor(p: Param) -> ParameterDescriptor:
     return d
 
 
-def run_executable(node_name: str, make_node: Callable[[], N], spin: Callable[[N], None],
+def run_executable(node_name: str, make_node: Callable[[], N], spin: Callable[[N, Executor], None],
                    args: list[str] | None = None) -> int:
-    """``rclpy.init``, ``make_node()``, ``spin(node)``, then a clean shutdown. Returns the
-    exit code: 0 after SIGINT or the spin's end, 1 (one line on stderr) on StartupError."""
+    """``rclpy.init``, an executor, ``make_node()``, ``spin(node, executor)``, then a clean
+    shutdown. Returns the exit code: 0 after SIGINT or the spin's end, 1 (one line on
+    stderr) on StartupError.
+
+    The executor exists before the node: a SIGINT while the node starts (loading a model
+    or a map takes seconds) shuts the context down, and an executor created after that
+    fails on it (rclpy's half-built executor then prints a traceback as it is collected).
+    """
     logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
     rclpy.init(args=args if args is not None else sys.argv)
+    executor = SingleThreadedExecutor()
     node = None
     try:
         node = make_node()
-        spin(node)
+        spin(node, executor)
     except StartupError as exc:
         print(f"[FATAL] [{node_name}]: {exc}", file=sys.stderr)
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:  # rclpy's RCLError
+        if rclpy.ok():
+            raise
+        # SIGINT shut the context down while the node was starting (creating one of its
+        # entities failed on it): the same clean exit
     finally:
         context = node.context if node is not None else None
+        executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         if rclpy.ok():

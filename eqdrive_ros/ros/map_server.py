@@ -148,7 +148,8 @@ class MapServerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of the ``map_server`` executable. Exit 0 on SIGINT, 1 on start-up errors."""
-    return run_executable(NODE_NAME, MapServerNode, rclpy.spin, args)
+    return run_executable(NODE_NAME, MapServerNode, lambda node, executor: rclpy.spin(node, executor=executor),
+                          args)
 
 
 

@@ -38,7 +38,7 @@ from lifecycle_msgs.srv import ChangeState
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import Executor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -614,12 +614,11 @@ def managed_requested(context: Context | None = None) -> bool:
         probe.destroy_node()
 
 
-def _spin_predictor(node: "PredictorNode | ManagedPredictorNode") -> None:
+def _spin_predictor(node: "PredictorNode | ManagedPredictorNode", executor: Executor) -> None:
     """Spin until SIGINT or, for the managed node, the lifecycle shutdown (then a little
     longer, so the ChangeState reply gets out). Not ``spin_until_future_complete`` on a
     future that never completes: it adds a done-callback to it on every wake-up (the plain
     node's memory grew 0.3 MB a minute that way)."""
-    executor = SingleThreadedExecutor()
     executor.add_node(node)
     while rclpy.ok() and not node.finished.done():
         executor.spin_once(timeout_sec=SPIN_SLICE_S)
@@ -633,7 +632,6 @@ def main(args: list[str] | None = None) -> int:
     shutdown transition (``managed:=true``), 1 on start-up errors."""
     return run_executable(NODE_NAME, lambda: ManagedPredictorNode() if managed_requested() else PredictorNode(),
                           _spin_predictor, args)
-
 
 
 def executable() -> NoReturn:
