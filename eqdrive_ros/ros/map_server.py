@@ -152,7 +152,6 @@ def main(args: list[str] | None = None) -> int:
                           args)
 
 
-
 def executable() -> NoReturn:
     """The installed ``map_server``: :func:`main`, then the quick exit (``exit_process``)."""
     exit_process(main())
