@@ -192,7 +192,8 @@ def planner_node(mode: str):
     """The planner's node, its subscriptions made (call after ``rclpy.init()``): returns
     ``(node, cycles, diagnostics)``, the last two filled as the node spins: ``cycles`` by
     the predictions' header stamp (ns) -> {agents, paths, pred_ns, last_path_ns} (wall-clock
-    ns of the arrivals), ``diagnostics`` a list of (wall-clock ns, the node's key/values)."""
+    ns of the arrivals), ``diagnostics`` a list of (the node's clock when it published them,
+    ns: the wall clock, or sim time; the node's key/values)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Path as PathMsg
@@ -226,7 +227,8 @@ def planner_node(mode: str):
     def on_diagnostics(msg: DiagnosticArray) -> None:
         for s in msg.status:
             if s.name.startswith("eqdrive_predictor"):
-                diagnostics.append((time.time_ns(), {kv.key: kv.value for kv in s.values}))
+                stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec  # the node's clock (sim time too)
+                diagnostics.append((stamp, {kv.key: kv.value for kv in s.values}))
 
     node = rclpy.create_node("bench_planner")
     node.create_subscription(MarkerArray, f"{NODE}/output/predictions", on_predictions,
