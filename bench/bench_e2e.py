@@ -106,7 +106,7 @@ def run_tracker(args: argparse.Namespace) -> int:
     from visualization_msgs.msg import MarkerArray
 
     from eqdrive_ros.ros.encoders import encode_clock, encode_line_strips
-    from eqdrive_ros.ros.player import marker_array_stamp_ns
+    from eqdrive_ros.ros.player import Answers, PlayConfig
 
     lanes, tracks = lane_tracks(args.agents, args.seed)
     rclpy.init()
@@ -116,19 +116,10 @@ def run_tracker(args: argparse.Namespace) -> int:
     lanes_pub = node.create_publisher(MarkerArray, f"{NODE}/input/centerlines",
                                       QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                                  durability=DurabilityPolicy.TRANSIENT_LOCAL))
-    answered = threading.Condition()
-    newest = [-1]
+    answers = Answers()
     if args.lockstep:
         clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-
-        def on_prediction(raw: bytes) -> None:
-            stamp = marker_array_stamp_ns(raw)
-            with answered:
-                if stamp is not None and stamp > newest[0]:
-                    newest[0] = stamp
-                    answered.notify_all()
-
-        node.create_subscription(MarkerArray, f"{NODE}/output/predictions", on_prediction,
+        node.create_subscription(MarkerArray, f"{NODE}/output/predictions", answers.observe,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE), raw=True)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -165,14 +156,13 @@ def run_tracker(args: argparse.Namespace) -> int:
             msg.pose.pose.orientation.w = 1.0
             pub.publish(msg)
         if args.lockstep:
-            time.sleep(0.005)
+            time.sleep(PlayConfig.lockstep_gap_s)  # as the lockstep bag player
             clock_pub.publish(encode_clock(t_ns))
             asked = time.monotonic()
-            with answered:
-                if not answered.wait_for(lambda: newest[0] >= t_ns, timeout=30.0):
-                    print(f"the predictor did not answer step {k} within 30 s", file=sys.stderr)
-                    code = 1
-                    break
+            if not answers.wait_for(t_ns, 30.0):
+                print(f"the predictor did not answer step {k} within 30 s", file=sys.stderr)
+                code = 1
+                break
             answer_ms.append((time.monotonic() - asked) * 1e3)
     print(f"END {late}", flush=True)
     if answer_ms:

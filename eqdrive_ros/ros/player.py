@@ -108,15 +108,35 @@ def marker_array_stamp_ns(raw: bytes) -> int | None:
     return sec * 1_000_000_000 + nanosec
 
 
+class Answers:
+    """The newest stamp among the predictor's ``~/output/predictions`` seen so far: feed
+    each raw message to :meth:`observe` (any thread), wait with :meth:`wait_for`."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self.newest_ns: int | None = None
+
+    def observe(self, raw: bytes) -> None:
+        stamp = marker_array_stamp_ns(raw)
+        with self._cond:
+            if stamp is not None and (self.newest_ns is None or stamp > self.newest_ns):
+                self.newest_ns = stamp
+                self._cond.notify_all()
+
+    def wait_for(self, stamp_ns: int, timeout_s: float) -> bool:
+        """Until a prediction stamped at or after ``stamp_ns`` came; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.newest_ns is not None and self.newest_ns >= stamp_ns, timeout_s)
+
+
 class _Recorder:
     """Raw subscriptions that append (bag time, bytes) to a BagWriter from the spin thread,
-    and keep the newest prediction stamp (:meth:`wait_for_answer`)."""
+    and pass the predictions to ``answers`` (lockstep)."""
 
     def __init__(self, node, writer: BagWriter | None, topics: list[str], clock: list[int]):
         self.writer, self.clock, self.count = writer, clock, 0
         self.lock = threading.Lock()
-        self.answered = threading.Condition(self.lock)
-        self.newest_prediction_ns: int | None = None
+        self.answers = Answers()
         for topic in topics:  # deep queues: a cycle publishes 6 Paths per agent at once
             qos = _qos(topic)
             qos.depth = RECORD_DEPTH
@@ -128,18 +148,9 @@ class _Recorder:
                 self.count += 1
                 if self.writer is not None:
                     self.writer.write(topic, self.clock[0], raw)
-                if topic == PREDICTIONS:
-                    stamp = marker_array_stamp_ns(raw)
-                    if stamp is not None and (self.newest_prediction_ns is None or stamp > self.newest_prediction_ns):
-                        self.newest_prediction_ns = stamp
-                        self.answered.notify_all()
+            if topic == PREDICTIONS:
+                self.answers.observe(raw)
         return on_message
-
-    def wait_for_answer(self, stamp_ns: int, timeout_s: float) -> bool:
-        """Until a prediction stamped at or after ``stamp_ns`` came; False on timeout."""
-        with self.answered:
-            return self.answered.wait_for(
-                lambda: self.newest_prediction_ns is not None and self.newest_prediction_ns >= stamp_ns, timeout_s)
 
 
 def _timeline(bag: SceneBag, lag_ns: int, tail_ns: int, step_ns: int) -> Iterator[tuple[int, str, int, bytes]]:
@@ -221,7 +232,7 @@ def _await_answer(recorder: _Recorder, stamp_ns: int, cfg: PlayConfig, bag_path:
     """Lockstep: wait for the prediction of the step at ``stamp_ns`` (a clear error if the
     predictor died or stays silent)."""
     deadline = time.monotonic() + cfg.answer_timeout_s
-    while not recorder.wait_for_answer(stamp_ns, 0.5):
+    while not recorder.answers.wait_for(stamp_ns, 0.5):
         _require_alive(proc, bag_path, predictor_log)
         if time.monotonic() > deadline:
             raise BagError(bag_path, f"--lockstep: the predictor did not answer the step at bag time "
