@@ -13,6 +13,15 @@ paired against the fold's MLP with lanes:
         --png models/selection_curve.png
 
 Selection is inference only: no retraining, ~10 s per setting for 4,000 scenes here.
+Any other inference key varies with ``--vary KEY=V1,V2`` (repeatable, YAML values); the
+settings are the product of every axis. ``--folds 0,1,2`` scores only those folds' scenes
+(choose on some folds, confirm on the others). Each row is also paired against the first
+row (``Δ vs row 1``: the same scenes, so much tighter than against the MLP), and
+``--bands`` adds the miss rate by speed band (eqdrive-eval's bands):
+
+    PYTHONPATH=. .venv/bin/python bench/selection_curve.py --cv runs/cv_goal --data ... --map ... \
+        --r 0.25 --cover 2 --refine 2 --temperature 1.25 --midpoints 1 --set goal_select_moves=64 \
+        --vary goal_fast_cv_m=0,45 --vary goal_fast_temperature=0,1.5 --folds 0,1,2 --bands
 """
 
 from __future__ import annotations
@@ -25,8 +34,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from eqdrive_ros.baselines.mlp import predict_mlp
+from eqdrive_ros.evaluation.attribution import focal_speed, speed_band, speed_band_names
 from eqdrive_ros.evaluation.evaluator import model_method, out_of_fold
 from eqdrive_ros.evaluation.statistics import mean_se, paired_difference
 from eqdrive_ros.inference import scene_config_for
@@ -42,6 +53,14 @@ def floats(text: str) -> list[float]:
 
 def ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
+
+
+def parse_vary(item: str) -> tuple[str, list[object]]:
+    """'goal_fast_cv_m=0,45' -> ('goal_fast_cv_m', [0, 45]) (YAML values)."""
+    if "=" not in item:
+        raise SystemExit(f"--vary expects KEY=V1,V2, got {item!r}")
+    key, raw = item.split("=", 1)
+    return key.strip(), [yaml.safe_load(v) for v in raw.split(",") if v.strip()]
 
 
 def flags(text: str) -> list[bool]:
@@ -66,54 +85,86 @@ def main(argv: list[str] | None = None) -> int:
                    help="goal_select_midpoints values (comma list of 0/1)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a fixed inference setting for every row (repeatable), e.g. goal_select_moves=32")
+    p.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2",
+                   help="another inference setting over these values (repeatable; YAML values)")
+    p.add_argument("--folds", type=ints, help="score only the scenes of these folds (comma list; default: all)")
+    p.add_argument("--bands", action="store_true", help="also the miss rate by speed band")
     p.add_argument("--json", type=Path, help="write the rows here")
     p.add_argument("--png", type=Path, help="plot minFDE against MR here")
     p.add_argument("--cache-dir", type=Path)
     args = p.parse_args(argv)
 
-    folds = load_fold_models(args.cv, parse_settings(args.set))
-    samples = cached_samples([args.data], args.map, scene_config_for(folds.model[0].model.cfg), args.cache_dir,
+    vary = {key: values for key, values in (parse_vary(item) for item in args.vary)}
+    folds = load_fold_models(args.cv, parse_settings(args.set), only=args.folds)
+    first = next(m for m in folds.model if m is not None)
+    samples = cached_samples([args.data], args.map, scene_config_for(first.model.cfg), args.cache_dir,
                              progress=False)
     rows = np.flatnonzero(samples.is_focal)
     fold_of_row = scene_folds(args.cv, samples)[samples.scene_of[rows]]
     if (fold_of_row < 0).any():
         print(f"{int((fold_of_row < 0).sum())} scenes lie outside the run's folds", file=sys.stderr)
         return 2
+    if args.folds is not None:
+        chosen = np.isin(fold_of_row, args.folds)
+        rows, fold_of_row = rows[chosen], fold_of_row[chosen]
     batch = samples.subset(rows).batch
+    band = speed_band(focal_speed(batch))  # [N]
     gt = batch.future[:, 0]
     mlp_lanes = folds.mlp_lanes
     if args.baselines is not None:
         if read_cv(args.baselines)["cells"] != read_cv(args.cv)["cells"]:
             print(f"{args.baselines} is cut into other folds than {args.cv}", file=sys.stderr)
             return 2
-        mlp_lanes = load_fold_models(args.baselines).mlp_lanes
-    if any(m is None for m in mlp_lanes):
+        mlp_lanes = load_fold_models(args.baselines, only=args.folds).mlp_lanes
+    if any(m is None for m, f in zip(mlp_lanes, folds.model) if f is not None):
         print("no MLP with lanes in every fold (train them, or take another run's: --baselines RUN)", file=sys.stderr)
         return 2
     ref = forecast_errors(*out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in mlp_lanes])(batch), gt)
-    print(f"{len(rows)} scenes, {folds.folds} folds; MLP with lanes: minFDE {mean_se(ref['minFDE']).fmt()}, "
-          f"MR {mean_se(ref['MR']).fmt()}")
-    print("| midpoints | r | cover (m) | refine | T | blur (m) | minFDE | MR | brier | Δ minFDE vs MLP+lanes | Δ MR vs MLP+lanes | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"{len(rows)} scenes, folds {sorted(set(fold_of_row.tolist()))} of {folds.folds}; MLP with lanes: "
+          f"minFDE {mean_se(ref['minFDE']).fmt()}, MR {mean_se(ref['MR']).fmt()}")
+    names = speed_band_names()
+    if args.bands:
+        print("speed bands (m/s): " + ", ".join(f"{n} ({int((band == b).sum())})" for b, n in enumerate(names)))
+    extra = list(vary)
+    print("| midpoints | r | cover (m) | refine | T | blur (m) | " + "".join(f"{k} | " for k in extra)
+          + "minFDE | MR | brier | Δ minFDE vs MLP+lanes | Δ MR vs MLP+lanes | Δ minFDE vs row 1 | Δ MR vs row 1 | "
+          + ("MR by speed band | " if args.bands else "") + "s |")
+    print("|---" * (14 + len(extra) + int(args.bands)) + "|")
     out = []
-    for mid, r, cover, refine, temp, blur in itertools.product(args.midpoints, args.r, args.cover, args.refine,
-                                                               args.temperature, args.blur):
+    first_err = None
+    for mid, r, cover, refine, temp, blur, *values in itertools.product(
+            args.midpoints, args.r, args.cover, args.refine, args.temperature, args.blur, *vary.values()):
         t0 = time.perf_counter()
+        chosen_extra = dict(zip(extra, values))
         for f in folds.model:
-            f.with_settings(goal_select_r=r, goal_cover_m=cover, goal_select_refine=refine,
-                            goal_select_temperature=temp, goal_select_blur_m=blur, goal_select_midpoints=mid)
-        err = forecast_errors(*out_of_fold(fold_of_row, [model_method(f) for f in folds.model])(batch), gt)
+            if f is not None:
+                f.with_settings(goal_select_r=r, goal_cover_m=cover, goal_select_refine=refine,
+                                goal_select_temperature=temp, goal_select_blur_m=blur, goal_select_midpoints=mid,
+                                **chosen_extra)
+        err = forecast_errors(*out_of_fold(fold_of_row, [model_method(f) if f is not None else None
+                                                         for f in folds.model])(batch), gt)
+        first_err = first_err if first_err is not None else err
         d_fde, d_mr = paired_difference(err["minFDE"], ref["minFDE"]), paired_difference(err["MR"], ref["MR"])
+        s_fde, s_mr = (paired_difference(err[k], first_err[k]) for k in ("minFDE", "MR"))
+        by_band = [float(err["MR"][band == b].mean()) if (band == b).any() else float("nan") for b in range(len(names))]
         row = {"midpoints": mid, "r": r, "cover_m": cover, "refine": refine, "temperature": temp, "blur_m": blur,
+               **chosen_extra,
                "minFDE": mean_se(err["minFDE"]).mean, "minFDE_se": mean_se(err["minFDE"]).se,
                "MR": mean_se(err["MR"]).mean, "MR_se": mean_se(err["MR"]).se, "brier_minFDE": float(err["brier_minFDE"].mean()),
                "minFDE_rel": d_fde.relative, "minFDE_rel_se": d_fde.relative_se,
-               "MR_rel": d_mr.relative, "MR_rel_se": d_mr.relative_se}
+               "MR_rel": d_mr.relative, "MR_rel_se": d_mr.relative_se,
+               "minFDE_vs_first": s_fde.relative, "minFDE_vs_first_se": s_fde.relative_se,
+               "MR_vs_first": s_mr.relative, "MR_vs_first_se": s_mr.relative_se,
+               "MR_by_band": dict(zip(names, by_band))}
         out.append(row)
-        print(f"| {'on' if mid else 'off'} | {r:g} | {cover:g} | {refine} | {temp:g} | {blur:g} | {mean_se(err['minFDE']).fmt()} | {mean_se(err['MR']).fmt()} | "
-              f"{row['brier_minFDE']:.3f} | {d_fde.fmt()} | {d_mr.fmt()} | {time.perf_counter() - t0:.0f} |", flush=True)
+        print(f"| {'on' if mid else 'off'} | {r:g} | {cover:g} | {refine} | {temp:g} | {blur:g} | "
+              + "".join(f"{v} | " for v in values)
+              + f"{mean_se(err['minFDE']).fmt()} | {mean_se(err['MR']).fmt()} | {row['brier_minFDE']:.3f} | "
+              f"{d_fde.fmt()} | {d_mr.fmt()} | {s_fde.fmt()} | {s_mr.fmt()} | "
+              + (" / ".join(f"{v:.3f}" for v in by_band) + " | " if args.bands else "")
+              + f"{time.perf_counter() - t0:.0f} |", flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"scenes": int(len(rows)), "mlp_lanes": {
+        args.json.write_text(json.dumps({"scenes": int(len(rows)), "folds": sorted(set(fold_of_row.tolist())), "mlp_lanes": {
             "minFDE": float(ref["minFDE"].mean()), "MR": float(ref["MR"].mean())}, "rows": out}, indent=2) + "\n")
     if args.png:
         plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows))

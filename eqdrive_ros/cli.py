@@ -149,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "objective goal_select_r (0 minFDE-optimal .. 1 MR-optimal), its pools and the proposals' "
                           "reach (goal_cover_m, goal_select_refine, goal_select_temperature, goal_select_pool, "
                           "goal_select_moves, goal_select_blur_m, goal_select_midpoints, goal_select_centroid, "
-                          "goal_max_candidates, goal_reach_m, goal_reach_speed_factor) -- and write it (the weights "
+                          "goal_max_candidates, goal_reach_m, goal_reach_speed_factor; goal_fast_cv_m with goal_fast_midpoints, goal_fast_cover_m and "
+                          "goal_fast_temperature for the agents faster than that) -- and write it (the weights "
                           "are unchanged; the "
                           "change is recorded in the checkpoint). The node and every tool then use them; "
                           "eqdrive-eval --set tries settings without writing.")

@@ -109,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="inference setting of the model(s), e.g. --set goal_select_r=1.0 (the selection's "
                         "objective: 0 minFDE-optimal .. 1 MR-optimal), goal_cover_m, goal_select_refine, "
-                        "goal_select_temperature, goal_max_candidates (repeatable)")
+                        "goal_select_temperature, goal_max_candidates, goal_fast_cv_m (repeatable; every key: "
+                        "eqdrive configure --help)")
     p.add_argument("--reference", metavar="METHOD",
                    help="pair every method against this one on the same scenes (default: mlp_lanes when "
                         "scored, else lane_following), e.g. 'model' to compare --cv runs with the first "

@@ -491,3 +491,47 @@ def test_centroid_step_is_inference_only_and_moves_the_modes_ends() -> None:
     torch.manual_seed(0)
     b = model(agents, mask, lanes, lane_mask, focal_future=agents[:, 0, -30:]).traj
     assert torch.allclose(a, b, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("slow_midpoints", [True, False])
+def test_fast_agents_select_with_their_own_settings(slow_midpoints: bool) -> None:
+    """goal_fast_cv_m (inference): each agent at least that fast over the horizon is answered
+    exactly as with goal_fast_midpoints / goal_fast_temperature / goal_fast_cover_m for every
+    agent, each other agent as with the plain settings; training ignores it."""
+    from eqdrive_ros.inference import apply_inference_settings
+
+    model = make_model(torch.float64, goal_decoder=True)
+    scene = random_scene(seed=8)
+    with torch.no_grad():
+        cv_m = model(*scene).goal.vel.norm(dim=-1) * model.cfg.t_out * model.cfg.scale  # [B]
+        threshold = float(cv_m.median())
+        fast = cv_m >= threshold
+        assert fast.any() and (~fast).any(), "the scene needs slow and fast agents"
+        slow_set = {"goal_select_midpoints": slow_midpoints, "goal_select_temperature": 1.25, "goal_cover_m": 2.0,
+                    "goal_select_refine": 2, "goal_select_centroid": 1.0}
+        fast_set = {**slow_set, "goal_select_midpoints": not slow_midpoints, "goal_select_temperature": 2.0,
+                    "goal_cover_m": 3.0}
+        answers = {}
+        for name, settings in (("slow", slow_set), ("fast", fast_set), ("mixed", {
+                **slow_set, "goal_fast_cv_m": threshold, "goal_fast_midpoints": not slow_midpoints,
+                "goal_fast_temperature": 2.0, "goal_fast_cover_m": 3.0})):
+            apply_inference_settings(model, {"goal_fast_cv_m": 0.0, **settings})
+            answers[name] = model.forward_focal(*scene)  # trajectories [B, H, T, 2], probabilities [B, H]
+    for part, rows in (("slow", ~fast), ("fast", fast)):
+        for got, want in zip(answers["mixed"], answers[part]):
+            assert torch.allclose(got[rows], want[rows], rtol=0.0, atol=1e-9), part
+    # the two settings really differ on these agents (else the test shows nothing)
+    assert not torch.allclose(answers["slow"][1][fast], answers["fast"][1][fast], atol=1e-6)
+    model.train()
+    out = model(*scene, focal_future=scene[0][:, 0, -30:])
+    P, G = model.goal_decoder.lane_index.numel(), model.goal_decoder.grid.shape[0]
+    assert (out.goal.logits.shape[1] - G) % P == 0, "training scores the trained proposals only (no midpoints)"
+
+
+def test_fast_settings_are_validated() -> None:
+    with pytest.raises(ValueError, match="goal_fast_cv_m"):
+        EqDriveConfig(goal_fast_cv_m=-1.0)
+    with pytest.raises(ValueError, match="goal_fast_temperature"):
+        EqDriveConfig(goal_fast_temperature=-0.5)
+    with pytest.raises(ValueError, match="goal_fast_cover_m"):
+        EqDriveConfig(goal_fast_cover_m=-2.0)

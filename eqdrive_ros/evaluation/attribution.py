@@ -23,6 +23,7 @@ import torch
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.inference import Forecaster, model_inputs
 from eqdrive_ros.model.frame import to_frame
+from eqdrive_ros.model.goal_decoder import heatmap
 
 MISS_RADIUS_M = 2.0  # the argoverse miss threshold (metrics/forecasting.py)
 SPEED_BANDS_MPS = (0.0, 1.0, 5.0, 10.0, 15.0)  # lower edges; the last band is open
@@ -108,7 +109,7 @@ def goal_recall(forecaster: Forecaster, batch: SceneBatch, radius_m: float = MIS
         end = torch.from_numpy(np.ascontiguousarray(batch.future[s, 0, -1])).to(device, goal.pos.dtype)
         end_f = to_frame((end - origin).unsqueeze(1), out.heading, 1.0 / cfg.scale)  # [b, 1, 2] model units
         near = ((goal.pos - end_f).square().sum(-1) <= (radius_m / cfg.scale) ** 2) & goal.valid  # [b, N]
-        prob = torch.softmax(goal.logits / cfg.goal_select_temperature, dim=-1)
+        prob = heatmap(goal.logits, goal.vel, cfg, training=False)  # what the selection sees
         recall.append(near.any(-1).double().cpu().numpy())
         mass.append((prob * near).sum(-1).double().cpu().numpy())
     return {"proposal_recall": np.concatenate(recall), "goal_mass": np.concatenate(mass)}

@@ -18,7 +18,8 @@ from typing import Any, Mapping
 INFERENCE_KEYS = ("goal_select_r", "goal_cover_m", "goal_select_refine", "goal_select_temperature",
                   "goal_select_pool", "goal_select_moves", "goal_select_miss_cost_m", "goal_max_candidates",
                   "goal_reach_m", "goal_reach_speed_factor", "goal_select_blur_m", "goal_select_midpoints",
-                  "goal_select_centroid")
+                  "goal_select_centroid", "goal_fast_cv_m", "goal_fast_midpoints", "goal_fast_temperature",
+                  "goal_fast_cover_m")
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,13 @@ class EqDriveConfig:
     # inference only, in [0, 1]: after the selection each goal moves this share of the way to
     # the centroid of the pool mass it covers (goal_decoder.centroid_step; 0 = off)
     goal_select_centroid: float = 0.0
+    # inference only, > 0: agents whose constant-velocity distance over the horizon (t_out
+    # steps) is at least this many metres select their goals with the two settings below
+    # instead (goal_decoder.fast_rows: a fast agent's endpoint spreads along its lane)
+    goal_fast_cv_m: float = 0.0
+    goal_fast_midpoints: bool = False  # lane midpoints for the fast agents (goal_select_midpoints for the rest)
+    goal_fast_temperature: float = 0.0  # heatmap temperature for the fast agents (0: goal_select_temperature)
+    goal_fast_cover_m: float = 0.0  # the selection's disc radius for the fast agents (0: goal_cover_m)
     goal_min_mass: float = 1e-4  # floor of a mode's probability mass before the log
     # choice: each proposal also sees the neighbours (goal_decoder.py): its distance to the
     # nearest neighbour now and to the nearest neighbour's constant-velocity 3 s endpoint,
@@ -205,6 +213,9 @@ class EqDriveConfig:
             raise ValueError("EqDriveConfig.goal_hit_weight must be >= 0")
         if not 0.0 <= self.goal_select_centroid <= 1.0:
             raise ValueError(f"EqDriveConfig.goal_select_centroid must be in [0, 1], got {self.goal_select_centroid!r}")
+        for name in ("goal_fast_cv_m", "goal_fast_temperature", "goal_fast_cover_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"EqDriveConfig.{name} must be >= 0 (0 = off), got {getattr(self, name)!r}")
         if self.goal_select_blur_m < 0:
             raise ValueError(f"EqDriveConfig.goal_select_blur_m must be >= 0, got {self.goal_select_blur_m!r}")
         if self.goal_reach_m < 0 or self.goal_reach_speed_factor < 0:

@@ -30,6 +30,8 @@ proposals, N = L * P + G proposals, H modes, T = T_out steps, E = goal_hidden.
    r = ``goal_select_r`` from minFDE-optimal (0) to MR-optimal (1), as DenseTNT; a
    choice's probability is the mass it covers; with ``goal_select_centroid`` (inference)
    each chosen goal then moves towards the centroid of that mass (:func:`centroid_step`);
+   with ``goal_fast_cv_m`` (inference) the agents at least that fast over the horizon
+   select with their own midpoints, temperature and disc (``goal_fast_*``, :func:`fast_rows`);
 4. completion [H, B, T, 2]: a quadratic Bezier from the agent (its constant velocity as
    the start tangent) to the refined goal, plus a residual MLP of [context; goal; velocity].
    In training the true endpoint is completed too (teacher forcing, TNT) and the proposal
@@ -86,8 +88,9 @@ def grid_proposals(cfg: EqDriveConfig) -> Tensor:
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1) / cfg.scale
 
 
-def selection_cost(dist: Tensor, radius: float, r: float) -> Tensor:
-    """The cost of answering with a goal at distance ``dist`` (pos units) from the truth:
+def selection_cost(dist: Tensor, radius: float | Tensor, r: float) -> Tensor:
+    """The cost of answering with a goal at distance ``dist`` (pos units) from the truth
+    (``radius`` a number or a tensor broadcasting against ``dist``):
     (1 - r) * dist / radius + r * [dist > radius] -- expected minFDE (r = 0) to the miss
     rate (r = 1), in units of the miss radius so that r alone sets the trade-off."""
     miss = (dist > radius).to(dist.dtype)
@@ -120,6 +123,37 @@ def lane_midpoints(logits: Tensor, pos: Tensor, anchor: Tensor, valid: Tensor) -
             join(valid, mid_valid))
 
 
+def fast_rows(cfg: EqDriveConfig, vel: Tensor, training: bool) -> Tensor | None:
+    """vel [B, 2] the focal constant velocity (model units per step) -> [B] bool: the agents
+    that select with the fast settings (``goal_fast_cv_m``: their constant-velocity
+    distance over the horizon is at least that), or None when the setting is off or in
+    training (inference only)."""
+    if training or cfg.goal_fast_cv_m <= 0:
+        return None
+    return vel.norm(dim=-1) * (cfg.t_out * cfg.scale) >= cfg.goal_fast_cv_m
+
+
+def heatmap(logits: Tensor, vel: Tensor, cfg: EqDriveConfig, training: bool) -> Tensor:
+    """What the selection sees: logits [B, N], vel [B, 2] -> softmax(logits / T) [B, N],
+    T = ``goal_select_temperature``, for the fast agents (:func:`fast_rows`)
+    ``goal_fast_temperature`` when that is set."""
+    fast = fast_rows(cfg, vel, training)
+    if fast is None or cfg.goal_fast_temperature <= 0:
+        return torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
+    temp = torch.where(fast, cfg.goal_fast_temperature, cfg.goal_select_temperature).to(logits.dtype)  # [B]
+    return torch.softmax(logits / temp.unsqueeze(-1), dim=-1)
+
+
+def midpoints_only_in(rows: Tensor, logits: Tensor, valid: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """Undo :func:`lane_midpoints` outside ``rows`` [B] bool: logits [B, n + m] and valid
+    (its output: n lane proposals, then m midpoints) -> the same where the other rows have
+    their midpoints invalid (-inf) and their lane logits back at full mass (+ log 2)."""
+    keep = rows.unsqueeze(-1)  # [B, 1]
+    lane = torch.where(keep, logits[:, :n], logits[:, :n] + math.log(2.0))
+    mid = logits[:, n:].masked_fill(~keep, float("-inf"))
+    return torch.cat([lane, mid], dim=1), torch.cat([valid[:, :n], valid[:, n:] & keep], dim=1)
+
+
 def stable_descending_order(x: Tensor) -> Tensor:
     """x [B, n] -> the indices [B, n] that sort each row descending, ties in index order
     (as ``sort(descending=True, stable=True)``), from an [B, n, n] rank count: exact, and
@@ -139,7 +173,7 @@ def likeliest(prob: Tensor, pos: Tensor, pool: int) -> tuple[Tensor, Tensor, Ten
     return p, top, pos.gather(1, top.unsqueeze(-1).expand(top.shape + (2,)))
 
 
-def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
+def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float | Tensor,
                  refine: int = 0, r: float = 1.0, moves: int = 32, blur: float = 0.0) -> tuple[Tensor, Tensor]:
     """Choose ``num`` goals: prob [B, N] (sums to 1), pos [B, N, 2] -> indices [B, num]
     into N and the probability mass each choice covers [B, num] (descending).
@@ -153,7 +187,8 @@ def select_goals(prob: Tensor, pos: Tensor, num: int, pool: int, radius: float,
     it covers (each proposal counted once, by the first choice covering it). ``blur`` > 0
     (same units as ``pos``): the pool's masses are first spread over their pool neighbours
     by a Gaussian of that width (p <- K p, the pool's total kept), so the objective sees a
-    smoothed heatmap. Vectorised over B, without gradient."""
+    smoothed heatmap. ``radius``: one for every row, or [B, 1, 1] per row. Vectorised over
+    B, without gradient."""
     with torch.no_grad():
         B = prob.shape[0]
         p, top, pts = likeliest(prob, pos, pool)  # [B, M] descending, [B, M], [B, M, 2]
@@ -228,7 +263,7 @@ TIE_RELATIVE = 1e-4
 TIE_ABSOLUTE = 1e-12
 
 
-def centroid_step(prob: Tensor, pos: Tensor, goals: Tensor, pool: int, radius: float, share: float) -> Tensor:
+def centroid_step(prob: Tensor, pos: Tensor, goals: Tensor, pool: int, radius: float | Tensor, share: float) -> Tensor:
     """Each goal moved ``share`` of the way to the centroid of the mass it covers: prob
     [B, N], pos [B, N, 2], goals [B, H, 2] -> [B, H, 2]. A goal covers the ``pool`` most
     likely proposals within ``radius`` of it that are nearer to it than to any other goal
@@ -249,24 +284,36 @@ def centroid_step(prob: Tensor, pos: Tensor, goals: Tensor, pool: int, radius: f
         return torch.where(total > 0, goals + share * (centroid - goals), goals)
 
 
-def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, members: int = 1) -> tuple[Tensor, Tensor]:
+def cover_radius(cfg: EqDriveConfig, vel: Tensor | None, training: bool) -> float | Tensor:
+    """The selection's disc radius in model units: ``goal_cover_m``, or per agent [B, 1, 1]
+    with ``goal_fast_cover_m`` for the fast agents (:func:`fast_rows`; vel [B, 2])."""
+    radius = cfg.goal_cover_m / cfg.scale
+    fast = fast_rows(cfg, vel, training) if vel is not None else None
+    if fast is None or cfg.goal_fast_cover_m <= 0:
+        return radius
+    return torch.where(fast, cfg.goal_fast_cover_m / cfg.scale, radius).to(vel.dtype).view(-1, 1, 1)
+
+
+def choose_goals(prob: Tensor, pos: Tensor, cfg: EqDriveConfig, training: bool, members: int = 1,
+                 vel: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """:func:`select_goals` with ``cfg``'s settings: plain greedy coverage in training (the
     winner-takes-all term trains the completion of what it picks), refined at inference;
-    ``members`` models pooled into ``prob`` / ``pos`` (goal_ensemble.py) widen the pools."""
-    return select_goals(prob, pos, cfg.num_modes, cfg.goal_select_pool * members, cfg.goal_cover_m / cfg.scale,
+    ``members`` models pooled into ``prob`` / ``pos`` (goal_ensemble.py) widen the pools;
+    vel [B, 2] the focal constant velocity (the fast agents' settings)."""
+    return select_goals(prob, pos, cfg.num_modes, cfg.goal_select_pool * members, cover_radius(cfg, vel, training),
                         0 if training else cfg.goal_select_refine, cfg.selection_r(), cfg.goal_select_moves * members,
                         0.0 if training else cfg.goal_select_blur_m / cfg.scale)
 
 
 def place_goals(prob: Tensor, pos: Tensor, idx: Tensor, cfg: EqDriveConfig, training: bool,
-                members: int = 1) -> Tensor:
+                members: int = 1, vel: Tensor | None = None) -> Tensor:
     """The chosen proposals idx [B, H] of pos [B, N, 2] as goals [B, H, 2]; at inference
     with ``goal_select_centroid`` moved towards the mass each covers (:func:`centroid_step`,
     over the selection's pool, ``members`` times it for a pooled ensemble)."""
     goals = pos.gather(1, idx.unsqueeze(-1).expand(idx.shape + (2,)))  # [B, H, 2]
     if training or cfg.goal_select_centroid <= 0:
         return goals
-    return centroid_step(prob, pos, goals, cfg.goal_select_pool * members, cfg.goal_cover_m / cfg.scale,
+    return centroid_step(prob, pos, goals, cfg.goal_select_pool * members, cover_radius(cfg, vel, training),
                          cfg.goal_select_centroid)
 
 
@@ -361,9 +408,9 @@ class GoalDecoder(nn.Module):
         [B, E], vel [B, 2] -> trajectories [H, B, 2, T] in F (coordinate-major:
         :meth:`complete_xy`) and mode logits [B, H] (the log of the mass each choice covers)."""
         cfg = self.cfg
-        prob = torch.softmax(logits / cfg.goal_select_temperature, dim=-1)
-        idx, mass = choose_goals(prob, pos, cfg, self.training)  # [B, H] each
-        goals = place_goals(prob, pos, idx, cfg, self.training)  # [B, H, 2]
+        prob = heatmap(logits, vel, cfg, self.training)  # [B, N]
+        idx, mass = choose_goals(prob, pos, cfg, self.training, vel=vel)  # [B, H] each
+        goals = place_goals(prob, pos, idx, cfg, self.training, vel=vel)  # [B, H, 2]
         traj = self.complete_xy(ctx, goals.transpose(0, 1), vel)  # [H, B, 2, T]
         return traj, torch.log(mass.clamp_min(cfg.goal_min_mass))
 
@@ -440,10 +487,15 @@ class GoalDecoder(nn.Module):
                            lane_valid.new_ones(B, G)], dim=1)  # [B, N]
         if reached is not None:
             valid = valid & reached
-        if not self.training and cfg.goal_select_midpoints and P > 1:
+        fast = fast_rows(cfg, vel, self.training)  # [B] bool or None
+        mid_fast = cfg.goal_fast_midpoints if fast is not None else cfg.goal_select_midpoints
+        if not self.training and (cfg.goal_select_midpoints or mid_fast) and P > 1:
             n = L * P
             lane = lane_midpoints(logits[:, :n].view(B, L, P), refined[:, :n].view(B, L, P, 2),
                                   pos[:, :n].view(B, L, P, 2), valid[:, :n].view(B, L, P))
+            if fast is not None and mid_fast != cfg.goal_select_midpoints:  # midpoints for some rows only
+                l_logits, l_valid = midpoints_only_in(fast if mid_fast else ~fast, lane[0], lane[3], n)
+                lane = (l_logits, lane[1], lane[2], l_valid)
             logits, refined, pos, valid = (torch.cat([x, t[:, n:]], dim=1)
                                            for x, t in zip(lane, (logits, refined, pos, valid)))
         return GoalOutput(logits=logits, anchor=pos, pos=refined, valid=valid, ctx=ctx, vel=vel)

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from .eqdrive import EqDrive, EqDriveOutput
-from .goal_decoder import choose_goals, place_goals
+from .goal_decoder import choose_goals, heatmap, place_goals
 
 
 class GoalEnsemble(nn.Module):
@@ -42,10 +42,11 @@ class GoalEnsemble(nn.Module):
         outs = [m(agents, agent_mask, lanes, lane_mask) for m in self.members]
         goals = [o.goal for o in outs]
         M = len(outs)
-        prob = torch.cat([torch.softmax(g.logits / cfg.goal_select_temperature, dim=-1) / M for g in goals], 1)  # [B, M N]
+        prob = torch.cat([heatmap(g.logits, g.vel, cfg, self.training) / M for g in goals], 1)  # [B, M N]
         pos = torch.cat([g.pos for g in goals], dim=1)  # [B, M N, 2] frame F, model units
-        idx, mass = choose_goals(prob, pos, cfg, self.training, members=M)  # M times the proposals
-        chosen = place_goals(prob, pos, idx, cfg, self.training, members=M).transpose(0, 1)  # [H, B, 2]
+        vel = goals[0].vel  # [B, 2] the same for every member (it depends on the scene only)
+        idx, mass = choose_goals(prob, pos, cfg, self.training, members=M, vel=vel)  # M times the proposals
+        chosen = place_goals(prob, pos, idx, cfg, self.training, members=M, vel=vel).transpose(0, 1)  # [H, B, 2]
         focal_f = torch.stack([m.goal_decoder.complete_to(g.ctx, chosen, g.vel)
                                for m, g in zip(self.members, goals)]).mean(0)  # [H, B, T, 2]
         c, s = outs[0].heading.unbind(-1)  # [B] each

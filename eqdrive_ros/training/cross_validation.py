@@ -31,7 +31,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Collection
 
 import numpy as np
 
@@ -216,16 +216,25 @@ class FoldModels:
     mlp: list[Any]  # [K] MlpModel or None
 
 
-def load_fold_models(out: Path, settings: dict[str, Any] | None = None) -> FoldModels:
+def load_fold_models(out: Path, settings: dict[str, Any] | None = None,
+                     only: Collection[int] | None = None) -> FoldModels:
     """Every fold's final EqDrive (with inference ``settings`` applied) and MLP baselines
-    of the run ``out``; a clear error for a fold that has not finished."""
+    of the run ``out``; a clear error for a fold that has not finished. ``only``: load
+    these folds, the others' entries None (scoring a subset of the scenes)."""
     from eqdrive_ros.baselines.mlp import load_mlp
     from eqdrive_ros.inference import Forecaster
 
     desc = read_cv(out)
     k = int(desc["folds"])
+    if only is not None and not set(only) <= set(range(k)):
+        raise UsageError(f"{out} has folds 0..{k - 1}, not {sorted(set(only) - set(range(k)))}")
     model, lanes, past = [], [], []
     for fold in range(k):
+        if only is not None and fold not in only:
+            model.append(None)
+            lanes.append(None)
+            past.append(None)
+            continue
         d = fold_dir(out, fold)
         if not (d / FINAL).exists():
             raise UsageError(f"fold {fold} of {out} has not finished training (no {d / FINAL}); continue it with "
