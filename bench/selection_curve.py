@@ -167,11 +167,18 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps({"scenes": int(len(rows)), "folds": sorted(set(fold_of_row.tolist())), "mlp_lanes": {
             "minFDE": float(ref["minFDE"].mean()), "MR": float(ref["MR"].mean())}, "rows": out}, indent=2) + "\n")
     if args.png:
-        plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows))
+        plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows), extra)
     return 0
 
 
-def plot(rows: list[dict], ref_fde: float, ref_mr: float, png: Path, scenes: int) -> None:
+def ignored(key: str, settings: dict[str, object]) -> bool:
+    """A fast agents' setting while goal_fast_cv_m is 0 (off): it changes nothing."""
+    return key.startswith("goal_fast_") and key != "goal_fast_cv_m" and settings.get("goal_fast_cv_m", 1) == 0
+
+
+def plot(rows: list[dict], ref_fde: float, ref_mr: float, png: Path, scenes: int, extra: list[str] = ()) -> None:
+    """minFDE against MR, one line over r per combination of the other settings (``extra``:
+    the --vary keys, named in the legend)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -180,12 +187,15 @@ def plot(rows: list[dict], ref_fde: float, ref_mr: float, png: Path, scenes: int
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
-        groups.setdefault((row.get("midpoints", False), row["cover_m"], row["refine"], row["temperature"]), []).append(row)
-    for (mid, cover, refine, temp), rs in groups.items():
+        key = (row.get("midpoints", False), row["cover_m"], row["refine"], row["temperature"],
+               tuple((k, row[k]) for k in extra))
+        groups.setdefault(key, []).append(row)
+    for (mid, cover, refine, temp, others), rs in groups.items():
         rs = sorted(rs, key=lambda x: x["r"])
         ax.errorbar([x["MR"] for x in rs], [x["minFDE"] for x in rs], xerr=[x["MR_se"] for x in rs],
                     yerr=[x["minFDE_se"] for x in rs], marker="o", capsize=2,
-                    label=f"EqDrive, {'midpoints, ' if mid else ''}disc {cover:g} m, {refine} refine, T {temp:g}")
+                    label=f"EqDrive, {'midpoints, ' if mid else ''}disc {cover:g} m, {refine} refine, T {temp:g}"
+                    + "".join(f", {k} {v}" for k, v in others if not ignored(k, dict(others))))
         for x in rs:
             ax.annotate(f"r={x['r']:g}", (x["MR"], x["minFDE"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.plot([ref_mr], [ref_fde], "ks", label="MLP with lanes")

@@ -434,15 +434,17 @@ def test_distillation_teaches_each_fold_with_the_teacher_run_s_fold_model(cv_run
         assert message in capsys.readouterr().err
 
 
-def test_the_stored_reference_holds_every_shared_scene_out_of_fold(shared_data: Path) -> None:
-    """models/cv/shipped_recipe.scenes.csv.gz (eqdrive compare's reference): one row per
-    shared scene, the shipped recipe and its baselines, every metric finite."""
+@pytest.mark.parametrize("name", ["shipped_recipe", "shipped_recipe_rerun"])
+def test_the_stored_reference_holds_every_shared_scene_out_of_fold(shared_data: Path, name: str) -> None:
+    """models/cv/<name>.scenes.csv.gz (eqdrive compare's references: the shipped recipe and
+    a second run of it): one row per shared scene, the shipped recipe and its baselines,
+    every metric finite."""
     import gzip
 
     from eqdrive_ros.data.directory import list_scene_sources
     from eqdrive_ros.data.argoverse1 import av1_scene_id
 
-    path = Path(__file__).resolve().parents[1] / "models" / "cv" / "shipped_recipe.scenes.csv.gz"
+    path = Path(__file__).resolve().parents[1] / "models" / "cv" / f"{name}.scenes.csv.gz"
     with gzip.open(path, "rt", newline="") as f:
         rows = list(csv.DictReader(f))
     ids = [r["scene_id"] for r in rows]
