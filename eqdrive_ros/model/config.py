@@ -132,7 +132,7 @@ class EqDriveConfig:
     # the centroid of the pool mass it covers (goal_decoder.centroid_step; 0 = off)
     goal_select_centroid: float = 0.0
     # inference only, > 0: agents whose constant-velocity distance over the horizon (t_out
-    # steps) is at least this many metres select their goals with the two settings below
+    # steps) is at least this many metres select their goals with the three settings below
     # instead (goal_decoder.fast_rows: a fast agent's endpoint spreads along its lane)
     goal_fast_cv_m: float = 0.0
     goal_fast_midpoints: bool = False  # lane midpoints for the fast agents (goal_select_midpoints for the rest)
