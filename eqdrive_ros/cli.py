@@ -100,10 +100,10 @@ def _configure(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     """Paired comparison of two per-scene files (evaluation/compare.py)."""
     from eqdrive_ros.errors import UsageError
-    from eqdrive_ros.evaluation.compare import DEFAULT_METRICS, Side, compare, markdown
+    from eqdrive_ros.evaluation.compare import DEFAULT_METRICS, compare, markdown, parse_sides
 
-    a, b = Side.parse(args.a), Side.parse(args.b)
     try:
+        a, b = parse_sides(args.a), parse_sides(args.b)
         rows, scenes = compare(a, b, args.metric or DEFAULT_METRICS,
                                intersect=args.intersect)
     except (UsageError, ValueError) as exc:
@@ -163,9 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "OUT.scenes.csv) with method B of another (or the same) on the same scenes: means "
                           "± standard errors and the paired difference A - B with its SE, absolute and relative. "
                           "A side is FILE[#METHOD] (default method: model), e.g. runs/new/eval.scenes.csv "
-                          "models/cv/shipped_recipe.scenes.csv.gz#mlp_lanes.")
-    comp.add_argument("a", metavar="A", help="FILE[#METHOD]")
-    comp.add_argument("b", metavar="B", help="FILE[#METHOD]: the reference")
+                          "models/cv/shipped_recipe.scenes.csv.gz#mlp_lanes; several joined by '+' are their "
+                          "per-scene mean, e.g. the two stored runs of the shipped recipe: "
+                          "models/cv/shipped_recipe.scenes.csv.gz+models/cv/shipped_recipe_rerun.scenes.csv.gz "
+                          "(two trainings differ by their training noise; their mean has less of it).")
+    comp.add_argument("a", metavar="A", help="FILE[#METHOD][+FILE[#METHOD]...]")
+    comp.add_argument("b", metavar="B", help="FILE[#METHOD][+FILE[#METHOD]...]: the reference")
     comp.add_argument("--metric", action="append", metavar="NAME",
                       help="metric to compare (repeatable; default minADE, minFDE, MR, brier_minFDE)")
     comp.add_argument("--intersect", action="store_true",

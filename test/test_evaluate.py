@@ -202,6 +202,21 @@ def test_compare_pairs_two_per_scene_files(synthetic: Path, tiny_model: Path, tm
     assert "mlp_lanes" in capsys.readouterr().err
     assert cli.main(["compare", str(tmp_path / "none.csv"), str(per_scene)]) == 2
     assert "no such file" in capsys.readouterr().err
+    # a side of several files is their per-scene mean (two trainings of one recipe)
+    from eqdrive_ros.evaluation.compare import parse_sides, read_scene_values
+
+    mean, _ = compare(parse_sides(f"{per_scene}#model+{stored}#mlp_lanes"), Side.parse(str(per_scene)))
+    model = read_scene_values(Side.parse(str(per_scene)), ["minFDE"])["minFDE"]
+    lanes = read_scene_values(Side.parse(f"{per_scene}#mlp_lanes"), ["minFDE"])["minFDE"]
+    fde = next(r for r in mean if r.metric == "minFDE")
+    assert fde.a.mean == pytest.approx(float(np.mean((model + lanes) / 2)), abs=1e-9)
+    assert fde.paired.diff.mean == pytest.approx(float(np.mean((lanes - model) / 2)), abs=1e-9)
+    assert cli.main(["compare", f"{per_scene}+{stored}", str(per_scene)]) == 0
+    assert "(the mean of 2)" in capsys.readouterr().out
+    assert cli.main(["compare", f"{per_scene}+{fewer}", str(per_scene)]) == 2
+    assert "in common with the others" in capsys.readouterr().err
+    assert cli.main(["compare", f"{per_scene}+", str(per_scene)]) == 2
+    assert "joined by '+'" in capsys.readouterr().err
 
 
 def test_compare_into_a_closed_pipe_is_quiet() -> None:

@@ -8,7 +8,9 @@ report uses (evaluation/statistics.py). A stored reference file therefore saves
 retraining the reference to compare a new recipe with it.
 
 A side is ``FILE[#METHOD]`` (the method defaults to ``model``), e.g.
-``runs/new/eval.scenes.csv`` or ``runs/ref/eval.scenes.csv#mlp_lanes``.
+``runs/new/eval.scenes.csv`` or ``runs/ref/eval.scenes.csv#mlp_lanes``; several joined by
+``+`` are one side, their per-scene mean (several trainings of one recipe: two runs of a
+5-fold cross-validation differ by their training noise, and their mean has less of it).
 """
 
 from __future__ import annotations
@@ -102,17 +104,54 @@ def _is_number(text: str | None) -> bool:
     return True
 
 
-def compare(a: Side, b: Side, metrics: Sequence[str] = DEFAULT_METRICS,
+def parse_sides(spec: str) -> list[Side]:
+    """``FILE[#METHOD][+FILE[#METHOD]...]`` -> the sides whose per-scene mean is one side."""
+    parts = [part for part in spec.split("+")]
+    if not all(parts):
+        raise UsageError(f"{spec!r}: a side is FILE[#METHOD], several joined by '+'")
+    return [Side.parse(part) for part in parts]
+
+
+def side_label(sides: Sequence[Side]) -> str:
+    return " + ".join(s.label for s in sides) + (f" (the mean of {len(sides)})" if len(sides) > 1 else "")
+
+
+def read_mean(sides: Sequence[Side], metrics: Sequence[str], intersect: bool = False) -> dict[str, np.ndarray]:
+    """:func:`read_scene_values` of one side or the per-scene mean of several, on the rows
+    they all hold (the same rows required unless ``intersect``)."""
+    parts = [read_scene_values(side, metrics) for side in sides]
+    if len(parts) == 1:
+        return parts[0]
+    common = parts[0][SCENE_COLUMN]
+    for part in parts[1:]:
+        common = np.intersect1d(common, part[SCENE_COLUMN])
+    for side, part in zip(sides, parts):
+        if not intersect and len(common) != len(part[SCENE_COLUMN]):
+            raise UsageError(f"{side.path} has {len(part[SCENE_COLUMN])} scenes, {len(common)} in common with the "
+                             "others it is averaged with (--intersect averages the common ones)")
+    out: dict[str, np.ndarray] = {SCENE_COLUMN: common}
+    rows = [np.asarray([{s: i for i, s in enumerate(part[SCENE_COLUMN])}[c] for c in common]) if len(common) else
+            np.zeros(0, dtype=int) for part in parts]
+    for m in metrics:
+        out[m] = np.mean([part[m][r] for part, r in zip(parts, rows)], axis=0)
+    return out
+
+
+def compare(a: Side | Sequence[Side], b: Side | Sequence[Side], metrics: Sequence[str] = DEFAULT_METRICS,
             intersect: bool = False) -> tuple[list[MetricComparison], int]:
     """``a`` against ``b`` per metric on their common rows; (comparisons, scenes). Both
-    must hold the same rows (scenes, or <scene>/<track>) unless ``intersect``."""
-    va, vb = read_scene_values(a, metrics), read_scene_values(b, metrics)
+    must hold the same rows (scenes, or <scene>/<track>) unless ``intersect``. A side
+    given as several is their per-scene mean (:func:`read_mean`)."""
+    sides_a = [a] if isinstance(a, Side) else list(a)
+    sides_b = [b] if isinstance(b, Side) else list(b)
+    va, vb = read_mean(sides_a, metrics, intersect), read_mean(sides_b, metrics, intersect)
+    name_a, name_b = sides_a[0].path, sides_b[0].path
     ids_a, ids_b = va[SCENE_COLUMN], vb[SCENE_COLUMN]
     common = np.intersect1d(ids_a, ids_b)
     if len(common) == 0:
-        raise UsageError(f"{a.path} and {b.path} share no scene")
+        raise UsageError(f"{name_a} and {name_b} share no scene")
     if not intersect and (len(common) != len(ids_a) or len(common) != len(ids_b)):
-        raise UsageError(f"{a.path} has {len(ids_a)} scenes, {b.path} {len(ids_b)}, {len(common)} in common: "
+        raise UsageError(f"{name_a} has {len(ids_a)} scenes, {name_b} {len(ids_b)}, {len(common)} in common: "
                          "a paired comparison needs the same scenes (--intersect compares the common ones)")
     ia = {s: i for i, s in enumerate(ids_a)}
     ib = {s: i for i, s in enumerate(ids_b)}
@@ -126,10 +165,12 @@ def compare(a: Side, b: Side, metrics: Sequence[str] = DEFAULT_METRICS,
     return out, len(common) if clusters is None else len(np.unique(clusters))
 
 
-def markdown(a: Side, b: Side, rows: Sequence[MetricComparison], scenes: int) -> str:
+def markdown(a: Side | Sequence[Side], b: Side | Sequence[Side], rows: Sequence[MetricComparison], scenes: int) -> str:
     n = rows[0].a.n if rows else 0
     what = f"{n} scenes" if n == scenes else f"{n} tracks in {scenes} scenes (standard errors clustered by scene)"
-    lines = [f"A = {a.label}", f"B = {b.label}", f"{what}, paired (± standard errors)", "",
+    label_a = side_label([a] if isinstance(a, Side) else a)
+    label_b = side_label([b] if isinstance(b, Side) else b)
+    lines = [f"A = {label_a}", f"B = {label_b}", f"{what}, paired (± standard errors)", "",
              "| metric | A | B | A − B (relative) |", "|---|---|---|---|"]
     lines += [f"| {r.metric} | {r.a.fmt()} | {r.b.fmt()} | {r.paired.fmt()} |" for r in rows]
     return "\n".join(lines)
