@@ -106,7 +106,7 @@ def _is_number(text: str | None) -> bool:
 
 def parse_sides(spec: str) -> list[Side]:
     """``FILE[#METHOD][+FILE[#METHOD]...]`` -> the sides whose per-scene mean is one side."""
-    parts = [part for part in spec.split("+")]
+    parts = spec.split("+")
     if not all(parts):
         raise UsageError(f"{spec!r}: a side is FILE[#METHOD], several joined by '+'")
     return [Side.parse(part) for part in parts]
@@ -114,6 +114,12 @@ def parse_sides(spec: str) -> list[Side]:
 
 def side_label(sides: Sequence[Side]) -> str:
     return " + ".join(s.label for s in sides) + (f" (the mean of {len(sides)})" if len(sides) > 1 else "")
+
+
+def rows_of(ids: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """The row index of each of ``wanted`` in ``ids`` (every one present): [len(wanted)]."""
+    index = {s: i for i, s in enumerate(ids)}
+    return np.asarray([index[s] for s in wanted], dtype=np.int64)
 
 
 def read_mean(sides: Sequence[Side], metrics: Sequence[str], intersect: bool = False) -> dict[str, np.ndarray]:
@@ -130,8 +136,7 @@ def read_mean(sides: Sequence[Side], metrics: Sequence[str], intersect: bool = F
             raise UsageError(f"{side.path} has {len(part[SCENE_COLUMN])} scenes, {len(common)} in common with the "
                              "others it is averaged with (--intersect averages the common ones)")
     out: dict[str, np.ndarray] = {SCENE_COLUMN: common}
-    rows = [np.asarray([{s: i for i, s in enumerate(part[SCENE_COLUMN])}[c] for c in common]) if len(common) else
-            np.zeros(0, dtype=int) for part in parts]
+    rows = [rows_of(part[SCENE_COLUMN], common) for part in parts]
     for m in metrics:
         out[m] = np.mean([part[m][r] for part, r in zip(parts, rows)], axis=0)
     return out
@@ -153,10 +158,7 @@ def compare(a: Side | Sequence[Side], b: Side | Sequence[Side], metrics: Sequenc
     if not intersect and (len(common) != len(ids_a) or len(common) != len(ids_b)):
         raise UsageError(f"{name_a} has {len(ids_a)} scenes, {name_b} {len(ids_b)}, {len(common)} in common: "
                          "a paired comparison needs the same scenes (--intersect compares the common ones)")
-    ia = {s: i for i, s in enumerate(ids_a)}
-    ib = {s: i for i, s in enumerate(ids_b)}
-    rows_a = np.asarray([ia[s] for s in common])
-    rows_b = np.asarray([ib[s] for s in common])
+    rows_a, rows_b = rows_of(ids_a, common), rows_of(ids_b, common)
     # rows named <scene>/<track> (eqdrive-eval --focals new): several per scene, not
     # independent, so the standard errors cluster by scene
     clusters = np.asarray([s.split("/", 1)[0] for s in common]) if any("/" in s for s in common) else None
