@@ -275,7 +275,7 @@ def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-
 
 def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
     """Out-of-fold scores of one or more cross-validation runs (training/cross_validation.py)."""
-    from eqdrive_ros.training.cross_validation import load_fold_models, read_cv, scene_folds
+    from eqdrive_ros.training.cross_validation import load_fold_models, mlp_lanes_seed_method, read_cv, scene_folds
 
     t0 = time.perf_counter()
     runs = list(args.cv)
@@ -322,6 +322,11 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
         owner = next((r for r in folds if all(m is not None for m in getattr(r, name))), None)
         if owner is not None:
             methods[name] = out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in getattr(owner, name)])
+    for seed in sorted({s for r in folds for s in r.mlp_lanes_seeds}):  # --mlp-lanes-seeds: more trainings
+        owner = next((r for r in folds if all(m is not None for m in r.mlp_lanes_seeds.get(seed, [None]))), None)
+        if owner is not None:
+            methods[mlp_lanes_seed_method(seed)] = out_of_fold(
+                fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in owner.mlp_lanes_seeds[seed]])
     _check_reference(args, methods)
     report = evaluate(agent.batch, names, [samples.sources[i] for i in agent.scene_of], methods, diagnoses)
     report.clusters = agent.scene_of if args.focals == "new" else None

@@ -63,6 +63,17 @@ def load_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
+def _seed_list(text: str) -> tuple[int, ...]:
+    """``1,2,3`` -> (1, 2, 3), for argparse (its error message names the flag)."""
+    try:
+        seeds = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integer seeds") from None
+    if any(s < 0 for s in seeds):
+        raise argparse.ArgumentTypeError(f"{text!r}: seeds are not negative")
+    return seeds
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="eqdrive-train",
@@ -135,6 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "stop) into <out>/fold<k>/; score them with `eqdrive-eval --cv <out>`")
     p.add_argument("--cell-m", type=float, metavar="M",
                    help="with --folds: size of the place cells dealt to the folds (default 500 m)")
+    p.add_argument("--mlp-lanes-seeds", type=_seed_list, metavar="S,S",
+                   help="with --folds: also train the MLP with lanes with each of these seeds per fold "
+                        "(fold<k>/mlp_lanes.seed<S>.pt; scored as mlp_lanes_seed<S>). Its training noise is "
+                        "about as large as the scenes' standard error: compare against the mean of several "
+                        "(`eqdrive compare A B1+B2+B3`). Added to a finished run, only the new seeds train")
     p.add_argument("--no-baselines", action="store_true",
                    help="with --folds: train EqDrive only (compare it with another run's baselines: "
                         "`eqdrive-eval --cv RUN_WITH_BASELINES --cv THIS_RUN`)")
@@ -199,8 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("no training data: pass --data DIR (or `data:` in --config)")
         if args.folds is not None and args.folds < 2:
             raise UsageError(f"--folds needs at least 2 folds, got {args.folds}")
-        if (args.fold or args.cell_m or args.no_baselines or args.jobs) and not args.folds:
-            raise UsageError("--fold, --cell-m, --no-baselines and --jobs need --folds K")
+        if (args.fold or args.cell_m or args.no_baselines or args.jobs or args.mlp_lanes_seeds) and not args.folds:
+            raise UsageError("--fold, --cell-m, --no-baselines, --mlp-lanes-seeds and --jobs need --folds K")
         if args.jobs is not None and args.jobs < 1:
             raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
         if args.cell_m is not None and not args.cell_m > 0:
@@ -209,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("--folds trains the MLP baselines itself; drop --mlp-baseline")
         return _train(run, cfg, resume=args.resume, progress=not args.no_progress, mlp_only=args.mlp_baseline,
                       folds=args.folds, only=args.fold, cell_m=args.cell_m, baselines=not args.no_baselines,
-                      jobs=args.jobs or 1, argv=list(sys.argv[1:] if argv is None else argv))
+                      mlp_lanes_seeds=tuple(args.mlp_lanes_seeds or ()), jobs=args.jobs or 1, argv=list(sys.argv[1:] if argv is None else argv))
     except (UsageError, DataError, CheckpointError) as exc:
         print(f"eqdrive-train: error: {exc}", file=sys.stderr)
         return 2
@@ -221,7 +237,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, mlp_only: str | None = None,
            folds: int | None = None, only: list[int] | None = None, cell_m: float | None = None,
-           baselines: bool = True, jobs: int = 1, argv: list[str] | None = None) -> int:
+           baselines: bool = True, mlp_lanes_seeds: tuple[int, ...] = (), jobs: int = 1,
+           argv: list[str] | None = None) -> int:
     device = resolve_device(cfg.device)  # before anything slow: a missing GPU is a usage error
     if cfg.amp and device.type != "cuda":
         raise UsageError(f"--amp (mixed precision) needs a CUDA device; this run is on {device}")
@@ -247,7 +264,7 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
         if folds:
             if ctx.enabled:
                 raise UsageError("--folds runs in one process; start one process per fold with --fold k instead")
-            cv = CrossValConfig(folds=folds, cell_m=cell_m or DEFAULT_CELL_M,
+            cv = CrossValConfig(folds=folds, cell_m=cell_m or DEFAULT_CELL_M, mlp_lanes_seeds=mlp_lanes_seeds,
                                 **({} if baselines else {"baselines": ()}))
             if jobs > 1:
                 return _cross_validate_in_jobs(run, cfg, samples, cv, only, progress, jobs, argv or [])

@@ -16,7 +16,7 @@ from eqdrive_ros import evaluate as eval_cli
 from eqdrive_ros import train as train_cli
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.evaluation.evaluator import out_of_fold
-from eqdrive_ros.evaluation.statistics import mean_se, paired_difference
+from eqdrive_ros.evaluation.statistics import mean_se, paired_difference, training_spread, with_training_noise
 from eqdrive_ros.training.split import folds_of_cells, place_cell, place_folds
 from train_helpers import TINY, synthetic_fixture
 
@@ -80,6 +80,40 @@ def test_mean_se_and_paired_difference() -> None:
     assert copies.relative_se == pytest.approx(one.relative_se, rel=1e-9)
     assert mean_se(np.repeat(a[:500], 4), clusters=scene).se == pytest.approx(mean_se(a[:500]).se, rel=1e-9)
     assert paired_difference(np.repeat(a[:500], 4), np.repeat(b[:500], 4)).diff.se < 0.6 * one.diff.se
+
+
+def test_training_noise_widens_the_paired_se_to_what_retraining_shows() -> None:
+    """Several trainings of each recipe: the paired SE over scenes holds the models fixed;
+    adding each side's spread over its trainings (sd² / trainings) gives the SE of the
+    recipes' difference, which a simulation of many retrained experiments measures."""
+    rng = np.random.default_rng(7)
+    scenes, runs, experiments = 400, 3, 400
+    hard = rng.gamma(2.0, 0.8, size=scenes)  # the scenes, fixed: the comparison is on them
+    diffs, scene_var, noisy_var = [], [], []
+    for _ in range(experiments):
+        # a training moves every scene of its run together (0.03 m), plus its own per-scene noise
+        a = [0.95 * hard + rng.normal(0, 0.03) + rng.normal(0, 0.05, scenes) for _ in range(runs)]
+        b = [hard + rng.normal(0, 0.03) + rng.normal(0, 0.05, scenes) for _ in range(runs)]
+        ma, mb = np.mean(a, axis=0), np.mean(b, axis=0)
+        paired = paired_difference(ma, mb)
+        var_a = training_spread([x.mean() for x in a]) ** 2 / runs
+        var_b = training_spread([x.mean() for x in b]) ** 2 / runs
+        noisy = with_training_noise(paired, float(ma.mean()), float(mb.mean()), var_a, var_b)
+        assert noisy.diff.mean == paired.diff.mean and noisy.relative == paired.relative
+        assert noisy.diff.se ** 2 == pytest.approx(paired.diff.se ** 2 + var_a + var_b)
+        diffs.append(paired.diff.mean)
+        scene_var.append(paired.diff.se ** 2)
+        noisy_var.append(noisy.diff.se ** 2)
+    # across retrained experiments the difference moves by what the widened SE says, and
+    # by far more than the scenes' SE alone
+    assert np.mean(noisy_var) == pytest.approx(np.var(diffs), rel=0.25)
+    assert np.mean(scene_var) < 0.3 * np.var(diffs)
+    # the relative SE by the delta method: Ma / Mb - 1 with var_a, var_b on the means
+    p = paired_difference(np.array([1.0, 2.0, 3.0]), np.array([2.0, 2.0, 4.0]))
+    w = with_training_noise(p, 2.0, 8.0 / 3.0, 0.01, 0.04)
+    assert w.relative_se ** 2 == pytest.approx(p.relative_se ** 2 + (0.01 + 0.75 ** 2 * 0.04) / (8.0 / 3.0) ** 2)
+    assert training_spread([1.0]) != training_spread([1.0])  # NaN: one training has no spread
+    assert training_spread([1.0, 3.0]) == pytest.approx(np.sqrt(2.0))
 
 
 def test_out_of_fold_answers_each_row_with_its_fold() -> None:
@@ -285,6 +319,59 @@ def test_cv_errors_are_clear(cv_run: Path, synthetic: Path, tmp_path: Path, caps
                            "--out", str(tmp_path / "one"), "--cache-dir", str(tmp_path / "cache"), "--epochs", "1",
                            "--no-progress", "--workers", "1", *TINY]) == 2
     assert "without scenes" in capsys.readouterr().err
+
+
+def test_more_seeds_of_the_mlp_with_lanes_join_a_finished_run(cv_run: Path, synthetic: Path, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """--mlp-lanes-seeds on a finished run: only the new seeds train (EqDrive and the
+    baselines stay as they are), cv.json keeps every seed added, eqdrive-eval scores each as
+    mlp_lanes_seed<S>, and eqdrive compare widens the SE by their spread."""
+    import shutil
+
+    from eqdrive_ros import cli
+
+    run = tmp_path / "run"
+    shutil.copytree(cv_run, run)
+    cache = cv_run.parent / "cache"
+    kept = {p: p.stat().st_mtime_ns for k in range(2) for p in (run / f"fold{k}").glob("*") if p.is_file()}
+    assert _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "3") == 0
+    assert _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "4") == 0
+    for path, mtime in kept.items():
+        assert path.stat().st_mtime_ns == mtime, path  # nothing retrained, the folds' own records kept
+    assert json.loads((run / "cv.json").read_text())["cross_validation"]["mlp_lanes_seeds"] == [3, 4]
+    for k in range(2):
+        seeded = torch.load(run / f"fold{k}" / "mlp_lanes.seed3.pt", map_location="cpu", weights_only=False)
+        own = torch.load(run / f"fold{k}" / "mlp_lanes.pt", map_location="cpu", weights_only=False)
+        assert (run / f"fold{k}" / "mlp_lanes.seed4.pt").exists()
+        key = next(k for k, v in own["state_dict"].items() if v.dim() == 2)
+        assert not torch.equal(seeded["state_dict"][key], own["state_dict"][key])  # another seed, another model
+    # the run's own seed, a repeated one and a malformed list are clear errors
+    assert _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "0") == 2
+    assert "the run's own seed" in capsys.readouterr().err
+    assert _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "5,5") == 2
+    assert "repeats a seed" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "one")
+    assert "comma-separated list of integer seeds" in capsys.readouterr().err
+    assert train_cli.main(["--data", str(synthetic / "scenes"), "--mlp-lanes-seeds", "1"]) == 2
+    assert "--folds" in capsys.readouterr().err
+
+    data = ["--data", str(synthetic / "scenes"), "--map", str(synthetic / "hd_map"), "--workers", "1",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert eval_cli.main(data + ["--cv", str(run), "--json", str(tmp_path / "e.json")]) == 0
+    report = json.loads((tmp_path / "e.json").read_text())
+    assert {"mlp_lanes", "mlp_lanes_seed3", "mlp_lanes_seed4"} <= set(report)
+    assert "mlp_lanes_seed3" in report["statistics"]["paired"]
+    scenes = tmp_path / "e.scenes.csv"
+    rows = list(csv.DictReader(open(scenes)))
+    assert any(r["mlp_lanes_seed3.minFDE"] != r["mlp_lanes.minFDE"] for r in rows)
+    capsys.readouterr()
+    assert cli.main(["compare", str(scenes), f"{scenes}#mlp_lanes+{scenes}#mlp_lanes_seed3+{scenes}#mlp_lanes_seed4",
+                     "--metric", "minFDE"]) == 0
+    text = capsys.readouterr().out
+    three = [np.mean([float(r[f"{m}.minFDE"]) for r in rows]) for m in ("mlp_lanes", "mlp_lanes_seed3", "mlp_lanes_seed4")]
+    assert three[1] == pytest.approx(report["mlp_lanes_seed3"]["minFDE"], abs=1e-4)
+    assert "SE with training noise" in text and f"3: {three[0]:.3f} / {three[1]:.3f} / {three[2]:.3f}" in text
 
 
 def test_two_runs_compared_paired_on_the_same_folds(cv_run: Path, synthetic: Path, tmp_path: Path,

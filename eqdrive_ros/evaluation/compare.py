@@ -24,7 +24,8 @@ from typing import Sequence
 import numpy as np
 
 from eqdrive_ros.errors import UsageError
-from eqdrive_ros.evaluation.statistics import MeanSE, PairedDiff, mean_se, paired_difference
+from eqdrive_ros.evaluation.statistics import (MeanSE, PairedDiff, mean_se, paired_difference, training_spread,
+                                               with_training_noise)
 
 DEFAULT_METHOD = "model"
 DEFAULT_METRICS = ("minADE", "minFDE", "MR", "brier_minFDE")
@@ -53,7 +54,12 @@ class MetricComparison:
     metric: str
     a: MeanSE
     b: MeanSE
-    paired: PairedDiff  # a - b on the same scenes
+    paired: PairedDiff  # a - b on the same scenes (its SE over scenes: the models held fixed)
+    runs_a: tuple[float, ...] = ()  # each of a's trainings' mean on the same scenes
+    runs_b: tuple[float, ...] = ()
+    # a - b with the spread of each side given as several trainings added to the SE; None
+    # when both sides are one training each (their training noise is then unknown)
+    with_noise: PairedDiff | None = None
 
 
 def read_scene_values(side: Side, metrics: Sequence[str]) -> dict[str, np.ndarray]:
@@ -122,12 +128,12 @@ def rows_of(ids: np.ndarray, wanted: np.ndarray) -> np.ndarray:
     return np.asarray([index[s] for s in wanted], dtype=np.int64)
 
 
-def read_mean(sides: Sequence[Side], metrics: Sequence[str], intersect: bool = False) -> dict[str, np.ndarray]:
-    """:func:`read_scene_values` of one side or the per-scene mean of several, on the rows
-    they all hold (the same rows required unless ``intersect``)."""
+def read_parts(sides: Sequence[Side], metrics: Sequence[str], intersect: bool = False) -> list[dict[str, np.ndarray]]:
+    """:func:`read_scene_values` of each of ``sides``, on the rows they all hold, in one
+    order (the same rows required unless ``intersect``)."""
     parts = [read_scene_values(side, metrics) for side in sides]
     if len(parts) == 1:
-        return parts[0]
+        return parts
     common = parts[0][SCENE_COLUMN]
     for part in parts[1:]:
         common = np.intersect1d(common, part[SCENE_COLUMN])
@@ -135,21 +141,36 @@ def read_mean(sides: Sequence[Side], metrics: Sequence[str], intersect: bool = F
         if not intersect and len(common) != len(part[SCENE_COLUMN]):
             raise UsageError(f"{side.path} has {len(part[SCENE_COLUMN])} scenes, {len(common)} in common with the "
                              "others it is averaged with (--intersect averages the common ones)")
-    out: dict[str, np.ndarray] = {SCENE_COLUMN: common}
-    rows = [rows_of(part[SCENE_COLUMN], common) for part in parts]
-    for m in metrics:
-        out[m] = np.mean([part[m][r] for part, r in zip(parts, rows)], axis=0)
-    return out
+    aligned = []
+    for part in parts:
+        r = rows_of(part[SCENE_COLUMN], common)
+        aligned.append({SCENE_COLUMN: common, **{m: part[m][r] for m in metrics}})
+    return aligned
+
+
+def mean_of(parts: Sequence[dict[str, np.ndarray]], metrics: Sequence[str]) -> dict[str, np.ndarray]:
+    """The per-scene mean of aligned ``parts`` (:func:`read_parts`)."""
+    if len(parts) == 1:
+        return parts[0]
+    return {SCENE_COLUMN: parts[0][SCENE_COLUMN], **{m: np.mean([p[m] for p in parts], axis=0) for m in metrics}}
+
+
+def read_mean(sides: Sequence[Side], metrics: Sequence[str], intersect: bool = False) -> dict[str, np.ndarray]:
+    """:func:`read_scene_values` of one side or the per-scene mean of several, on the rows
+    they all hold (the same rows required unless ``intersect``)."""
+    return mean_of(read_parts(sides, metrics, intersect), metrics)
 
 
 def compare(a: Side | Sequence[Side], b: Side | Sequence[Side], metrics: Sequence[str] = DEFAULT_METRICS,
             intersect: bool = False) -> tuple[list[MetricComparison], int]:
     """``a`` against ``b`` per metric on their common rows; (comparisons, scenes). Both
     must hold the same rows (scenes, or <scene>/<track>) unless ``intersect``. A side
-    given as several is their per-scene mean (:func:`read_mean`)."""
+    given as several is their per-scene mean (:func:`read_mean`): several trainings of
+    one recipe, whose spread is then added to the paired SE (``with_noise``)."""
     sides_a = [a] if isinstance(a, Side) else list(a)
     sides_b = [b] if isinstance(b, Side) else list(b)
-    va, vb = read_mean(sides_a, metrics, intersect), read_mean(sides_b, metrics, intersect)
+    parts_a, parts_b = read_parts(sides_a, metrics, intersect), read_parts(sides_b, metrics, intersect)
+    va, vb = mean_of(parts_a, metrics), mean_of(parts_b, metrics)
     name_a, name_b = sides_a[0].path, sides_b[0].path
     ids_a, ids_b = va[SCENE_COLUMN], vb[SCENE_COLUMN]
     common = np.intersect1d(ids_a, ids_b)
@@ -162,8 +183,18 @@ def compare(a: Side | Sequence[Side], b: Side | Sequence[Side], metrics: Sequenc
     # rows named <scene>/<track> (eqdrive-eval --focals new): several per scene, not
     # independent, so the standard errors cluster by scene
     clusters = np.asarray([s.split("/", 1)[0] for s in common]) if any("/" in s for s in common) else None
-    out = [MetricComparison(m, mean_se(va[m][rows_a], clusters), mean_se(vb[m][rows_b], clusters),
-                            paired_difference(va[m][rows_a], vb[m][rows_b], clusters)) for m in metrics]
+    out = []
+    for m in metrics:
+        x, y = va[m][rows_a], vb[m][rows_b]
+        paired = paired_difference(x, y, clusters)
+        runs_a = tuple(float(p[m][rows_a].mean()) for p in parts_a)  # each training's mean on the common rows
+        runs_b = tuple(float(p[m][rows_b].mean()) for p in parts_b)
+        noisy = None
+        if len(runs_a) > 1 or len(runs_b) > 1:
+            var_a = training_spread(runs_a) ** 2 / len(runs_a) if len(runs_a) > 1 else 0.0
+            var_b = training_spread(runs_b) ** 2 / len(runs_b) if len(runs_b) > 1 else 0.0
+            noisy = with_training_noise(paired, float(x.mean()), float(y.mean()), var_a, var_b)
+        out.append(MetricComparison(m, mean_se(x, clusters), mean_se(y, clusters), paired, runs_a, runs_b, noisy))
     return out, len(common) if clusters is None else len(np.unique(clusters))
 
 
@@ -172,7 +203,22 @@ def markdown(a: Side | Sequence[Side], b: Side | Sequence[Side], rows: Sequence[
     what = f"{n} scenes" if n == scenes else f"{n} tracks in {scenes} scenes (standard errors clustered by scene)"
     label_a = side_label([a] if isinstance(a, Side) else a)
     label_b = side_label([b] if isinstance(b, Side) else b)
-    lines = [f"A = {label_a}", f"B = {label_b}", f"{what}, paired (± standard errors)", "",
-             "| metric | A | B | A − B (relative) |", "|---|---|---|---|"]
-    lines += [f"| {r.metric} | {r.a.fmt()} | {r.b.fmt()} | {r.paired.fmt()} |" for r in rows]
+    lines = [f"A = {label_a}", f"B = {label_b}", f"{what}, paired (± standard errors)", ""]
+    if not any(r.with_noise for r in rows):
+        lines += ["| metric | A | B | A − B (relative) |", "|---|---|---|---|"]
+        lines += [f"| {r.metric} | {r.a.fmt()} | {r.b.fmt()} | {r.paired.fmt()} |" for r in rows]
+        return "\n".join(lines)
+    lines += ["| metric | A | B | A − B (relative), scenes' SE | A − B, SE with training noise | A's trainings | "
+              "B's trainings |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r.metric} | {r.a.fmt()} | {r.b.fmt()} | {r.paired.fmt()} | {r.with_noise.fmt() if r.with_noise else '–'} "
+              f"| {_runs(r.runs_a)} | {_runs(r.runs_b)} |" for r in rows]
+    lines += ["", "The scenes' SE holds the models fixed. Each side given as several trainings of one recipe adds "
+              "its spread (sd over trainings)² / trainings to the variance; a side trained once adds nothing, "
+              "so its training noise is left out."]
     return "\n".join(lines)
+
+
+def _runs(means: Sequence[float]) -> str:
+    if len(means) < 2:
+        return "1"
+    return f"{len(means)}: " + " / ".join(f"{m:.3f}" for m in means) + f" (sd {training_spread(means):.3f})"

@@ -81,3 +81,24 @@ def paired_difference(a: np.ndarray, b: np.ndarray, clusters: np.ndarray | None 
     influence = (a - ma - ratio * (b - mb)) / mb
     var = _var_of_mean(influence, clusters)
     return PairedDiff(diff, ratio - 1.0, float(np.sqrt(max(var, 0.0))))
+
+
+def training_spread(means: np.ndarray | list[float]) -> float:
+    """The sample standard deviation of one recipe's aggregate over its trainings
+    (each training's mean over the same scenes); NaN below two trainings."""
+    x = np.asarray(means, dtype=np.float64).reshape(-1)
+    return float(x.std(ddof=1)) if len(x) > 1 else float("nan")
+
+
+def with_training_noise(paired: PairedDiff, mean_a: float, mean_b: float, var_a: float, var_b: float) -> PairedDiff:
+    """``paired`` (its SE over scenes: the models held fixed) widened by each side's
+    training noise. ``var_a``, ``var_b``: the variance of each side's mean over its
+    trainings, spread² / trainings (0 for a side trained once, whose noise is unknown).
+    A recipe's trainings shift every scene of a run together, which the scenes' SE does
+    not see; the sum of the two variances is the SE of "recipe A against recipe B"."""
+    se = float(np.sqrt(paired.diff.se ** 2 + var_a + var_b))
+    if not mean_b:
+        return PairedDiff(MeanSE(paired.diff.mean, se, paired.diff.n), paired.relative, float("nan"))
+    ratio = mean_a / mean_b
+    rel_var = paired.relative_se ** 2 + (var_a + ratio ** 2 * var_b) / mean_b ** 2  # delta method for Ma / Mb
+    return PairedDiff(MeanSE(paired.diff.mean, se, paired.diff.n), paired.relative, float(np.sqrt(rel_var)))

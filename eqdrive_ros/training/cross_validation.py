@@ -15,6 +15,8 @@ Layout of a cross-validation run ``OUT``::
     OUT/fold<k>/log.csv      the trainer's per-epoch curve on fold k's scenes
     OUT/fold<k>/mlp_lanes.pt the MLP with lanes on the same training scenes
     OUT/fold<k>/mlp_baseline.pt  the MLP on the past only
+    OUT/fold<k>/mlp_lanes.seed<S>.pt  the MLP with lanes trained again with seed S
+                             (``--mlp-lanes-seeds``: the reference's own training noise)
     OUT/cv_curve.csv         the cross-validated learning curve (cv_curve: folds' curves
                              weighted by their scenes), to choose the epoch count
 
@@ -29,7 +31,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Collection
 
@@ -49,6 +51,16 @@ FINAL = "final.pt"
 MLP_FILES = {"lanes": "mlp_lanes.pt", "past": "mlp_baseline.pt"}
 
 
+def mlp_lanes_seed_file(seed: int) -> str:
+    """The file of the MLP with lanes trained with another ``seed`` than the run's."""
+    return f"mlp_lanes.seed{seed}.pt"
+
+
+def mlp_lanes_seed_method(seed: int) -> str:
+    """Its method name in eqdrive-eval's reports and per-scene files."""
+    return f"mlp_lanes_seed{seed}"
+
+
 @dataclass(frozen=True)
 class CrossValConfig:
     """How a cross-validation run is cut and which baselines it retrains per fold."""
@@ -58,10 +70,18 @@ class CrossValConfig:
     mlp_lanes_epochs: int = 100  # the shipped MLP with lanes' schedule (models/README.md)
     mlp_epochs: int = 60  # the shipped past-only MLP's schedule
     baselines: tuple[str, ...] = ("lanes", "past")  # MLP variants retrained per fold
+    # the MLP with lanes trained again per fold with each of these seeds (beside the run's
+    # own seed): the comparisons' reference has a training noise of its own, about the
+    # size of the scenes' standard error (models/README.md), which several trainings show
+    mlp_lanes_seeds: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.folds < 2:
             raise UsageError(f"--folds needs at least 2 folds, got {self.folds}")
+        if self.mlp_lanes_seeds and "lanes" not in self.baselines:
+            raise UsageError("--mlp-lanes-seeds trains the MLP with lanes again; it cannot go with --no-baselines")
+        if len(set(self.mlp_lanes_seeds)) != len(self.mlp_lanes_seeds):
+            raise UsageError(f"--mlp-lanes-seeds repeats a seed: {list(self.mlp_lanes_seeds)}")
         unknown = set(self.baselines) - set(MLP_FILES)
         if unknown:
             raise UsageError(f"unknown MLP baseline(s) {sorted(unknown)}; known: {sorted(MLP_FILES)}")
@@ -110,11 +130,15 @@ def _write_cv(out: Path, cfg: TrainConfig, cv: CrossValConfig, cells: dict[str, 
     path = out / CV_FILE
     desc = {"folds": cv.folds, "cell_m": cv.cell_m, "scenes": scenes, "fold_scenes": fold_scenes,
             "cells": dict(sorted(cells.items())), "train_config": asdict(cfg), "cross_validation": asdict(cv)}
-    text = json.dumps(desc, indent=2) + "\n"
     if path.exists():  # resuming (or another --fold process): the run must be the same run
         old = read_cv(out)
         if _identity(old) != _identity(desc):
             raise UsageError(f"{out} holds a cross-validation run with other settings; choose another --out")
+        # seeds added by an earlier call stay listed (their files are there)
+        earlier = (old.get("cross_validation") or {}).get("mlp_lanes_seeds", [])
+        desc["cross_validation"]["mlp_lanes_seeds"] = sorted(set(earlier) | set(cv.mlp_lanes_seeds))
+    text = json.dumps(desc, indent=2) + "\n"
+    if path.exists():
         if path.read_text() == text:
             return
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # atomic: parallel --fold processes read it
@@ -139,7 +163,8 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
         d = fold_dir(out, k)
         train_rows, val_rows = fold_rows(samples, fold_of_scene, k)
         t0 = time.perf_counter()
-        if not (d / FINAL).exists():
+        trained_eqdrive = not (d / FINAL).exists()
+        if trained_eqdrive:
             LOG.info("fold %d/%d: %d train samples, %d val scenes", k + 1, cv.folds, len(train_rows), len(val_rows))
             teachers = None
             if fixed.distill_from:
@@ -162,9 +187,16 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
                 epochs = cv.mlp_lanes_epochs if variant == "lanes" else cv.mlp_epochs
                 LOG.info("fold %d: MLP baseline (%s), %d epochs", k, variant, epochs)
                 train_mlp(samples.batch.select(train_rows), variant, epochs, fixed.seed, path)
+            for seed in cv.mlp_lanes_seeds:
+                path = d / mlp_lanes_seed_file(seed)
+                if not path.exists():
+                    LOG.info("fold %d: MLP baseline (lanes), seed %d, %d epochs", k, seed, cv.mlp_lanes_epochs)
+                    train_mlp(samples.batch.select(train_rows), "lanes", cv.mlp_lanes_epochs, seed, path)
         summary = {"fold": k, "train_samples": int(len(train_rows)), "val_scenes": int(len(val_rows)),
                    "seconds": time.perf_counter() - t0}
-        (d / "fold.json").write_text(json.dumps(summary, indent=2) + "\n")
+        summary_path = d / "fold.json"
+        if trained_eqdrive or not summary_path.exists():  # keep the fold's own training time when it only adds seeds
+            summary_path.write_text(json.dumps(summary, indent=2) + "\n")
         summaries.append(summary)
     write_cv_curve(out)
     return summaries
@@ -185,6 +217,9 @@ def prepare_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValCon
             raise UsageError(f"--fold {k} is not a fold of {cv.folds}")
     LOG.info("%d folds by place (%g m cells): %s AGENT scenes per fold", cv.folds, cv.cell_m, counts.tolist())
     fixed = replace(cfg, patience=0)
+    if fixed.seed in cv.mlp_lanes_seeds:
+        raise UsageError(f"--mlp-lanes-seeds: seed {fixed.seed} is the run's own seed (its MLP with lanes is "
+                         f"{MLP_FILES['lanes']}); list other seeds")
     _write_cv(Path(out), fixed, cv, cells, len(samples.scene_ids), counts.tolist())
     return fold_of_scene, fixed, chosen
 
@@ -214,6 +249,8 @@ class FoldModels:
     model: list[Any]  # [K] Forecaster
     mlp_lanes: list[Any]  # [K] MlpModel or None
     mlp: list[Any]  # [K] MlpModel or None
+    # seed -> [K] the MLP with lanes trained again with that seed (--mlp-lanes-seeds)
+    mlp_lanes_seeds: dict[int, list[Any]] = field(default_factory=dict)
 
 
 def load_fold_models(out: Path, settings: dict[str, Any] | None = None,
@@ -228,12 +265,16 @@ def load_fold_models(out: Path, settings: dict[str, Any] | None = None,
     k = int(desc["folds"])
     if only is not None and not set(only) <= set(range(k)):
         raise UsageError(f"{out} has folds 0..{k - 1}, not {sorted(set(only) - set(range(k)))}")
+    seeds = [int(s) for s in (desc.get("cross_validation") or {}).get("mlp_lanes_seeds", [])]
     model, lanes, past = [], [], []
+    seeded: dict[int, list[Any]] = {s: [] for s in seeds}
     for fold in range(k):
         if only is not None and fold not in only:
             model.append(None)
             lanes.append(None)
             past.append(None)
+            for s in seeds:
+                seeded[s].append(None)
             continue
         d = fold_dir(out, fold)
         if not (d / FINAL).exists():
@@ -245,7 +286,10 @@ def load_fold_models(out: Path, settings: dict[str, Any] | None = None,
             raise UsageError(str(exc)) from None
         lanes.append(load_mlp(d / MLP_FILES["lanes"], "lanes") if (d / MLP_FILES["lanes"]).exists() else None)
         past.append(load_mlp(d / MLP_FILES["past"], "past") if (d / MLP_FILES["past"]).exists() else None)
-    return FoldModels(k, model, lanes, past)
+        for s in seeds:
+            path = d / mlp_lanes_seed_file(s)
+            seeded[s].append(load_mlp(path, "lanes") if path.exists() else None)
+    return FoldModels(k, model, lanes, past, seeded)
 
 
 def cv_curve(out: Path) -> list[dict[str, float]]:
