@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import yaml
 
 from eqdrive_ros.inference import scene_config_for
@@ -243,6 +244,8 @@ def _train(run: dict[str, Any], cfg: TrainConfig, resume: bool, progress: bool, 
     if cfg.amp and device.type != "cuda":
         raise UsageError(f"--amp (mixed precision) needs a CUDA device; this run is on {device}")
     LOG.info("device %s", device)
+    if cfg.threads:  # for all this process trains: a --folds call that only adds baselines builds no Trainer
+        torch.set_num_threads(cfg.threads)
     ctx = init_distributed(device)
     try:
         model_cfg = cfg.model_config()

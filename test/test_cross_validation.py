@@ -334,7 +334,13 @@ def test_more_seeds_of_the_mlp_with_lanes_join_a_finished_run(cv_run: Path, synt
     shutil.copytree(cv_run, run)
     cache = cv_run.parent / "cache"
     kept = {p: p.stat().st_mtime_ns for k in range(2) for p in (run / f"fold{k}").glob("*") if p.is_file()}
-    assert _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "3") == 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:  # --threads holds for the baselines too, when no EqDrive trains in the call
+        assert _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "3") == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
     assert _cv_train(synthetic, run, cache, "--mlp-lanes-seeds", "4") == 0
     for path, mtime in kept.items():
         assert path.stat().st_mtime_ns == mtime, path  # nothing retrained, the folds' own records kept
