@@ -527,11 +527,13 @@ def test_distillation_teaches_each_fold_with_the_teacher_run_s_fold_model(cv_run
         assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["shipped_recipe", "shipped_recipe_rerun"])
-def test_the_stored_reference_holds_every_shared_scene_out_of_fold(shared_data: Path, name: str) -> None:
+@pytest.mark.parametrize(("name", "seeds"), [("shipped_recipe", ()),
+                                             ("shipped_recipe_rerun", ("mlp_lanes_seed1", "mlp_lanes_seed2"))])
+def test_the_stored_reference_holds_every_shared_scene_out_of_fold(shared_data: Path, name: str,
+                                                                   seeds: tuple[str, ...]) -> None:
     """models/cv/<name>.scenes.csv.gz (eqdrive compare's references: the shipped recipe and
-    a second run of it): one row per shared scene, the shipped recipe and its baselines,
-    every metric finite."""
+    a second run of it, whose MLP with lanes was trained with two more seeds): one row per
+    shared scene, the shipped recipe and its baselines, every metric finite."""
     import gzip
 
     from eqdrive_ros.data.directory import list_scene_sources
@@ -543,13 +545,16 @@ def test_the_stored_reference_holds_every_shared_scene_out_of_fold(shared_data: 
     ids = [r["scene_id"] for r in rows]
     scenes = {av1_scene_id(p) for p in list_scene_sources(shared_data / "argoverse1" / "forecasting", limit=None)}
     assert len(ids) == len(set(ids)) == len(scenes) and set(ids) == scenes
-    for method in ("model", "mlp_lanes", "mlp", "lane_following", "constant_velocity"):
+    for method in ("model", "mlp_lanes", "mlp", "lane_following", "constant_velocity", *seeds):
         fde = np.array([float(r[f"{method}.minFDE"]) for r in rows])
         mr = np.array([float(r[f"{method}.MR"]) for r in rows])
         assert np.isfinite(fde).all() and set(np.unique(mr)) <= {0.0, 1.0}
     model = np.mean([float(r["model.minFDE"]) for r in rows])
-    lanes = np.mean([float(r["mlp_lanes.minFDE"]) for r in rows])
-    assert 1.0 < model < lanes < 2.5  # the goal model ahead of the MLP with lanes, both plausible
+    for lanes_method in ("mlp_lanes", *seeds):
+        lanes = np.mean([float(r[f"{lanes_method}.minFDE"]) for r in rows])
+        assert 1.0 < model < lanes < 2.5  # the goal model ahead of the MLP with lanes, both plausible
+    for seed in seeds:  # another training: other answers on some scenes
+        assert any(r[f"{seed}.minFDE"] != r["mlp_lanes.minFDE"] for r in rows)
 
 
 def test_make_cv_scores_with_the_shipped_selection() -> None:
