@@ -149,9 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --folds: size of the place cells dealt to the folds (default 500 m)")
     p.add_argument("--mlp-lanes-seeds", type=_seed_list, metavar="S,S",
                    help="with --folds: also train the MLP with lanes with each of these seeds per fold "
-                        "(fold<k>/mlp_lanes.seed<S>.pt; scored as mlp_lanes_seed<S>). Its training noise is "
-                        "about as large as the scenes' standard error: compare against the mean of several "
-                        "(`eqdrive compare A B1+B2+B3`). Added to a finished run, only the new seeds train")
+                        "(fold<k>/mlp_lanes.seed<S>.pt; scored as mlp_lanes_seed<S>). The scenes' standard error "
+                        "leaves its training noise out (0.5 %% between seeds here, 2.5 %% between two machines): "
+                        "compare against the mean of several (`eqdrive compare A B1+B2+B3`). Added to a "
+                        "finished run, only the new seeds train")
     p.add_argument("--no-baselines", action="store_true",
                    help="with --folds: train EqDrive only (compare it with another run's baselines: "
                         "`eqdrive-eval --cv RUN_WITH_BASELINES --cv THIS_RUN`)")
@@ -226,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("--folds trains the MLP baselines itself; drop --mlp-baseline")
         return _train(run, cfg, resume=args.resume, progress=not args.no_progress, mlp_only=args.mlp_baseline,
                       folds=args.folds, only=args.fold, cell_m=args.cell_m, baselines=not args.no_baselines,
-                      mlp_lanes_seeds=tuple(args.mlp_lanes_seeds or ()), jobs=args.jobs or 1, argv=list(sys.argv[1:] if argv is None else argv))
+                      mlp_lanes_seeds=tuple(args.mlp_lanes_seeds or ()), jobs=args.jobs or 1,
+                      argv=list(sys.argv[1:] if argv is None else argv))
     except (UsageError, DataError, CheckpointError) as exc:
         print(f"eqdrive-train: error: {exc}", file=sys.stderr)
         return 2

@@ -71,8 +71,8 @@ class CrossValConfig:
     mlp_epochs: int = 60  # the shipped past-only MLP's schedule
     baselines: tuple[str, ...] = ("lanes", "past")  # MLP variants retrained per fold
     # the MLP with lanes trained again per fold with each of these seeds (beside the run's
-    # own seed): the comparisons' reference has a training noise of its own, about the
-    # size of the scenes' standard error (models/README.md), which several trainings show
+    # own seed): the comparisons' reference has a training noise of its own, which the
+    # scenes' standard error leaves out and several trainings show (models/README.md)
     mlp_lanes_seeds: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
