@@ -62,7 +62,11 @@ def test_every_step_predicted_complete_and_every_path_received(tmp_path: Path) -
     after_warm_up = [d for t, d in data["diagnostics"] if t >= steps[0]]
     assert len(after_warm_up) >= 2, "no /diagnostics received"
     assert after_warm_up[-1]["failed_cycles"] == "0"
-    assert int(after_warm_up[-1]["input_cycles"]) > 0
+    # every predicted step is one cycle of the node's count. Which path ran it is not asserted:
+    # on sim time a step's /clock follows its tracks, so the timer predicts the step when its
+    # burst is already complete and the input path when it completes later (an idle machine
+    # once gave 0 input cycles in 50 steps, every one complete and received)
+    assert int(after_warm_up[-1]["cycles"]) >= len(steps)
     # the shipped pair: every track is new at the start, so the short-history model answered
     # the first 2 s of cycles (history_routing.py; the warm-up's are not counted)
     assert after_warm_up[-1]["short_history_below_steps"] == "20"
