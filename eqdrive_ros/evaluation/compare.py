@@ -25,7 +25,7 @@ import numpy as np
 
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.evaluation.statistics import (MeanSE, PairedDiff, mean_se, paired_difference, training_spread,
-                                               with_training_noise)
+                                               training_var_of_mean, with_training_noise)
 
 DEFAULT_METHOD = "model"
 DEFAULT_METRICS = ("minADE", "minFDE", "MR", "brier_minFDE")
@@ -191,9 +191,8 @@ def compare(a: Side | Sequence[Side], b: Side | Sequence[Side], metrics: Sequenc
         runs_b = tuple(float(p[m][rows_b].mean()) for p in parts_b)
         noisy = None
         if len(runs_a) > 1 or len(runs_b) > 1:
-            var_a = training_spread(runs_a) ** 2 / len(runs_a) if len(runs_a) > 1 else 0.0
-            var_b = training_spread(runs_b) ** 2 / len(runs_b) if len(runs_b) > 1 else 0.0
-            noisy = with_training_noise(paired, float(x.mean()), float(y.mean()), var_a, var_b)
+            noisy = with_training_noise(paired, float(x.mean()), float(y.mean()), training_var_of_mean(runs_a),
+                                        training_var_of_mean(runs_b))
         out.append(MetricComparison(m, mean_se(x, clusters), mean_se(y, clusters), paired, runs_a, runs_b, noisy))
     return out, len(common) if clusters is None else len(np.unique(clusters))
 

@@ -90,6 +90,13 @@ def training_spread(means: np.ndarray | list[float]) -> float:
     return float(x.std(ddof=1)) if len(x) > 1 else float("nan")
 
 
+def training_var_of_mean(means: np.ndarray | list[float] | tuple[float, ...]) -> float:
+    """The variance of the mean over a side's trainings, spread² / trainings; 0 for one
+    training (its noise is unknown and left out)."""
+    n = len(means)
+    return training_spread(means) ** 2 / n if n > 1 else 0.0
+
+
 def with_training_noise(paired: PairedDiff, mean_a: float, mean_b: float, var_a: float, var_b: float) -> PairedDiff:
     """``paired`` (its SE over scenes: the models held fixed) widened by each side's
     training noise. ``var_a``, ``var_b``: the variance of each side's mean over its

@@ -180,18 +180,15 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
                                                         "val": {m: last.get(f"val_{m}") for m in ("minADE", "minFDE", "MR")},
                                                         "train_config": asdict(fixed)})
         if train_mlp is not None:
-            for variant in cv.baselines:
-                path = d / MLP_FILES[variant]
-                if path.exists():
-                    continue
+            # (variant, seed, file): each baseline with the run's seed, then the extra seeds
+            wanted = [(v, fixed.seed, d / MLP_FILES[v]) for v in cv.baselines]
+            wanted += [("lanes", s, d / mlp_lanes_seed_file(s)) for s in cv.mlp_lanes_seeds]
+            todo = [w for w in wanted if not w[2].exists()]
+            batch = samples.batch.select(train_rows) if todo else None  # one copy per fold
+            for variant, seed, path in todo:
                 epochs = cv.mlp_lanes_epochs if variant == "lanes" else cv.mlp_epochs
-                LOG.info("fold %d: MLP baseline (%s), %d epochs", k, variant, epochs)
-                train_mlp(samples.batch.select(train_rows), variant, epochs, fixed.seed, path)
-            for seed in cv.mlp_lanes_seeds:
-                path = d / mlp_lanes_seed_file(seed)
-                if not path.exists():
-                    LOG.info("fold %d: MLP baseline (lanes), seed %d, %d epochs", k, seed, cv.mlp_lanes_epochs)
-                    train_mlp(samples.batch.select(train_rows), "lanes", cv.mlp_lanes_epochs, seed, path)
+                LOG.info("fold %d: MLP baseline (%s), seed %d, %d epochs", k, variant, seed, epochs)
+                train_mlp(batch, variant, epochs, seed, path)
         summary = {"fold": k, "train_samples": int(len(train_rows)), "val_scenes": int(len(val_rows)),
                    "seconds": time.perf_counter() - t0}
         summary_path = d / "fold.json"
