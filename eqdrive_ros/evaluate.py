@@ -273,6 +273,24 @@ def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-
 
 
 
+def _report_machines(runs: list[Path]) -> None:
+    """Log the machines each run's folds trained on, and warn when the runs differ: CPU
+    training is deterministic on one machine only, so such a comparison includes the
+    machines' training noise (models/README.md)."""
+    from eqdrive_ros.training.cross_validation import fold_machines
+
+    seen = {}
+    for run in runs:
+        labels = fold_machines(run)
+        seen[run] = set(labels)
+        LOG.info("%s: folds trained on %s", run, "; ".join(sorted(set(labels))))
+    known = {frozenset(v) for v in seen.values() if "unknown" not in v}
+    if len(known) > 1:
+        LOG.warning("the runs were trained on different machines (%s): their paired differences include the "
+                    "machines' training noise, not only the recipes'", " vs ".join(
+                        "; ".join(sorted(v)) for v in known))
+
+
 def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
     """Out-of-fold scores of one or more cross-validation runs (training/cross_validation.py)."""
     from eqdrive_ros.training.cross_validation import load_fold_models, mlp_lanes_seed_method, read_cv, scene_folds
@@ -288,6 +306,7 @@ def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:
             raise UsageError(f"{other} is cut into other folds than {runs[0]}: paired comparisons need the same "
                              "folds (the same scenes, --folds and --cell-m)")
     folds = [load_fold_models(run, settings) for run in runs]
+    _report_machines(runs)
     device = resolve_device(args.device)
     for run in folds:
         for f in run.model:

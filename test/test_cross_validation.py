@@ -156,7 +156,13 @@ def test_cross_validation_trains_every_fold(cv_run: Path, synthetic: Path) -> No
     for k in range(2):
         d = cv_run / f"fold{k}"
         assert (d / "final.pt").exists() and (d / "mlp_lanes.pt").exists() and (d / "mlp_baseline.pt").exists()
-        assert json.loads((d / "fold.json").read_text())["val_scenes"] > 0
+        summary = json.loads((d / "fold.json").read_text())
+        assert summary["val_scenes"] > 0
+        # the machine it trained on (CPU training is deterministic on one machine only)
+        assert summary["machine"]["logical_cpus"] >= 1 and summary["machine"]["torch"]
+    from eqdrive_ros.training.cross_validation import fold_machines
+
+    assert fold_machines(cv_run) == [fold_machines(cv_run)[0]] * 2 and "unknown" not in fold_machines(cv_run)
     assert (cv_run / "cv_curve.csv").read_text().startswith("epoch,val_minADE,val_minFDE,val_MR")
     # a second call finds every fold done and trains nothing; other settings are refused
     before = (cv_run / "fold0" / "final.pt").stat().st_mtime_ns

@@ -41,6 +41,7 @@ from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.model.checkpoint import save_checkpoint
 from eqdrive_ros.training.samples import Samples
+from eqdrive_ros.training.machine import machine_facts, machine_label
 from eqdrive_ros.training.split import DEFAULT_CELL_M, folds_of_cells, place_folds
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
@@ -190,7 +191,7 @@ def train_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValConfi
                 LOG.info("fold %d: MLP baseline (%s), seed %d, %d epochs", k, variant, seed, epochs)
                 train_mlp(batch, variant, epochs, seed, path)
         summary = {"fold": k, "train_samples": int(len(train_rows)), "val_scenes": int(len(val_rows)),
-                   "seconds": time.perf_counter() - t0}
+                   "seconds": time.perf_counter() - t0, "machine": machine_facts()}
         summary_path = d / "fold.json"
         if trained_eqdrive or not summary_path.exists():  # keep the fold's own training time when it only adds seeds
             summary_path.write_text(json.dumps(summary, indent=2) + "\n")
@@ -219,6 +220,19 @@ def prepare_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValCon
                          f"{MLP_FILES['lanes']}); list other seeds")
     _write_cv(Path(out), fixed, cv, cells, len(samples.scene_ids), counts.tolist())
     return fold_of_scene, fixed, chosen
+
+
+def fold_machines(out: Path) -> list[str]:
+    """The machine each fold of ``out`` trained on, one label per fold ("unknown" for a
+    fold trained before fold.json recorded it, or not trained yet)."""
+    labels = []
+    for k in range(int(read_cv(out)["folds"])):
+        try:
+            machine = json.loads((fold_dir(out, k) / "fold.json").read_text()).get("machine")
+        except (OSError, json.JSONDecodeError):
+            machine = None
+        labels.append(machine_label(machine) if machine else "unknown")
+    return labels
 
 
 def write_cv_curve(out: Path) -> None:
