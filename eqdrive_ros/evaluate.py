@@ -272,14 +272,13 @@ def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-
     return 0
 
 
-
 def _report_machines(runs: list[Path]) -> None:
     """Log the machines each run's folds trained on, and warn when the runs differ: CPU
     training is deterministic on one machine only, so such a comparison includes the
     machines' training noise (models/README.md)."""
     from eqdrive_ros.training.cross_validation import fold_machines
 
-    seen = {}
+    seen: dict[Path, set[str]] = {}
     for run in runs:
         labels = fold_machines(run)
         seen[run] = set(labels)

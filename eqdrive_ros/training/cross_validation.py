@@ -40,8 +40,8 @@ import numpy as np
 from eqdrive_ros.core.scene_builder import SceneBatch
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.model.checkpoint import save_checkpoint
-from eqdrive_ros.training.samples import Samples
 from eqdrive_ros.training.machine import machine_facts, machine_label
+from eqdrive_ros.training.samples import Samples
 from eqdrive_ros.training.split import DEFAULT_CELL_M, folds_of_cells, place_folds
 from eqdrive_ros.training.trainer import TrainConfig, Trainer
 
