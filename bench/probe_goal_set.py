@@ -46,6 +46,7 @@ from eqdrive_ros.model.goal_decoder import choose_goals, heatmap, likeliest, pla
 from eqdrive_ros.overrides import parse_settings
 from eqdrive_ros.training.cross_validation import load_fold_models, scene_folds
 from eqdrive_ros.training.samples import cached_samples
+from probe_hybrid import completed_centred, to_frame
 
 CHUNK = 512
 POOL = 64
@@ -72,9 +73,7 @@ def forward_parts(model, part):  # type: ignore[no-untyped-def]
     idx, mass = choose_goals(prob, g.pos, cfg, False, vel=g.vel)
     goals = place_goals(prob, g.pos, idx, cfg, False, vel=g.vel)  # [B, H, 2]
     p, _, pos = likeliest(prob, g.pos, POOL)  # [B, M], [B, M, 2]
-    origin = x.agents[:, 0, -1]
-    c, s = out.heading.unbind(-1)
-    return g, goals, mass, p, pos, origin, c, s
+    return g, goals, mass, p, pos, x.agents[:, 0, -1], out.heading
 
 
 def extract(model, batch) -> PoolFeatures:  # type: ignore[no-untyped-def]
@@ -82,9 +81,8 @@ def extract(model, batch) -> PoolFeatures:  # type: ignore[no-untyped-def]
     scale = model.cfg.scale
     for start in range(0, len(batch), CHUNK):
         part = batch.select(np.arange(start, min(start + CHUNK, len(batch))))
-        g, goals, mass, p, pos, origin, c, s = forward_parts(model, part)
-        e = torch.from_numpy(part.future[:, 0, -1]).float() - origin
-        truth = torch.stack([c * e[:, 0] + s * e[:, 1], -s * e[:, 0] + c * e[:, 1]], -1) / scale
+        g, goals, mass, p, pos, origin, heading = forward_parts(model, part)
+        truth = to_frame(torch.from_numpy(part.future[:, 0, -1]).float(), origin, heading, scale)
         cols["pool_pos"].append(pos.float())
         cols["pool_logp"].append(torch.log(p.float().clamp_min(1e-13)))
         cols["goals"].append(goals.float())
@@ -151,11 +149,10 @@ def train_head(f: PoolFeatures, epochs: int, width: int, max_move: float, seed: 
 @torch.inference_mode()
 def predict(model, head: GoalSetHead | None, batch) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
     """([B, H, T, 2] centred metres, [B, H]) with the head's goals (None: the shipped selection)."""
-    cfg = model.cfg
     trajs, probs = [], []
     for start in range(0, len(batch), CHUNK):
         part = batch.select(np.arange(start, min(start + CHUNK, len(batch))))
-        g, goals, mass, p, pos, origin, c, s = forward_parts(model, part)
+        g, goals, mass, p, pos, origin, heading = forward_parts(model, part)
         if head is None:
             q = mass / mass.sum(-1, keepdim=True).clamp_min(1e-12)
         else:
@@ -164,10 +161,7 @@ def predict(model, head: GoalSetHead | None, batch) -> tuple[np.ndarray, np.ndar
                              torch.zeros(len(part), 2))
             goals, logits = head(f, slice(None))
             q = torch.softmax(logits, -1)
-        fc = model.goal_decoder.complete_to(g.ctx, goals.transpose(0, 1).to(g.ctx.dtype), g.vel)  # [H, B, T, 2]
-        fx, fy = fc.unbind(-1)
-        xy = torch.stack([c[:, None] * fx - s[:, None] * fy, s[:, None] * fx + c[:, None] * fy], -1)
-        trajs.append((origin[:, None, None] + xy.transpose(0, 1) * cfg.scale).double().numpy())
+        trajs.append(completed_centred(model, g, goals, origin, heading).double().numpy())
         probs.append(q.double().numpy())
     return rank_modes(np.concatenate(trajs), np.concatenate(probs))
 

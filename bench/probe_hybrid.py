@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from eqdrive_ros.baselines.mlp import predict_mlp
 from eqdrive_ros.evaluation.evaluator import out_of_fold
@@ -37,6 +38,24 @@ from eqdrive_ros.training.cross_validation import load_fold_models, scene_folds
 from eqdrive_ros.training.samples import cached_samples
 
 CHUNK = 512
+
+
+def to_frame(xy: Tensor, origin: Tensor, heading: Tensor, scale: float) -> Tensor:
+    """Centred metres [B, ..., 2] -> frame F of each row (origin [B, 2], unit x axis
+    heading [B, 2]), model units."""
+    shape = (-1,) + (1,) * (xy.dim() - 2)
+    c, s = (v.reshape(shape) for v in heading.unbind(-1))
+    ex, ey = (xy - origin.reshape(shape + (2,))).unbind(-1)
+    return torch.stack([c * ex + s * ey, -s * ex + c * ey], -1) / scale
+
+
+def completed_centred(model, goal, goals: Tensor, origin: Tensor, heading: Tensor) -> Tensor:  # type: ignore[no-untyped-def]
+    """The model's completions to goals [B, H, 2] (frame F) -> [B, H, T, 2] centred metres."""
+    f = model.goal_decoder.complete_to(goal.ctx, goals.transpose(0, 1).to(goal.ctx.dtype), goal.vel)  # [H, B, T, 2]
+    c, s = (v[:, None] for v in heading.unbind(-1))  # [B, 1]
+    fx, fy = f.unbind(-1)  # [H, B, T]
+    xy = torch.stack([c * fx - s * fy, s * fx + c * fy], -1)
+    return origin[:, None, None] + xy.transpose(0, 1) * model.cfg.scale
 
 
 @torch.inference_mode()
@@ -52,20 +71,14 @@ def hybrid(model, mlp, batch, w: float) -> tuple[np.ndarray, np.ndarray]:  # typ
         prob = heatmap(g.logits, g.vel, cfg, False)  # [B, N]
         pos = g.pos
         origin = x.agents[:, 0, -1]  # [B, 2] centred metres: frame F's origin
-        c, s = out.heading.unbind(-1)  # [B]
         if w > 0:
             mt, mq = predict_mlp(mlp, part)  # [B, 6, T, 2] centred metres, [B, 6]
-            end = torch.from_numpy(mt[:, :, -1]).float() - origin[:, None]  # [B, 6, 2]
-            ex, ey = end.unbind(-1)
-            atoms = torch.stack([c[:, None] * ex + s[:, None] * ey, -s[:, None] * ex + c[:, None] * ey], -1) / cfg.scale
+            atoms = to_frame(torch.from_numpy(mt[:, :, -1]).float(), origin, out.heading, cfg.scale)  # [B, 6, 2]
             prob = torch.cat([(1 - w) * prob, w * torch.from_numpy(mq).float()], 1)
             pos = torch.cat([pos, atoms], 1)
         idx, mass = choose_goals(prob, pos, cfg, False, vel=g.vel)
-        goals = place_goals(prob, pos, idx, cfg, False, vel=g.vel).transpose(0, 1)  # [H, B, 2]
-        f = model.goal_decoder.complete_to(g.ctx, goals, g.vel)  # [H, B, T, 2]
-        fx, fy = f.unbind(-1)
-        xy = torch.stack([c[:, None] * fx - s[:, None] * fy, s[:, None] * fx + c[:, None] * fy], -1)
-        traj = origin[:, None, None] + xy.transpose(0, 1) * cfg.scale  # [B, H, T, 2]
+        goals = place_goals(prob, pos, idx, cfg, False, vel=g.vel)  # [B, H, 2]
+        traj = completed_centred(model, g, goals, origin, out.heading)  # [B, H, T, 2]
         p = mass / mass.sum(-1, keepdim=True).clamp_min(1e-12)
         trajs.append(traj.double().numpy())
         probs.append(p.double().numpy())

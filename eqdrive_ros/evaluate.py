@@ -278,12 +278,10 @@ def _report_machines(runs: list[Path]) -> None:
     machines' training noise (models/README.md)."""
     from eqdrive_ros.training.cross_validation import fold_machines
 
-    seen: dict[Path, set[str]] = {}
-    for run in runs:
-        labels = fold_machines(run)
-        seen[run] = set(labels)
-        LOG.info("%s: folds trained on %s", run, "; ".join(sorted(set(labels))))
-    known = {frozenset(v) for v in seen.values() if "unknown" not in v}
+    per_run = [frozenset(fold_machines(run)) for run in runs]
+    for run, labels in zip(runs, per_run):
+        LOG.info("%s: folds trained on %s", run, "; ".join(sorted(labels)))
+    known = {v for v in per_run if "unknown" not in v}
     if len(known) > 1:
         LOG.warning("the runs were trained on different machines (%s): their paired differences include the "
                     "machines' training noise, not only the recipes'", " vs ".join(

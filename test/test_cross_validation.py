@@ -162,7 +162,8 @@ def test_cross_validation_trains_every_fold(cv_run: Path, synthetic: Path) -> No
         assert summary["machine"]["logical_cpus"] >= 1 and summary["machine"]["torch"]
     from eqdrive_ros.training.cross_validation import fold_machines
 
-    assert fold_machines(cv_run) == [fold_machines(cv_run)[0]] * 2 and "unknown" not in fold_machines(cv_run)
+    labels = fold_machines(cv_run)
+    assert labels == [labels[0]] * 2 and "unknown" not in labels
     assert (cv_run / "cv_curve.csv").read_text().startswith("epoch,val_minADE,val_minFDE,val_MR")
     # a second call finds every fold done and trains nothing; other settings are refused
     before = (cv_run / "fold0" / "final.pt").stat().st_mtime_ns
