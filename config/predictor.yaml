@@ -24,5 +24,6 @@
     cycle_on_input: true         # predict a step as soon as its burst is complete (else: at the next timer tick)
     backend: onnx                # onnx (ONNX Runtime, measured faster in the node; a new model's or release's first start exports it, ~30 s, cached) | torch
     torch_threads: 1             # 0 = torch's default; 1 leaves a core to the tracker and planner
+    gc_freeze: true              # start-up objects out of the collector's full collections (their pauses: /diagnostics)
     managed: false               # true = lifecycle node: starts unconfigured, `ros2 lifecycle set` configures/activates
     use_sim_time: false          # true when replaying bags that publish /clock

@@ -7,6 +7,7 @@ GetAvailableTransitions), as ``ros2 lifecycle set`` or a lifecycle manager would
 
 from __future__ import annotations
 
+import gc
 import time
 import weakref
 from pathlib import Path
@@ -250,9 +251,11 @@ def test_in_process_plain_node_is_unmanaged_and_cleanup_frees_the_model(tiny_mod
         assert node.describe_parameters(["managed"])[0].read_only
         assert node.core is not None and node._active
         assert not [s for s in node.services if s.srv_name.endswith("/change_state")]
+        assert gc.get_freeze_count() > 0, "gc_freeze (default): the start-up objects are frozen"
     finally:
         node.destroy_node()
     assert node.core is None and node.worker is None
+    assert gc.get_freeze_count() == 0, "destroy_node releases the freeze"
     managed_node = ManagedPredictorNode(context=context, parameter_overrides=overrides)
     try:
         assert managed_node.core is None and not managed_node._active  # nothing loaded before configure
@@ -261,8 +264,10 @@ def test_in_process_plain_node_is_unmanaged_and_cleanup_frees_the_model(tiny_mod
         assert managed_node.trigger_configure() == TransitionCallbackReturn.SUCCESS
         model = weakref.ref(managed_node.core.forecaster.model)
         worker = managed_node.worker
+        assert gc.get_freeze_count() > 0
         assert managed_node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
         assert model() is None, "cleanup must free the model"
+        assert gc.get_freeze_count() == 0
         assert managed_node.core is None and not worker._thread.is_alive()
         assert managed_node.trigger_shutdown() == TransitionCallbackReturn.SUCCESS
         assert managed_node.finished.done()

@@ -519,6 +519,8 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
         d = client.last_diagnostics()
         assert d["priority"] == "ego distance" and d["predicted_agents"] == "3"
         assert float(d["cost_per_agent_ms"]) > 0 and d["cycle_budget_ms"] == "0"
+        assert int(d["gc_frozen_objects"]) > 10_000  # gc_freeze (default): torch, rclpy, the model
+        assert len(d["gc_collections"].split("/")) == 3 and float(d["gc_pause_ms_max"]) >= 0
         assert int(d["dropped_wrong_frame"]) >= 1 and int(d["dropped_non_finite"]) >= 1
         status = client.diagnostics[-1].status[0]
         assert status.level == DiagnosticStatus.WARN and "constant-velocity" in status.message

@@ -60,6 +60,10 @@ PARAMS = (
           "~/.cache/eqdrive_ros/onnx) or torch (eager); both choose the same goals", choices=BACKENDS),
     Param("torch_threads", 1, "torch CPU threads (0 = torch default); 1 leaves the other core to the tracker and the "
           "planner beside the node (measured by bench/bench_e2e.py)", 0, 256),
+    Param("gc_freeze", True, "after start-up move every object then alive (torch, rclpy, the model: ~200,000) out "
+          "of the garbage collector's full collections (gc.freeze): they stop every thread for as long as they "
+          "traverse the objects, 60-140 ms with them, a few ms without (docs/performance.md); /diagnostics shows "
+          "the collector's pauses either way"),
     Param("managed", False, "true = a ROS 2 managed (lifecycle) node: starts unconfigured; configure loads and warms "
           "the model and subscribes, activate publishes, deactivate pauses the outputs (inputs keep buffering), "
           "cleanup frees the model, shutdown exits; false = all of it at start-up (the node's role only: the offline "

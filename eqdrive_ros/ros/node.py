@@ -50,6 +50,7 @@ from eqdrive_ros.core.params import NODE_NAME, PARAMS, check_model, core_config,
 from eqdrive_ros.errors import UsageError
 from eqdrive_ros.core.cycle_worker import CycleWorker
 from eqdrive_ros.core.forecast_kinds import PRIORITY_RECENT
+from eqdrive_ros.core.gc_pauses import CollectorFreeze, PauseMonitor
 from eqdrive_ros.core.lane_map import LaneMap
 from eqdrive_ros.core.predictor_core import LIMIT_BUDGET, CycleInput, CycleResult, PredictorCore, Selection, warm_up
 from eqdrive_ros.history_routing import RoutedForecaster, forecaster_from_params
@@ -107,6 +108,8 @@ class _Predictor:
         self._active = False  # outputs published (a cycle runs only then)
         self._publish_lock = threading.Lock()  # _deactivate waits for a cycle's publishing to finish
         self.finished = Future()  # done after the lifecycle shutdown transition: main() exits
+        self._gc_monitor = PauseMonitor()  # the collector's pauses, for /diagnostics
+        self._gc_freeze = CollectorFreeze()  # gc_freeze: start-up objects out of the full collections
 
     def _read_parameters(self) -> dict:
         """Declare the parameters not declared yet (read-only, with descriptors) and validate
@@ -205,6 +208,9 @@ class _Predictor:
         if isinstance(forecaster, RoutedForecaster):
             self.get_logger().info(f"agents seen at fewer than {forecaster.below_steps} of {forecaster.model.cfg.t_in} past "
                                    f"steps: short-history model {forecaster.short_path}")
+        self._gc_monitor.install()
+        if values["gc_freeze"]:  # last: everything start-up made is alive now and stays
+            self._gc_freeze.freeze()
 
     def _own(self, destroy: Callable[[object], object], entity):
         """Remember an entity :meth:`_configure` made, for :meth:`_release`; returns it."""
@@ -240,6 +246,8 @@ class _Predictor:
         if self.core is not None:
             self.core.forecaster.close()  # helper threads (short_history_parallel, model_split)
         self.core = None
+        self._gc_monitor.remove()
+        self._gc_freeze.release()  # the model's objects are collectable again
 
     def destroy_node(self) -> None:
         self._release()
@@ -472,6 +480,10 @@ class _Predictor:
             **{k: f"{v:.2f}" for k, v in self._last_timings.items()},
             **{f"dropped_{k}": str(v) for k, v in sorted(self.core.dropped.items())},
         }
+        gc_stats = self._gc_monitor.take()
+        values.update({"gc_collections": "/".join(str(n) for n in gc_stats.collections),
+                       "gc_pause_ms_max": f"{gc_stats.max_ms:.1f}", "gc_pause_generation": str(gc_stats.max_generation),
+                       "gc_frozen_objects": str(self._gc_freeze.frozen_objects if self._gc_freeze.active else 0)})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
