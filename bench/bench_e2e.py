@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from eqdrive_ros.core.forecast_kinds import KINDS
+from eqdrive_ros.core.gc_pauses import CollectorFreeze
 
 BENCH = Path(__file__).resolve()
 ROOT = BENCH.parents[1]
@@ -134,6 +135,8 @@ def run_tracker(args: argparse.Namespace) -> int:
         print("the predictor never subscribed", file=sys.stderr)
         return 1
     time.sleep(0.5)  # let the latched lanes arrive
+    if args.gc_freeze:  # --clients-gc-freeze: as the predictor does (core/gc_pauses.py)
+        CollectorFreeze().freeze()
     steps = int(round(args.seconds * 10))
     first = (time.time_ns() // STEP_NS + 2) * STEP_NS
     print(f"START {first}", flush=True)
@@ -243,6 +246,8 @@ def run_planner(args: argparse.Namespace) -> int:
 
     rclpy.init()
     node, cycles, diagnostics = planner_node(args.mode)
+    if args.gc_freeze:
+        CollectorFreeze().freeze()
     stop = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     while not stop:
@@ -416,10 +421,12 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
     node_log = open(work / f"{tag}.node.log", "w")
     node = subprocess.Popen(cmd, stdout=node_log, stderr=subprocess.STDOUT, env=env)
     planner_out = work / f"{tag}.planner.json"
-    planner = subprocess.Popen([sys.executable, str(BENCH), "planner", "--mode", mode, "--out", str(planner_out)])
+    freeze = ["--gc-freeze"] if args.clients_gc_freeze else []
+    planner = subprocess.Popen([sys.executable, str(BENCH), "planner", "--mode", mode, "--out", str(planner_out),
+                                *freeze])
     total = args.warmup + args.seconds
     tracker = subprocess.Popen([sys.executable, str(BENCH), "tracker", "--agents", str(agents), "--seconds",
-                                str(total + 0.5), "--seed", str(args.seed), "--churn", str(args.churn)],
+                                str(total + 0.5), "--seed", str(args.seed), "--churn", str(args.churn), *freeze],
                                stdout=subprocess.PIPE, text=True)
     try:
         line = tracker.stdout.readline()
@@ -486,6 +493,7 @@ def run_bench(args: argparse.Namespace) -> int:
             variants.insert(0, "baseline")
         print(f"model {args.model}; max_agents {args.max_agents}; {args.warmup:g} s warm-up, {args.seconds:g} s "
               f"measured per row; baseline = node at {args.baseline_rev}; node parameters {args.param or 'defaults'}; "
+              f"tracker and planner {'frozen after start-up' if args.clients_gc_freeze else 'as written'} (gc); "
               f"{args.load} busy processes beside; tracker churn {args.churn:g} new ids per agent per s")
         rows = []
         for agents in args.agents:
@@ -534,6 +542,7 @@ def main(argv: list[str] | None = None) -> int:
         t.add_argument("--churn", type=float, default=0.0)
         t.add_argument("--lockstep", action="store_true",
                        help="publish /clock and wait for each step's prediction (a node on use_sim_time)")
+        t.add_argument("--gc-freeze", action="store_true")
         return run_tracker(t.parse_args(argv[1:]))
     if argv[:1] == ["burst-reader"]:
         return run_burst_reader(argparse.Namespace())
@@ -543,6 +552,7 @@ def main(argv: list[str] | None = None) -> int:
         p = argparse.ArgumentParser(prog="bench_e2e.py planner", allow_abbrev=False)
         p.add_argument("--mode", choices=PLANNER_MODES, required=True)
         p.add_argument("--out", required=True)
+        p.add_argument("--gc-freeze", action="store_true")
         return run_planner(p.parse_args(argv[1:]))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                  allow_abbrev=False)
@@ -562,6 +572,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="skip the Path-history measurement (bursts to a reader, writer depth 10 vs now)")
     ap.add_argument("--load", type=int, default=0,
                     help="also run this many busy processes (other software wanting a core each)")
+    ap.add_argument("--clients-gc-freeze", action="store_true",
+                    help="the tracker and the planner also gc.freeze() once started, as the predictor does "
+                         "(gc_freeze): what a Python client's own full collections cost the latency")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--churn", type=float, default=0.0, metavar="PER_S",
                     help="new tracker ids per agent per second (0 = every agent keeps its id): 0.1 gives ~20 %% "
