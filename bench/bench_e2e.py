@@ -465,7 +465,8 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
     gc_diags = [d for d in diags if "gc_pause_ms_max" in d]
     if len(gc_diags) > 1:  # the collector in the node (core/gc_pauses.py): longest pause, full collections
         full = int(gc_diags[-1]["gc_collections"].split("/")[-1]) - int(gc_diags[0]["gc_collections"].split("/")[-1])
-        timings += f" gc max {max(float(d['gc_pause_ms_max']) for d in gc_diags):.0f} ms, {full} full"
+        longest = max(float(d["gc_pause_ms_max"]) for d in gc_diags[1:])  # the windows after gc_diags[0], as full
+        timings += f" gc max {longest:.0f} ms, {full} full"
     lat = np.array(latencies) if latencies else np.array([np.nan])
     measured = [c for key, c in data["cycles"].items() if lo <= int(key) < hi and c["agents"] >= 0]
     forecasts = " / ".join(f"{kind} {np.mean([c.get(kind, 0) for c in measured]):.0f}" for kind in KINDS

@@ -22,6 +22,8 @@ def _tracked(obj: object) -> bool:
 
 def test_monitor_counts_and_times_each_generation_and_resets_its_window() -> None:
     ticks = iter(float(i) for i in range(100))  # each clock read 1 s later: every pause 1000 ms
+    was_enabled = gc.isenabled()
+    gc.disable()  # no automatic collection between the two reads (each allocates)
     monitor = PauseMonitor(clock=lambda: next(ticks)).install()
     try:
         gc.collect(0)
@@ -30,6 +32,8 @@ def test_monitor_counts_and_times_each_generation_and_resets_its_window() -> Non
         second = monitor.take()
     finally:
         monitor.remove()
+        if was_enabled:
+            gc.enable()
     assert len(first.collections) == GENERATIONS
     assert first.collections[0] >= 1 and first.collections[2] >= 1
     assert first.max_ms == 1000.0 and first.max_generation in (0, 2)
@@ -38,6 +42,11 @@ def test_monitor_counts_and_times_each_generation_and_resets_its_window() -> Non
     assert monitor._on_collect not in gc.callbacks
     gc.collect(1)
     assert monitor.take().collections == first.collections  # removed: no longer counting
+    monitor.install()  # installed again (a node configured again): counts since this install
+    try:
+        assert monitor.take().collections == (0,) * GENERATIONS
+    finally:
+        monitor.remove()
 
 
 def test_freeze_hides_the_objects_alive_from_the_collector_until_released() -> None:

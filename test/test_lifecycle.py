@@ -256,6 +256,12 @@ def test_in_process_plain_node_is_unmanaged_and_cleanup_frees_the_model(tiny_mod
         node.destroy_node()
     assert node.core is None and node.worker is None
     assert gc.get_freeze_count() == 0, "destroy_node releases the freeze"
+    unfrozen = PredictorNode(context=context, parameter_overrides=[*overrides, Parameter("gc_freeze", value=False)])
+    try:
+        assert unfrozen.core is not None and gc.get_freeze_count() == 0, "gc_freeze false: nothing frozen"
+        assert unfrozen._gc_monitor._on_collect in gc.callbacks  # the pauses are reported either way
+    finally:
+        unfrozen.destroy_node()
     managed_node = ManagedPredictorNode(context=context, parameter_overrides=overrides)
     try:
         assert managed_node.core is None and not managed_node._active  # nothing loaded before configure
@@ -269,6 +275,18 @@ def test_in_process_plain_node_is_unmanaged_and_cleanup_frees_the_model(tiny_mod
         assert model() is None, "cleanup must free the model"
         assert gc.get_freeze_count() == 0
         assert managed_node.core is None and not worker._thread.is_alive()
+        assert managed_node._gc_monitor._on_collect not in gc.callbacks, "cleanup removes the collector's monitor"
+        gc.disable()  # configured again: only the freeze's own collection runs, before the monitor counts
+        try:
+            assert managed_node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+            assert gc.get_freeze_count() > 0
+            assert gc.callbacks.count(managed_node._gc_monitor._on_collect) == 1
+            assert managed_node._gc_monitor.take().collections == (0, 0, 0), \
+                "the start-up collection is not reported as a pause"
+        finally:
+            gc.enable()
+        assert managed_node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+        assert gc.get_freeze_count() == 0
         assert managed_node.trigger_shutdown() == TransitionCallbackReturn.SUCCESS
         assert managed_node.finished.done()
     finally:

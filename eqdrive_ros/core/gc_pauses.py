@@ -47,7 +47,11 @@ class PauseMonitor:
         self.installed = False
 
     def install(self) -> "PauseMonitor":
+        """Start counting (from zero) and timing; idempotent while installed."""
         if not self.installed:
+            self._started = None
+            self._collections = [0] * GENERATIONS
+            self._window = (0.0, -1)
             gc.callbacks.append(self._on_collect)
             self.installed = True
         return self

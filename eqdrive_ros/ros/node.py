@@ -208,9 +208,9 @@ class _Predictor:
         if isinstance(forecaster, RoutedForecaster):
             self.get_logger().info(f"agents seen at fewer than {forecaster.below_steps} of {forecaster.model.cfg.t_in} past "
                                    f"steps: short-history model {forecaster.short_path}")
-        self._gc_monitor.install()
         if values["gc_freeze"]:  # last: everything start-up made is alive now and stays
             self._gc_freeze.freeze()
+        self._gc_monitor.install()  # after the freeze's own full collection: not a pause of the node's cycles
 
     def _own(self, destroy: Callable[[object], object], entity):
         """Remember an entity :meth:`_configure` made, for :meth:`_release`; returns it."""
