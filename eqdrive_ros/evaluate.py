@@ -273,19 +273,25 @@ def _write(report, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-
 
 
 def _report_machines(runs: list[Path]) -> None:
-    """Log the machines each run's folds trained on, and warn when the runs differ: CPU
-    training is deterministic on one machine only, so such a comparison includes the
-    machines' training noise (models/README.md)."""
+    """Log the machines each run's folds trained on, and warn when the runs' models of one
+    fold trained on different machines: CPU training is deterministic on one machine only,
+    so a paired difference on that fold's scenes includes the machines' training noise
+    (models/README.md). A fold whose machine was not recorded is not compared."""
     from eqdrive_ros.training.cross_validation import fold_machines
 
-    per_run = [frozenset(fold_machines(run)) for run in runs]
+    per_run = [fold_machines(run) for run in runs]
     for run, labels in zip(runs, per_run):
-        LOG.info("%s: folds trained on %s", run, "; ".join(sorted(labels)))
-    known = {v for v in per_run if "unknown" not in v}
-    if len(known) > 1:
-        LOG.warning("the runs were trained on different machines (%s): their paired differences include the "
-                    "machines' training noise, not only the recipes'", " vs ".join(
-                        "; ".join(sorted(v)) for v in known))
+        LOG.info("%s: folds trained on %s", run, "; ".join(sorted(set(labels))))
+    differ = {}  # fold -> the machines its runs' models trained on
+    for k in range(min(len(labels) for labels in per_run)):
+        known = sorted({labels[k] for labels in per_run if labels[k] != "unknown"})
+        if len(known) > 1:
+            differ[k] = known
+    if differ:
+        k, known = next(iter(differ.items()))
+        LOG.warning("fold%s %s of the runs trained on different machines (fold %d: %s): their paired differences "
+                    "include the machines' training noise, not only the recipes'", "s" if len(differ) > 1 else "",
+                    ", ".join(str(f) for f in differ), k, " vs ".join(known))
 
 
 def _run_cv(args: argparse.Namespace, settings: dict[str, object]) -> int:

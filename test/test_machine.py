@@ -29,6 +29,8 @@ def test_machine_facts_are_json_and_labelled() -> None:
     assert facts["cpu"] in label and str(facts["torch_cpu_capability"]) in label
     assert machine_label({"cpu": "X", "torch_cpu_capability": "AVX2", "simd": ["AVX", "AVX2"]}) == "X (AVX2; AVX2)"
     assert machine_label({"cpu": "Y", "simd": []}) == "Y (?; no SIMD)"
+    assert machine_label({"cpu": "X", "torch_cpu_capability": "AVX2", "simd": ["AVX2"], "torch": "2.13.0+cpu"}) \
+        == "X (AVX2; AVX2; torch 2.13.0+cpu)"
 
 
 def test_eval_warns_when_runs_trained_on_different_machines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -54,3 +56,34 @@ def test_eval_warns_when_runs_trained_on_different_machines(tmp_path: Path, monk
     with caplog.at_level(logging.INFO, logger="eqdrive_ros.evaluate"):
         evaluate._report_machines(runs[:2])
     assert "different machines" not in caplog.text and "unknown" in caplog.text
+
+
+def test_eval_compares_machines_fold_by_fold(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The same two machines in both runs, but not for the same folds; an unknown fold is
+    left out of the comparison, not the whole run."""
+    from eqdrive_ros import evaluate
+
+    def run(name: str, cpus: tuple[str | None, ...]) -> Path:
+        out = tmp_path / name
+        out.mkdir()
+        (out / "cv.json").write_text(json.dumps({"folds": len(cpus)}))
+        for k, cpu in enumerate(cpus):
+            (out / f"fold{k}").mkdir()
+            record = {"fold": k, **({"machine": {"cpu": cpu, "simd": ["AVX2"]}} if cpu else {})}
+            (out / f"fold{k}" / "fold.json").write_text(json.dumps(record))
+        return out
+
+    ab, ba, a_unknown, aa = run("ab", ("CPU A", "CPU B")), run("ba", ("CPU B", "CPU A")), \
+        run("a_", ("CPU A", None)), run("aa", ("CPU A", "CPU A"))
+    with caplog.at_level(logging.INFO, logger="eqdrive_ros.evaluate"):
+        evaluate._report_machines([ab, ba])
+    assert "folds 0, 1 of the runs trained on different machines" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="eqdrive_ros.evaluate"):
+        evaluate._report_machines([ba, a_unknown])
+    assert "fold 0 of the runs trained on different machines (fold 0: CPU A (?; AVX2) vs CPU B (?; AVX2))" \
+        in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="eqdrive_ros.evaluate"):
+        evaluate._report_machines([aa, a_unknown])
+    assert "different machines" not in caplog.text

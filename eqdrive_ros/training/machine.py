@@ -62,6 +62,9 @@ def machine_facts() -> dict[str, Any]:
 
 
 def machine_label(facts: dict[str, Any]) -> str:
-    """A short label of :func:`machine_facts`: CPU, torch's kernel level, top SIMD feature."""
+    """A short label of :func:`machine_facts`: CPU, torch's kernel level, top SIMD feature and,
+    where recorded, the torch version (another torch rounds differently too)."""
     simd = facts.get("simd") or []
-    return f"{facts.get('cpu', 'unknown')} ({facts.get('torch_cpu_capability', '?')}; {simd[-1] if simd else 'no SIMD'})"
+    torch_version = f"; torch {facts['torch']}" if facts.get("torch") else ""
+    return (f"{facts.get('cpu', 'unknown')} ({facts.get('torch_cpu_capability', '?')}; "
+            f"{simd[-1] if simd else 'no SIMD'}{torch_version})")
