@@ -224,7 +224,9 @@ def prepare_folds(samples: Samples, cfg: TrainConfig, out: Path, cv: CrossValCon
 
 def fold_machines(out: Path) -> list[str]:
     """The machine each fold of ``out`` trained on, one label per fold ("unknown" for a
-    fold trained before fold.json recorded it, or not trained yet)."""
+    fold trained before fold.json recorded it, or not trained yet). It is the machine of
+    the call that trained (or finished) the fold's EqDrive model: epochs before a resume
+    and MLP seeds added by a later call on another machine are not recorded apart."""
     labels = []
     for k in range(int(read_cv(out)["folds"])):
         try:
