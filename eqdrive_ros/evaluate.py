@@ -282,7 +282,7 @@ def _report_machines(runs: list[Path]) -> None:
     per_run = [fold_machines(run) for run in runs]
     for run, labels in zip(runs, per_run):
         LOG.info("%s: folds trained on %s", run, "; ".join(sorted(set(labels))))
-    differ = {}  # fold -> the machines its runs' models trained on
+    differ: dict[int, list[str]] = {}  # fold -> the machines its runs' models trained on
     for k in range(min(len(labels) for labels in per_run)):
         known = sorted({labels[k] for labels in per_run if labels[k] != "unknown"})
         if len(known) > 1:
