@@ -33,15 +33,17 @@ from bench_routing import DATA
 Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
 
-def import_tree(root: Path) -> dict[str, ModuleType]:
-    """Import ``root``'s eqdrive_ros (backends, checkpoint loading) and take its modules out of
-    ``sys.modules`` again, so that another tree's package can be imported beside it."""
+def import_tree(root: Path, names: tuple[str, ...] = ("eqdrive_ros.backends", "eqdrive_ros.model")
+                ) -> dict[str, ModuleType]:
+    """Import ``names`` of ``root``'s eqdrive_ros (by default the backends and checkpoint
+    loading) and take its modules out of ``sys.modules`` again, so that another tree's
+    package can be imported beside it."""
     for name in [k for k in sys.modules if k == "eqdrive_ros" or k.startswith("eqdrive_ros.")]:
         del sys.modules[name]
     sys.path.insert(0, str(root))
     try:
-        importlib.import_module("eqdrive_ros.backends")  # what is timed
-        importlib.import_module("eqdrive_ros.model")
+        for name in names:  # what is timed
+            importlib.import_module(name)
         modules = {k: v for k, v in sys.modules.items() if k == "eqdrive_ros" or k.startswith("eqdrive_ros.")}
     finally:
         sys.path.remove(str(root))

@@ -7,24 +7,38 @@ and advancing speed x 0.1 s each cycle: the CPU time (time.process_time) of one
 same run (asserted identical), p50 / p90 over ``--cycles`` cycles after the first one (the
 cache's cold build, reported on its own), and the cache's hit rate.
 
-    python bench/bench_scene.py [--cycles N]
+With ``--baseline-rev REV``: the same cycles through the scene code of git revision REV and
+of the working tree, both imported into this process and timed call for call, interleaved
+(a slow spell of the machine hits both alike): ``TrackBuffer.window`` on buffers holding
+their full history (every track at ``max_observations``, as in a node that has run for a
+while) and the cached ``SceneBuilder.build`` on each tree's own LaneMap of the same lanes,
+each output asserted identical to the other tree's.
+
+    python bench/bench_scene.py [--cycles N] [--baseline-rev REV]
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
+from pathlib import Path
+from types import ModuleType
 from typing import Callable
 
 import numpy as np
 
+from bench_e2e import ROOT, baseline_tree
 from bench_node import NS, T0, bench_lanes, make_core
+from bench_revisions import import_tree
 from eqdrive_ros.core.predictor_core import CycleInput, PredictorCore
 from eqdrive_ros.core.scene_builder import SceneBatch, SceneBuilder
 
 STEP_NS = NS // 10  # a cycle: 0.1 s
 HISTORY_STEPS = 20  # make_core observes every agent at 20 steps
 AGENT_COUNTS = (128, 256)
+SCENE_MODULES = ("eqdrive_ros.core.scene_builder", "eqdrive_ros.core.track_buffer", "eqdrive_ros.core.lane_map",
+                 "eqdrive_ros.data.records")
 
 
 def advance(core: PredictorCore, t_ns: int) -> CycleInput:
@@ -51,10 +65,72 @@ def same(a: SceneBatch, b: SceneBatch) -> bool:
         (a.lanes, b.lanes), (a.lane_mask, b.lane_mask))))
 
 
+def same_window(a, b) -> bool:  # two trees' AgentWindows
+    return (a.track_ids == b.track_ids and np.array_equal(a.valid, b.valid)
+            and np.array_equal(a.xy, b.xy, equal_nan=True))
+
+
+def compare_revisions(rev: str, cycles: int) -> None:
+    """The scene code of ``rev`` against the working tree's, interleaved (see the docstring)."""
+    with tempfile.TemporaryDirectory() as scratch:
+        old_root = baseline_tree(rev, Path(scratch) / "rev")
+        trees: dict[str, dict[str, ModuleType]] = {rev: import_tree(old_root, SCENE_MODULES),
+                                                   "working tree": import_tree(ROOT, SCENE_MODULES)}
+    _, lane_xy = bench_lanes()
+    print(f"ms per call (time.process_time), p50 over {cycles} cycles, each tree on its own inputs:")
+    print()
+    print(f"| agents | window {rev} / working tree | speed-up | build {rev} / working tree | speed-up |")
+    print("|---|---|---|---|---|")
+    for agents in AGENT_COUNTS:
+        core, _ = make_core(None, agents, np.random.default_rng(0))
+        cfg = core.scene_cfg
+        sides = {}
+        for name, mods in trees.items():
+            records, maps = mods["eqdrive_ros.data.records"], mods["eqdrive_ros.core.lane_map"]
+            lane_map = maps.LaneMap([records.Centerline(f"lanes/{i}", xy) for i, xy in enumerate(lane_xy)])
+            tb = mods["eqdrive_ros.core.track_buffer"]
+            buffer = tb.TrackBuffer(tb.BufferConfig(step_s=core.buffer.cfg.step_s, history_steps=cfg.t_in))
+            builder = mods["eqdrive_ros.core.scene_builder"].SceneBuilder(cfg)
+            sides[name] = (buffer, builder, lane_map)
+        settle = core.buffer.cfg.max_observations  # untimed cycles until every history is full
+        first = core.prepare(T0 + (HISTORY_STEPS - 1) * STEP_NS).window
+        for buffer, _, _ in sides.values():
+            for k in range(HISTORY_STEPS):
+                for i, track_id in enumerate(first.track_ids):
+                    buffer.add(track_id, T0 + k * STEP_NS, float(first.xy[i, k, 0]), float(first.xy[i, k, 1]))
+        times: dict[str, dict[str, list[float]]] = {name: {"window": [], "build": []} for name in sides}
+        for c in range(1, settle + cycles + 1):
+            t_ns = T0 + (HISTORY_STEPS - 1 + c) * STEP_NS
+            inp = advance(core, t_ns)
+            last = inp.window.xy[:, -1]
+            out = {}
+            for name, (buffer, builder, lane_map) in sides.items():
+                for i, track_id in enumerate(inp.window.track_ids):
+                    buffer.add(track_id, t_ns, float(last[i, 0]), float(last[i, 1]))
+                t_window, window = cpu_ms(lambda: buffer.window(t_ns))
+                focal = window.eligible_focals(cfg.min_valid_steps)
+                t_build, batch = cpu_ms(lambda: builder.build(window, focal, lane_map))
+                out[name] = (window, batch)
+                if c > settle:
+                    times[name]["window"].append(t_window)
+                    times[name]["build"].append(t_build)
+            (w_old, b_old), (w_new, b_new) = out.values()
+            assert same_window(w_old, w_new), f"cycle {c}: the windows differ"
+            assert same(b_old, b_new), f"cycle {c}: the scenes differ"
+        p50 = {name: {k: float(np.percentile(v, 50)) for k, v in t.items()} for name, t in times.items()}
+        old, new = p50[rev], p50["working tree"]
+        print(f"| {agents} | {old['window']:.2f} / {new['window']:.2f} | {old['window'] / new['window']:.2f}x | "
+              f"{old['build']:.2f} / {new['build']:.2f} | {old['build'] / new['build']:.2f}x |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycles", type=int, default=30)
+    ap.add_argument("--baseline-rev", help="git revision whose scene code to time against the working tree's")
     args = ap.parse_args()
+    if args.baseline_rev:
+        compare_revisions(args.baseline_rev, args.cycles)
+        return
     print(f"lanes: {bench_lanes()[0]}; CPU ms per SceneBuilder.build, {args.cycles} cycles after a cold one")
     print()
     print("| agents | uncached p50 / p90 | cached p50 / p90 | speed-up (p50) | cached cold build | cache hits |")

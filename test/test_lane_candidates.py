@@ -8,8 +8,9 @@ import gc
 import numpy as np
 import pytest
 
-from eqdrive_ros.core.lane_candidates import (CandidateConfig, LaneGraph, LaneGraphCache, lane_candidates,
-                                              search_start_paths, travel_headings)
+from eqdrive_ros.core.lane_candidates import (CandidateConfig, LaneGraph, LaneGraphCache, _choose_start_lanes,
+                                              _lane_of_points, lane_candidates, search_start_paths, start_lanes,
+                                              travel_headings)
 from eqdrive_ros.core.lane_map import LaneMap
 from eqdrive_ros.core.scene_builder import SceneBuilder, SceneConfig
 from eqdrive_ros.data.records import Centerline
@@ -327,3 +328,55 @@ def test_scene_builder_caches_by_default_and_can_run_uncached() -> None:
         a, b = cached.lanes_for(lm, points, heads), plain.lanes_for(lm, points, heads)
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
     assert cached.lane_cache.hits > 0
+
+
+# --- the vectorised pieces against plain references -----------------------------------------
+
+def test_start_lanes_in_two_queries_equal_one_over_the_fallback_radius() -> None:
+    """The close lanes first, the fallback radius only for the points left without one: the
+    same start lanes (and arcs) as one query over the fallback radius, for agents on lanes,
+    beside them, between roads and off the map, moving or not."""
+    lm = _network()
+    cfg = SceneConfig().candidate_config()
+    rng = np.random.default_rng(5)
+    for cycle, (points, heads) in enumerate(_drive(lm, agents=96, cycles=10, seed=2)):
+        points = points + rng.normal(0.0, 1.0, points.shape) * rng.uniform(0.0, 12.0, (len(points), 1))
+        got = start_lanes(lm, points, heads, cfg)
+        hits = lm.nearest_many(points, cfg.query_lanes, cfg.fallback_radius_m)
+        owner, lane, arc, has_close = _choose_start_lanes(lm, hits, heads, cfg)
+        np.testing.assert_array_equal(got.owner, owner, err_msg=f"cycle {cycle}")
+        np.testing.assert_array_equal(got.lane, lane)
+        np.testing.assert_array_equal(got.arc, arc)
+        assert has_close.any() and not has_close.all()  # both queries were needed
+
+
+def test_lane_of_points_counts_like_the_full_comparison() -> None:
+    """Which lane of its sequence each candidate point lies on, against counting u >= off
+    over every lane: lanes starting exactly at a point (where rounding the division by the
+    spacing would put the point on the wrong side) and anywhere between points."""
+    rng = np.random.default_rng(0)
+    n_c, n_k = 60, 100
+    for spacing in (1.0, 0.7, 79.0 / 99.0):
+        sizes = rng.integers(1, 6, n_c)
+        row = np.repeat(np.arange(n_c), sizes)
+        u = rng.uniform(-30.0, 10.0, n_c)[:, None] + spacing * np.arange(n_k)  # [C, K] as the candidates'
+        at_point = u[row, rng.integers(0, n_k, len(row))]  # a lane starting exactly at a point
+        between = u[row, 0] + rng.uniform(-10.0, 1.2 * n_k * spacing, len(row))
+        off = np.where(rng.uniform(size=len(row)) < 0.5, at_point, between)
+        off = np.concatenate([np.sort(o) for o in np.split(off, np.cumsum(sizes)[:-1])])  # ascending per candidate
+        want = np.zeros((n_c, n_k), dtype=np.int64)
+        for n in range(len(row)):
+            want[row[n]] += u[row[n]] >= off[n]
+        np.testing.assert_array_equal(_lane_of_points(u, row, off), want - 1, err_msg=f"spacing {spacing}")
+
+
+def test_centred_candidates_are_the_map_frame_ones_minus_the_point_in_float32() -> None:
+    lm = _network()
+    cfg = SceneConfig().candidate_config()
+    points, heads = next(_drive(lm, agents=64, cycles=1))
+    paths, mask = lane_candidates(lm, points, heads, cfg)
+    centred, centred_mask = lane_candidates(lm, points, heads, cfg, centred=True)
+    np.testing.assert_array_equal(centred_mask, mask)
+    assert centred.dtype == np.float32
+    want = np.where(mask[:, :, None, None], paths - points[:, None, None, :], 0.0).astype(np.float32)
+    np.testing.assert_array_equal(centred, want)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from eqdrive_ros.core.lane_map import LaneMap
-from eqdrive_ros.core.scene_builder import AgentWindow, SceneBatch, SceneBuilder, SceneConfig
+from eqdrive_ros.core.scene_builder import AgentWindow, SceneBatch, SceneBuilder, SceneConfig, nearest_first
 from eqdrive_ros.data.records import Centerline
 
 CITY = np.array([3000.0, -1500.0])  # large city-frame offset, as in Argoverse
@@ -146,3 +146,17 @@ def test_scene_geometry_follows_the_model_config() -> None:
     other = scene_config_for(EqDriveConfig(lane_points=50, lane_origin_index=10, lane_spacing_m=2.0), lane_radius_m=9.0)
     assert (other.lane_points, other.lane_origin_index, other.lane_radius_m) == (50, 10, 9.0)
     assert other.lane_spacing_m == pytest.approx(2.0)
+
+
+def test_nearest_first_orders_like_a_stable_sort() -> None:
+    """The count smallest finite values per row, ties by column, -1 where a row has fewer:
+    against a stable argsort of every row, with many ties (integer distances) and infs."""
+    rng = np.random.default_rng(1)
+    for count in (1, 4, 7, 40):
+        dist = rng.integers(0, 6, (30, 25)).astype(float)
+        dist[rng.uniform(size=dist.shape) < 0.4] = np.inf
+        dist[3] = np.inf  # a row with nothing
+        order = np.argsort(dist, axis=1, kind="stable")[:, :count]
+        want = np.where(np.isfinite(np.take_along_axis(dist, order, axis=1)), order, -1)
+        want = np.pad(want, ((0, 0), (0, count - want.shape[1])), constant_values=-1)
+        np.testing.assert_array_equal(nearest_first(dist, count), want)

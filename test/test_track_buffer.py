@@ -134,3 +134,41 @@ def test_resample_many_equals_one_track_at_a_time() -> None:
                 np.testing.assert_allclose(out[i, t], pts[l] * (1 - w) + pts[r] * w, atol=1e-9)
             else:
                 np.testing.assert_allclose(out[i, t], pts[int(np.argmin(d))], atol=1e-9)
+
+
+def test_window_reads_only_the_recent_observations_and_equals_resampling_all_of_them() -> None:
+    """The window skips each history's observations older than the one bracketing its first
+    grid step: the same result as resampling every observation, for tracks with long
+    histories, irregular stamps, gaps, late starts and observations after t0."""
+    rng = np.random.default_rng(3)
+    cfg = BufferConfig(max_observations=64)
+    buf = TrackBuffer(cfg)
+    history: dict[str, tuple[list[float], list[tuple[float, float]]]] = {}
+    stream = []  # (stamp, track, x, y)
+    for track in range(40):
+        start = rng.uniform(-6.0, 1.5)  # some longer than the window, some newer than it
+        stamps = start + np.cumsum(rng.choice([0.1, 0.1, 0.1, 0.05, 0.3, 0.7], size=80) + rng.normal(0, 0.01, 80))
+        stamps = stamps[stamps < 2.6]
+        xy = 1000.0 + np.cumsum(rng.normal(0.0, 1.0, (len(stamps), 2)), axis=0)
+        stream += [(s, f"t{track}", float(p[0]), float(p[1])) for s, p in zip(stamps, xy)]
+        kept = list(zip(stamps, xy))[-cfg.max_observations:]
+        history[f"t{track}"] = ([ns(s) for s, _ in kept], [tuple(p) for _, p in kept])
+    for s, track_id, x, y in sorted(stream):  # as a tracker sends them: in time
+        assert buf.add(track_id, ns(s), x, y) is None
+    t0_ns = ns(2.0)
+    w = buf.window(t0_ns)
+    assert sorted(w.track_ids) == sorted(history)
+    epoch = buf._epoch_ns  # the buffer's own time origin, as window() uses it
+    grid = (t0_ns - epoch) * 1e-9 - cfg.step_s * np.arange(cfg.history_steps - 1, -1, -1)
+    width = max(len(s) for s, _ in history.values())
+    stamps = np.full((len(w.track_ids), width), np.inf)
+    xy = np.zeros((len(w.track_ids), width, 2))
+    for i, tid in enumerate(w.track_ids):
+        s, p = history[tid]
+        stamps[i, :len(s)] = [(v - epoch) * 1e-9 for v in s]
+        xy[i, :len(p)] = p
+    stamps[stamps > grid[-1] + cfg.tolerance_s] = np.inf
+    want_xy, want_valid = resample_many(stamps, xy, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
+    assert w.valid.any() and not w.valid.all()  # gaps and late starts are there
+    np.testing.assert_array_equal(w.valid, want_valid)
+    np.testing.assert_array_equal(w.xy, want_xy)  # the same arithmetic on the same observations

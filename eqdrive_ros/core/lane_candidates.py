@@ -37,7 +37,7 @@ from typing import Sequence
 
 import numpy as np
 
-from eqdrive_ros.core.lane_map import LaneMap
+from eqdrive_ros.core.lane_map import LaneHits, LaneMap
 
 TANGENT_STEP_M = 0.5  # half-width of the finite difference giving a lane's direction
 END_SLACK_M = 1e-6  # a projection this close to a lane end is "at" the end
@@ -338,14 +338,41 @@ class StartLanes:
 
 def start_lanes(lane_map: LaneMap, points: np.ndarray, headings: np.ndarray, cfg: CandidateConfig) -> StartLanes:
     """Start lanes and the projection arc on each of ``points`` [F, 2] travelling along
-    ``headings`` [F, 2] (see the module docstring), in one vectorised pass."""
-    hits = lane_map.nearest_many(points, cfg.query_lanes, cfg.fallback_radius_m)  # [F, Q]
+    ``headings`` [F, 2] (see the module docstring), in one vectorised pass.
+
+    Two queries, the same result as one over ``fallback_radius_m``: the lanes within
+    ``start_radius_m`` first (a few per agent, where the fallback radius holds dozens), then
+    the fallback radius only for the points left without a close start lane. A point's close
+    start lanes are ranked among the lanes nearer than them only, so the first query already
+    ranks them as the full one does (the same nearest segment, distance and arc per lane)."""
+    near_radius = min(cfg.start_radius_m, cfg.fallback_radius_m)
+    hits = lane_map.nearest_many(points, cfg.query_lanes, near_radius)  # [F, Q]
+    owner, lane, arc, has_close = _choose_start_lanes(lane_map, hits, headings, cfg)
+    far = np.flatnonzero(~has_close)  # [F'] no close start lane: the fallback radius decides
+    if far.size == 0 or near_radius >= cfg.fallback_radius_m:
+        return StartLanes(owner, lane, arc)
+    keep = has_close[owner]
+    far_hits = lane_map.nearest_many(points[far], cfg.query_lanes, cfg.fallback_radius_m)  # [F', Q]
+    far_owner, far_lane, far_arc, _ = _choose_start_lanes(lane_map, far_hits, headings[far], cfg)
+    owner = np.concatenate([owner[keep], far[far_owner]])
+    order = np.argsort(owner, kind="stable")  # point by point again, each point's own order kept
+    return StartLanes(owner[order], np.concatenate([lane[keep], far_lane])[order],
+                      np.concatenate([arc[keep], far_arc])[order])
+
+
+def _choose_start_lanes(lane_map: LaneMap, hits: LaneHits, headings: np.ndarray,
+                        cfg: CandidateConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The start lanes among ``hits`` [F, Q] (nearest first) of points travelling along
+    ``headings`` [F, 2]: (owner [S] ascending, lane [S], arc [S], has_close [F]: the point has
+    a start lane within ``start_radius_m``)."""
     mask = hits.mask
     lane = np.where(mask, hits.lane, 0)
-    tangent = (lane_map.sample(lane, hits.arc + TANGENT_STEP_M)
-               - lane_map.sample(lane, hits.arc - TANGENT_STEP_M))  # [F, Q, 2]
+    rows, cols = np.nonzero(mask)  # [H] the slots holding a lane
+    tangent = (lane_map.sample(lane[rows, cols], hits.arc[rows, cols] + TANGENT_STEP_M)
+               - lane_map.sample(lane[rows, cols], hits.arc[rows, cols] - TANGENT_STEP_M))  # [H, 2]
     norm = np.sqrt((tangent * tangent).sum(-1))
-    cos = (tangent * headings[:, None, :]).sum(-1) / np.maximum(norm, 1e-9)  # [F, Q]
+    cos = np.zeros(mask.shape)  # [F, Q] (0 where no lane: masked below)
+    cos[rows, cols] = (tangent * headings[rows]).sum(-1) / np.maximum(norm, 1e-9)
     moving = (headings * headings).sum(-1) > 0.5  # [F] a unit heading is known
     compat = mask & (~moving[:, None] | (cos >= math.cos(math.radians(cfg.max_heading_deg))))
     # a projection pinned to a lane's start (end) while the lane has a predecessor
@@ -360,21 +387,24 @@ def start_lanes(lane_map: LaneMap, points: np.ndarray, headings: np.ndarray, cfg
     pool = np.where(has_close[:, None], close, np.where(compat.any(axis=1)[:, None], compat, mask))  # [F, Q]
     take = np.where(has_close, cfg.start_lanes, 1)  # [F] taken from the pool
     owner, col = np.nonzero(pool & (np.cumsum(pool, axis=1) <= take[:, None]))  # row-major: [S] each
-    return StartLanes(owner.astype(np.int64), hits.lane[owner, col], hits.arc[owner, col])
+    return owner.astype(np.int64), hits.lane[owner, col], hits.arc[owner, col], has_close
 
 
 def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.ndarray,
-                    cfg: CandidateConfig, cache: LaneGraphCache | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    cfg: CandidateConfig, cache: LaneGraphCache | None = None,
+                    centred: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Candidate paths of F agents: ([F, L, K, 2] float64 map frame, [F, L] bool mask).
 
     ``points`` [F, 2] float64 map frame; ``headings`` [F, 2] unit direction of travel, or
     zero rows for agents whose direction is unknown (standing still). ``cache``: memoised
     graph searches of this lane map (the result is identical); None searches from scratch.
+    ``centred``: each agent's paths relative to its point, subtracted in float64, returned
+    as float32 (what the model reads); 0 where masked either way.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     headings = np.asarray(headings, dtype=np.float64).reshape(-1, 2)
     n_f, L, K = len(points), cfg.count, cfg.num_points
-    out = np.zeros((n_f, L, K, 2))
+    out = np.zeros((n_f, L, K, 2), dtype=np.float32 if centred else np.float64)
     mask = np.zeros((n_f, L), dtype=bool)
     if lane_map is None or len(lane_map) == 0 or n_f == 0 or L == 0:
         return out, mask
@@ -407,7 +437,7 @@ def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.n
     off_arr[row, col] = flat_off
     spacing = (cfg.behind_m + cfg.ahead_m) / max(K - 1, 1)
     u = anchor[:, None] - cfg.behind_m + spacing * np.arange(K)  # [C, K] arc from start lane start
-    j = (u[:, :, None] >= off_arr[:, None, :]).sum(-1) - 1  # [C, K] which lane of the sequence
+    j = _lane_of_points(u, row, flat_off)  # [C, K] which lane of the sequence
     j = np.clip(j, 0, n_lanes[:, None] - 1)
     lane_k = np.take_along_axis(seq_arr, j, axis=1)  # [C, K]
     local = u - np.take_along_axis(off_arr, j, axis=1)  # [C, K] arc on that lane (clamped by sample)
@@ -418,7 +448,9 @@ def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.n
     before = np.minimum(u - off_arr[:, :1], 0.0)  # [C, K] <= 0
     path_end = off_arr[np.arange(n_c), n_lanes - 1] + lengths[last_lane]  # [C]
     after = np.maximum(u - path_end[:, None], 0.0)  # [C, K] >= 0
-    paths += before[..., None] * first_dir[first_lane][:, None, :] + after[..., None] * last_dir[last_lane][:, None, :]
+    beyond = np.flatnonzero((before[:, 0] < 0.0) | (after[:, -1] > 0.0))  # [C'] the others stay on their lanes
+    paths[beyond] += (before[beyond, :, None] * first_dir[first_lane[beyond]][:, None, :]
+                      + after[beyond, :, None] * last_dir[last_lane[beyond]][:, None, :])
     # 3. drop every candidate within duplicate_m (at every checked point) of an earlier one
     # of the same agent, then keep each agent's first L: vectorised over the sorted owners
     probe = paths[:, ::DUPLICATE_PROBE_STRIDE]  # [C, K', 2]
@@ -435,9 +467,38 @@ def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.n
     first = np.searchsorted(owner_arr, owner_arr, side="left")  # [C] first candidate of its agent
     rank = rank - np.concatenate([[0], np.cumsum(keep)])[first]
     keep &= rank < L
-    out[owner_arr[keep], rank[keep]] = paths[keep]
+    kept = paths[keep]  # [C'', K, 2]
+    if centred:
+        kept -= points[owner_arr[keep]][:, None, :]
+    out[owner_arr[keep], rank[keep]] = kept
     mask[owner_arr[keep], rank[keep]] = True
     return out, mask
+
+
+def _lane_of_points(u: np.ndarray, row: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """For every point of every candidate (arc ``u`` [C, K], non-decreasing along K), how
+    many of its candidate's lanes start at or before it, minus one: [C, K] int64. The lanes
+    are given flat (lane n belongs to candidate ``row[n]`` and starts at arc ``off[n]``).
+
+    The same as counting ``u[c, k] >= off[n]`` over every (k, n) of a candidate, without the
+    [C, K, lanes] comparison: each lane's first point k_n is found from the spacing, put
+    right by the exact comparison with its neighbours, and the counts accumulated along K."""
+    n_c, n_k = u.shape
+    if n_c == 0 or n_k == 0:
+        return np.zeros((n_c, n_k), dtype=np.int64)
+    u0 = u[row, 0]  # [N]
+    step = (u[row, -1] - u0) / max(n_k - 1, 1)  # [N] > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        guess = np.ceil((off - u0) / step)
+    first = np.clip(np.nan_to_num(guess, nan=0.0, posinf=n_k, neginf=0.0), 0, n_k).astype(np.int64)  # [N]
+    while True:  # the first k with u[k] >= off: one step at most either way after the rounding
+        lower = (first > 0) & (u[row, np.maximum(first - 1, 0)] >= off)
+        higher = (first < n_k) & (u[row, np.minimum(first, n_k - 1)] < off)
+        if not (lower.any() or higher.any()):
+            break
+        first = first - lower + higher
+    counts = np.bincount(row * (n_k + 1) + first, minlength=n_c * (n_k + 1)).reshape(n_c, n_k + 1)
+    return np.cumsum(counts[:, :n_k], axis=1) - 1
 
 
 def travel_headings(xy: np.ndarray, valid: np.ndarray, window: int, moving_m: float) -> np.ndarray:

@@ -200,13 +200,7 @@ class SceneBuilder:
             dist = np.sqrt((diff * diff).sum(-1))  # [F, N], inf / nan for absent
         dist[~np.isfinite(dist) | (dist > cfg.neighbour_radius_m)] = np.inf
         dist[np.arange(len(focal)), focal] = -1.0  # the focal agent always goes first
-        count = min(cfg.num_agents, dist.shape[1])
-        order = np.argsort(dist, axis=1, kind="stable")[:, :count]  # [F, count]
-        chosen_dist = np.take_along_axis(dist, order, axis=1)
-        order = np.where(np.isfinite(chosen_dist), order, -1)
-        if count < cfg.num_agents:
-            order = np.pad(order, ((0, 0), (0, cfg.num_agents - count)), constant_values=-1)
-        return order.astype(np.int64)
+        return nearest_first(dist, cfg.num_agents)
 
     def lanes_for(self, lane_map: LaneMap | None, points: np.ndarray,
                   headings: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -216,11 +210,8 @@ class SceneBuilder:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if headings is None:
             headings = np.zeros_like(points)
-        paths, mask = lane_candidates(lane_map, points, headings, self.cfg.candidate_config(),
-                                      self.lane_cache)  # float64
-        paths -= points[:, None, None, :]  # centred while still float64
-        lanes = np.where(mask[:, :, None, None], paths, 0.0).astype(np.float32)
-        return lanes, mask
+        return lane_candidates(lane_map, points, headings, self.cfg.candidate_config(), self.lane_cache,
+                               centred=True)  # centred while still float64, then float32
 
     def build(
         self, window: AgentWindow, focal: Sequence[int] | np.ndarray, lane_map: LaneMap | None
@@ -259,3 +250,22 @@ class SceneBuilder:
             future=future,
             future_mask=future_mask,
         )
+
+
+def nearest_first(dist: np.ndarray, count: int) -> np.ndarray:
+    """Per row of ``dist`` [F, N], the columns of the ``count`` smallest finite values,
+    smallest first and ties by column (as a stable sort orders them); -1 pads rows with fewer:
+    [F, count] int64. Only the candidates up to each row's count-th smallest value are sorted."""
+    n_rows, n_cols = dist.shape
+    finite = np.isfinite(dist)
+    if n_cols > count > 0:
+        kth = np.partition(dist, count - 1, axis=1)[:, count - 1:count]  # [F, 1] the count-th smallest
+        finite &= dist <= kth
+    rows, cols = np.nonzero(finite)  # [C] the candidates, row by row
+    order = np.lexsort((cols, dist[rows, cols], rows))  # by row, then distance, then column
+    rows, cols = rows[order], cols[order]
+    rank = np.arange(len(rows)) - np.searchsorted(rows, rows, side="left")  # [C] place within its row
+    take = rank < count
+    out = np.full((n_rows, max(count, 0)), -1, dtype=np.int64)
+    out[rows[take], rank[take]] = cols[take]
+    return out

@@ -16,6 +16,7 @@ Pure Python/numpy: no ROS, no torch (DESIGN §1).
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from enum import Enum
@@ -156,13 +157,23 @@ class TrackBuffer:
         t0 = self._seconds(t0_ns)
         grid = t0 - cfg.step_s * np.arange(cfg.history_steps - 1, -1, -1, dtype=np.float64)  # [T]
         ids = list(self._tracks)
-        counts = np.fromiter((len(tr.stamps) for tr in self._tracks.values()), dtype=np.int64, count=len(ids))
+        # Only the observations from the last one before the grid's first step on can bracket
+        # a grid step (the resampling reads nothing older): the rest of each history is skipped.
+        since = [max(bisect_left(tr.stamps, grid[0]) - 1, 0) for tr in self._tracks.values()]  # [N]
+        counts = np.fromiter((len(tr.stamps) - k for tr, k in zip(self._tracks.values(), since)), dtype=np.int64,
+                             count=len(ids))
         width = int(counts.max()) if len(ids) else 0
         stamps = np.full((len(ids), width), np.inf)  # [N, M] padded with +inf (sorted rows)
         xy = np.zeros((len(ids), width, 2))  # [N, M, 2]
-        for i, tr in enumerate(self._tracks.values()):
-            stamps[i, : counts[i]] = tr.stamps
-            xy[i, : counts[i]] = tr.xy
+        flat_stamps: list[float] = []
+        flat_xy: list[tuple[float, float]] = []
+        for tr, k in zip(self._tracks.values(), since):  # one conversion to numpy for every track
+            flat_stamps += tr.stamps[k:]
+            flat_xy += tr.xy[k:]
+        row = np.repeat(np.arange(len(ids)), counts)  # [O] track of each observation
+        col = np.arange(len(row)) - np.repeat(np.cumsum(counts) - counts, counts)  # [O] its place in the track
+        stamps[row, col] = flat_stamps
+        xy[row, col] = np.array(flat_xy, dtype=np.float64).reshape(-1, 2)
         stamps[stamps > t0 + cfg.tolerance_s] = np.inf  # observations after t0 do not count
         grid_xy, valid = resample_many(stamps, xy, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
         return AgentWindow(ids, grid_xy, valid)
