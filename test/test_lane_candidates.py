@@ -280,8 +280,8 @@ def test_memo_is_reused_only_inside_its_cells() -> None:
     assert cache.hits > 0 and len(cache) <= 6  # 3 cells of s0 (< 1, 1..20, > 20), each found once or twice
 
 
-def test_cache_is_dropped_when_the_lane_map_or_config_changes() -> None:
-    cache = LaneGraphCache()
+def test_cache_keeps_each_lane_map_apart_and_drops_the_gone_and_the_oldest() -> None:
+    cache = LaneGraphCache(max_maps=2)
     cfg = CFG
     point = (OFFSET + [40.0, 0.5])[None]
     old = _junction()
@@ -292,17 +292,51 @@ def test_cache_is_dropped_when_the_lane_map_or_config_changes() -> None:
     paths, mask = lane_candidates(new, point, EAST, cfg, cache)
     fresh, fresh_mask = lane_candidates(new, point, EAST, cfg)
     assert np.array_equal(mask, fresh_mask) and np.array_equal(paths, fresh) and mask[0].sum() == 1
-    assert cache.bound_to(new) and not cache.bound_to(old) and len(cache) == 1  # old memos gone
+    assert cache.bound_to(new) and cache.bound_to(old) and len(cache) == 2  # each map its own memos
+    hits = cache.hits
+    paths, mask = lane_candidates(old, point, EAST, cfg, cache)  # back to the first map: its memo answers
+    assert cache.hits == hits + 1 and mask[0].sum() == 2
     shorter = CandidateConfig(count=6, num_points=100, behind_m=20.0, ahead_m=5.0)
-    paths, mask = lane_candidates(new, point, EAST, shorter, cache)
+    paths, mask = lane_candidates(new, point, EAST, shorter, cache)  # another config: new's memos made again
     fresh, fresh_mask = lane_candidates(new, point, EAST, shorter)
     assert np.array_equal(mask, fresh_mask) and np.array_equal(paths, fresh)
-    del old, new
+    assert len(cache) == 2 and cache.maps_held == 2
+    del old
     gc.collect()
+    lane_candidates(new, point, EAST, shorter, cache)  # the next search drops the map that is gone
+    assert cache.maps_held == 1 and len(cache) == 1
     again = _junction()  # may reuse a freed map's id: the weak reference tells them apart
     assert not cache.bound_to(again)
+    third = _junction(a_successors=("B",))
+    for lane_map in (again, third):
+        lane_candidates(lane_map, point, EAST, cfg, cache)
+    assert cache.maps_held == 2 and not cache.bound_to(new)  # beyond max_maps the least recently used goes
+    assert cache.bound_to(again) and cache.bound_to(third) and len(cache) == 2
     cache.clear()
-    assert len(cache) == 0
+    assert len(cache) == 0 and cache.maps_held == 0
+    with pytest.raises(ValueError):
+        LaneGraphCache(max_maps=0)
+
+
+def test_cache_equals_fresh_search_with_scenes_alternating_between_maps() -> None:
+    """Two networks in turn (scenes of two cities, as training reads them): every cached
+    result equals a fresh one, and one cache finds exactly the memos that a cache per map
+    would (none lost at a switch); a small bound holds across both maps."""
+    maps = [_network(seed=0), _network(seed=3)]
+    cfg = SceneConfig().candidate_config()
+    shared, small, own = LaneGraphCache(), LaneGraphCache(max_entries=50), [LaneGraphCache(), LaneGraphCache()]
+    drives = [list(_drive(lm, agents=24, cycles=8, seed=k)) for k, lm in enumerate(maps)]
+    for cycle in range(8):
+        for lm, drive, alone in zip(maps, drives, own):
+            points, heads = drive[cycle]
+            fresh, fresh_mask = lane_candidates(lm, points, heads, cfg)
+            for cache in (shared, small, alone):
+                paths, mask = lane_candidates(lm, points, heads, cfg, cache)
+                assert np.array_equal(mask, fresh_mask) and np.array_equal(paths, fresh), cycle
+            assert len(small) <= 50
+    assert shared.maps_held == 2 and shared.hits > 0
+    assert (shared.hits, shared.misses) == (sum(c.hits for c in own), sum(c.misses for c in own))
+    assert small.hits < shared.hits  # the bound evicted
 
 
 def test_cache_size_stays_bounded() -> None:

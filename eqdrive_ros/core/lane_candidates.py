@@ -32,7 +32,7 @@ import math
 import threading
 import weakref
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -46,6 +46,7 @@ DUPLICATE_PROBE_STRIDE = 9  # duplicates are judged on every 9th point (12 of 10
 # LaneGraphCache): far above the rounding of the compared length sums (~1e-13 m).
 CELL_MARGIN_M = 1e-6
 DEFAULT_CACHE_ENTRIES = 4096  # memoised start-lane searches per LaneGraphCache (~1 KB each)
+DEFAULT_CACHE_MAPS = 4  # lane maps whose memos a LaneGraphCache keeps apart (two cities, map updates)
 MAX_CELLS_PER_LANE = 32  # memoised searches kept per start lane (the oldest go first)
 
 
@@ -216,8 +217,23 @@ def search_start_paths(graph: LaneGraph, lane: int, s0: float, remaining: float,
                       np.array(sizes, dtype=np.int64))
 
 
+@dataclass(eq=False)
+class _MapMemo:
+    """The memos of one lane map (held through a weak reference) and candidate config."""
+
+    lane_map: weakref.ref[LaneMap]
+    cfg: CandidateConfig
+    graph: LaneGraph  # the map's graph, as lists
+    memo: OrderedDict[int, list[StartPaths]] = field(default_factory=OrderedDict)  # start lane -> cells, newest first
+    ends: tuple[np.ndarray, np.ndarray] | None = None  # the map's end_directions()
+    size: int = 0  # memos held
+
+    def holds(self, lane_map: LaneMap) -> bool:
+        return self.lane_map() is lane_map
+
+
 class LaneGraphCache:
-    """Memoised graph searches (:class:`StartPaths`) of ONE lane map and candidate config.
+    """Memoised graph searches (:class:`StartPaths`) of up to ``max_maps`` lane maps.
 
     The lane map is static between map changes (a new LaneMap is built whenever a lane
     changes) and an agent moves a few metres per cycle, so the same start lanes come back
@@ -227,60 +243,83 @@ class LaneGraphCache:
     the result is exactly the one a fresh search gives. Up to ``MAX_CELLS_PER_LANE`` cells
     are kept per start lane.
 
-    The cache is bound to one lane map (by identity, through a weak reference) and config:
-    a call with another drops every memo. At most ``max_entries`` memos are held (the least
-    recently used start lanes go first), so a long-running node's memory stays flat.
+    Each lane map's memos are kept apart (by identity, through a weak reference) with the
+    candidate config they were made for: another config drops that map's memos, a map that
+    is gone (garbage) drops its own, and beyond ``max_maps`` maps the least recently used one
+    goes. So scenes that alternate between cities (training, evaluation) keep each city's
+    memos, and a node that receives a new map soon holds only that one. At most
+    ``max_entries`` memos are held in all (the least recently used start lanes of the least
+    recently used map go first), so a long-running node's memory stays flat.
     Thread-safe: one lock around each :meth:`start_paths` call.
     """
 
-    def __init__(self, max_entries: int = DEFAULT_CACHE_ENTRIES, margin_m: float = CELL_MARGIN_M) -> None:
+    def __init__(self, max_entries: int = DEFAULT_CACHE_ENTRIES, margin_m: float = CELL_MARGIN_M,
+                 max_maps: int = DEFAULT_CACHE_MAPS) -> None:
         if max_entries < 1:
             raise ValueError(f"max_entries must be >= 1, got {max_entries}")
+        if max_maps < 1:
+            raise ValueError(f"max_maps must be >= 1, got {max_maps}")
         self.max_entries = max_entries
+        self.max_maps = max_maps
         self.margin_m = margin_m
         self._cells_per_lane = min(MAX_CELLS_PER_LANE, max_entries)
         self._lock = threading.Lock()
-        self._map: weakref.ref[LaneMap] | None = None
-        self._cfg: CandidateConfig | None = None
-        self._memo: OrderedDict[int, list[StartPaths]] = OrderedDict()  # start lane -> cells, newest first
-        self._graph: LaneGraph | None = None  # the bound map's graph, as lists
-        self._ends: tuple[np.ndarray, np.ndarray] | None = None  # the bound map's end_directions()
+        self._maps: OrderedDict[int, _MapMemo] = OrderedDict()  # id(lane map) -> its memos, most recent last
         self._size = 0
         self.hits = 0  # lookups answered by a memo, since construction
         self.misses = 0  # lookups that searched
 
     def __len__(self) -> int:
-        """Memoised searches held."""
+        """Memoised searches held (all maps)."""
         return self._size
 
+    @property
+    def maps_held(self) -> int:
+        """Lane maps whose memos are held (a map gone is dropped at the next search)."""
+        return len(self._maps)
+
     def bound_to(self, lane_map: LaneMap) -> bool:
-        """The memos held belong to ``lane_map``."""
-        return self._map is not None and self._map() is lane_map
+        """Memos of ``lane_map`` are held."""
+        held = self._maps.get(id(lane_map))
+        return held is not None and held.holds(lane_map)
 
     def clear(self) -> None:
-        """Drop every memo (and the binding to a lane map)."""
+        """Drop every memo of every map."""
         with self._lock:
-            self._clear()
+            self._maps.clear()
+            self._size = 0
 
-    def _clear(self) -> None:
-        self._memo.clear()
-        self._size = 0
-        self._map = None
-        self._cfg = None
-        self._graph = None
-        self._ends = None
+    def _drop(self, key: int) -> None:
+        self._size -= self._maps.pop(key).size
+
+    def _bind(self, lane_map: LaneMap, cfg: CandidateConfig) -> _MapMemo:
+        """The memos of ``lane_map`` for ``cfg`` (new ones if none), most recently used now."""
+        for key in [k for k, m in self._maps.items() if m.lane_map() is None]:  # maps gone
+            self._drop(key)
+        key = id(lane_map)
+        held = self._maps.get(key)
+        if held is not None and held.holds(lane_map) and held.cfg == cfg:
+            self._maps.move_to_end(key)
+            return held
+        if held is not None:  # another config, or a freed map's id reused
+            self._drop(key)
+        held = self._maps[key] = _MapMemo(weakref.ref(lane_map), cfg, LaneGraph.of(lane_map, as_lists=True))
+        while len(self._maps) > self.max_maps:
+            self._drop(next(iter(self._maps)))
+        return held
 
     def end_directions(self, lane_map: LaneMap) -> tuple[np.ndarray, np.ndarray]:
-        """``lane_map.end_directions()`` ([nL, 2], [nL, 2]), computed once per bound map."""
+        """``lane_map.end_directions()`` ([nL, 2], [nL, 2]), computed once per map held."""
         with self._lock:
-            if self._ends is not None and self.bound_to(lane_map):
-                return self._ends
-            ends = lane_map.end_directions()
-            if self.bound_to(lane_map):
+            held = self._maps.get(id(lane_map))
+            if held is None or not held.holds(lane_map):
+                return lane_map.end_directions()
+            if held.ends is None:
+                ends = lane_map.end_directions()
                 for d in ends:  # shared: never written
                     d.flags.writeable = False
-                self._ends = ends
-            return ends
+                held.ends = ends
+            return held.ends
 
     def start_paths(self, lane_map: LaneMap, cfg: CandidateConfig, lanes: Sequence[int], s0: Sequence[float],
                     remaining: Sequence[float]) -> list[StartPaths]:
@@ -289,10 +328,8 @@ class LaneGraphCache:
         margin = self.margin_m
         out: list[StartPaths] = []
         with self._lock:
-            if not self.bound_to(lane_map) or self._cfg != cfg or self._graph is None:
-                self._clear()
-                self._map, self._cfg, self._graph = weakref.ref(lane_map), cfg, LaneGraph.of(lane_map, as_lists=True)
-            memo, graph = self._memo, self._graph
+            held = self._bind(lane_map, cfg)
+            memo, graph = held.memo, held.graph
             hits = 0
             for lane, a, r in zip(lanes, s0, remaining):
                 found = None
@@ -305,7 +342,7 @@ class LaneGraphCache:
                             break
                 if found is None:
                     found = search_start_paths(graph, lane, a, r, cfg)
-                    self._store(found)
+                    self._store(held, found)
                 else:
                     hits += 1
                 out.append(found)
@@ -313,17 +350,21 @@ class LaneGraphCache:
             self.misses += len(out) - hits
         return out
 
-    def _store(self, entry: StartPaths) -> None:
-        held = self._memo.pop(entry.lane, [])
+    def _store(self, held: _MapMemo, entry: StartPaths) -> None:
+        old = held.memo.pop(entry.lane, [])
         # a search within margin_m of its cell's edge (not reusable there) may find that cell again
-        cells = [entry] + [e for e in held if (e.s0_cell, e.remaining_cell) != (entry.s0_cell, entry.remaining_cell)]
-        self._memo[entry.lane] = cells  # the most recently used lane
-        self._size += len(cells) - len(held)
+        cells = [entry] + [e for e in old if (e.s0_cell, e.remaining_cell) != (entry.s0_cell, entry.remaining_cell)]
+        held.memo[entry.lane] = cells  # the most recently used lane
+        grown = len(cells) - len(old)
         if len(cells) > self._cells_per_lane:
             cells.pop()
-            self._size -= 1
+            grown -= 1
+        held.size += grown
+        self._size += grown
         while self._size > self.max_entries:  # never the lane just stored: it holds <= max_entries
-            _, dropped = self._memo.popitem(last=False)
+            victim = next(m for m in self._maps.values() if m.memo and not (m is held and len(m.memo) == 1))
+            _, dropped = victim.memo.popitem(last=False)
+            victim.size -= len(dropped)
             self._size -= len(dropped)
 
 

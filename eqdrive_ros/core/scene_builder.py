@@ -181,9 +181,10 @@ def window_from_scene(scene: Scene, cfg: SceneConfig, shift: int = 0) -> AgentWi
 class SceneBuilder:
     """Builds :class:`SceneBatch` es from an :class:`AgentWindow` and a :class:`LaneMap`.
 
-    The lane graph searches of the lane map last built with are memoised across builds
-    (``lane_cache``: at most ``cache_entries`` searches, dropped when the lane map changes;
-    the scenes are identical to uncached ones). ``cache_entries=None``: no cache.
+    The lane graph searches of the last few lane maps built with (the cities of a dataset,
+    or a node's map and its update) are memoised across builds (``lane_cache``: at most
+    ``cache_entries`` searches in all, a map's dropped once the map is gone; the scenes are
+    identical to uncached ones). ``cache_entries=None``: no cache.
     """
 
     def __init__(self, cfg: SceneConfig | None = None, cache_entries: int | None = DEFAULT_CACHE_ENTRIES):
