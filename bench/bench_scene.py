@@ -12,9 +12,12 @@ of the working tree, both imported into this process and timed call for call, in
 (a slow spell of the machine hits both alike): ``TrackBuffer.window`` on buffers holding
 their full history (every track at ``max_observations``, as in a node that has run for a
 while) and the cached ``SceneBuilder.build`` on each tree's own LaneMap of the same lanes,
-each output asserted identical to the other tree's.
+each output asserted identical to the other tree's. With ../shared present also the scenes
+of a dataset as training and evaluation build them: ``--dataset-scenes`` real Argoverse 1
+scenes (every 10th file, in file order: the two cities alternate) on each tree's city HD
+maps, one scene per track seen at t0, asserted identical.
 
-    python bench/bench_scene.py [--cycles N] [--baseline-rev REV]
+    python bench/bench_scene.py [--cycles N] [--baseline-rev REV [--dataset-scenes N]]
 """
 
 from __future__ import annotations
@@ -38,7 +41,9 @@ STEP_NS = NS // 10  # a cycle: 0.1 s
 HISTORY_STEPS = 20  # make_core observes every agent at 20 steps
 AGENT_COUNTS = (128, 256)
 SCENE_MODULES = ("eqdrive_ros.core.scene_builder", "eqdrive_ros.core.track_buffer", "eqdrive_ros.core.lane_map",
-                 "eqdrive_ros.data.records")
+                 "eqdrive_ros.data.records", "eqdrive_ros.training.samples", "eqdrive_ros.data.argoverse1")
+AV1 = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "argoverse1"
+DATASET_STRIDE = 10  # every 10th scene file: spread over both cities and many streets
 
 
 def advance(core: PredictorCore, t_ns: int) -> CycleInput:
@@ -70,12 +75,15 @@ def same_window(a, b) -> bool:  # two trees' AgentWindows
             and np.array_equal(a.xy, b.xy, equal_nan=True))
 
 
-def compare_revisions(rev: str, cycles: int) -> None:
+def compare_revisions(rev: str, cycles: int, dataset_scenes: int) -> None:
     """The scene code of ``rev`` against the working tree's, interleaved (see the docstring)."""
     with tempfile.TemporaryDirectory() as scratch:
         old_root = baseline_tree(rev, Path(scratch) / "rev")
         trees: dict[str, dict[str, ModuleType]] = {rev: import_tree(old_root, SCENE_MODULES),
                                                    "working tree": import_tree(ROOT, SCENE_MODULES)}
+    if dataset_scenes > 0 and (AV1 / "forecasting").is_dir():
+        compare_dataset(trees, dataset_scenes)
+        print()
     _, lane_xy = bench_lanes()
     print(f"ms per call (time.process_time), p50 over {cycles} cycles, each tree on its own inputs:")
     print()
@@ -123,13 +131,51 @@ def compare_revisions(rev: str, cycles: int) -> None:
               f"{old['build']:.2f} / {new['build']:.2f} | {old['build'] / new['build']:.2f}x |")
 
 
+def compare_dataset(trees: dict[str, dict[str, ModuleType]], scenes: int) -> None:
+    """Real scenes in file order through each tree's SceneBuilder (one per tree, as a training
+    chunk or an evaluation holds it) on its own city maps: CPU ms per scene, outputs equal."""
+    files = sorted((AV1 / "forecasting").glob("*.csv*"), key=lambda f: int(f.name.split(".")[0]))
+    files = files[::DATASET_STRIDE][:scenes]
+    sides = {}
+    for name, mods in trees.items():
+        sb, samples = mods["eqdrive_ros.core.scene_builder"], mods["eqdrive_ros.training.samples"]
+        sides[name] = (sb, sb.SceneBuilder(sb.SceneConfig()), samples.LaneMaps(AV1 / "hd_map"),
+                       mods["eqdrive_ros.data.argoverse1"])
+    times: dict[str, list[float]] = {name: [] for name in sides}
+    cities = []
+    for path in files:
+        out = []
+        for name, (sb, builder, maps, av1) in sides.items():
+            scene = av1.read_av1_csv(path)
+            lane_map = maps.for_scene(scene)  # each city's map built once, untimed
+            window = sb.window_from_scene(scene, builder.cfg)
+            focal = window.eligible_focals(builder.cfg.min_valid_steps)
+            t, batch = cpu_ms(lambda: builder.build(window, focal, lane_map))
+            times[name].append(t)
+            out.append(batch)
+        assert same(*out), f"{path.name}: the scenes differ"
+        cities.append(scene.city)
+    switches = sum(a != b for a, b in zip(cities, cities[1:]))
+    (old_name, old), (_, new) = times.items()
+    print()
+    print(f"{len(files)} real Argoverse 1 scenes in file order ({switches} switches between cities), CPU ms a scene, "
+          f"every track seen at t0:")
+    print()
+    print(f"| | {old_name} | working tree | ratio |")
+    print("|---|---|---|---|")
+    for label, fn in (("mean", np.mean), ("p50", np.median)):
+        print(f"| {label} | {fn(old):.2f} | {fn(new):.2f} | {fn(new) / fn(old):.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycles", type=int, default=30)
     ap.add_argument("--baseline-rev", help="git revision whose scene code to time against the working tree's")
+    ap.add_argument("--dataset-scenes", type=int, default=300,
+                    help="with --baseline-rev: real scenes to build as a dataset does (0: none; needs ../shared)")
     args = ap.parse_args()
     if args.baseline_rev:
-        compare_revisions(args.baseline_rev, args.cycles)
+        compare_revisions(args.baseline_rev, args.cycles, args.dataset_scenes)
         return
     print(f"lanes: {bench_lanes()[0]}; CPU ms per SceneBuilder.build, {args.cycles} cycles after a cold one")
     print()
