@@ -76,6 +76,32 @@ def test_far_agent_falls_back_and_no_map_is_empty() -> None:
     assert paths.shape == (1, 6, 100, 2) and not mask.any()
 
 
+def test_paths_go_straight_on_beyond_a_dead_end_and_before_a_lane_without_predecessors() -> None:
+    """One lane, no neighbours: the 20 m behind the agent start before the lane does and the
+    79 m ahead end after it, both straight on along the end segments (1 m apart)."""
+    lm = LaneMap([Centerline("A", np.array([[0.0, 0.0], [30.0, 0.0], [30.0, 40.0]]) + OFFSET)])
+    ahead_only, ahead_mask = lane_candidates(lm, (OFFSET + [25.0, 0.0])[None], EAST, CFG)  # the path starts on A
+    assert ahead_mask[0].sum() == 1
+    np.testing.assert_allclose(ahead_only[0, 0, 0], OFFSET + [5.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(ahead_only[0, 0, -1], OFFSET + [30.0, 74.0], atol=1e-9)  # 34 m beyond the end
+    paths, mask = lane_candidates(lm, (OFFSET + [10.0, 0.0])[None], EAST, CFG)  # 10 m in, 60 of 70 m left
+    assert mask[0].sum() == 1
+    path = paths[0, 0]
+    np.testing.assert_allclose(path[0], OFFSET + [-10.0, 0.0], atol=1e-9)  # 10 m before the lane starts
+    np.testing.assert_allclose(path[20], OFFSET + [10.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(path[-1], OFFSET + [30.0, 59.0], atol=1e-9)  # 19 m beyond its end, north
+    step = np.sqrt((np.diff(path, axis=0) ** 2).sum(-1))  # [K - 1]
+    np.testing.assert_allclose(step[:10], 1.0, atol=1e-9)  # straight on before the start...
+    np.testing.assert_allclose(step[80:], 1.0, atol=1e-9)  # ...and beyond the end
+    np.testing.assert_allclose(path[80:, 0], OFFSET[0] + 30.0, atol=1e-9)
+
+
+def test_candidate_config_refuses_points_that_run_backwards() -> None:
+    for bad in ({"behind_m": -1.0}, {"ahead_m": -5.0}, {"num_points": 0}, {"ahead_m": float("nan")}):
+        with pytest.raises(ValueError):
+            CandidateConfig(**bad)
+
+
 def test_near_duplicates_dropped() -> None:
     twin = Centerline("A2", np.array([[0.0, 0.2], [50.0, 0.2]]) + OFFSET)  # 0.2 m beside A, a dead end
     lm = _junction([twin, Centerline("E", np.array([[50.0, 0.2], [150.0, 0.2]]) + OFFSET)])
@@ -296,10 +322,12 @@ def test_cache_keeps_each_lane_map_apart_and_drops_the_gone_and_the_oldest() -> 
     hits = cache.hits
     paths, mask = lane_candidates(old, point, EAST, cfg, cache)  # back to the first map: its memo answers
     assert cache.hits == hits + 1 and mask[0].sum() == 2
-    shorter = CandidateConfig(count=6, num_points=100, behind_m=20.0, ahead_m=5.0)
-    paths, mask = lane_candidates(new, point, EAST, shorter, cache)  # another config: new's memos made again
-    fresh, fresh_mask = lane_candidates(new, point, EAST, shorter)
+    shorter = CandidateConfig(count=6, num_points=100, behind_m=20.0, ahead_m=79.0, max_paths_per_start=1)
+    paths, mask = lane_candidates(old, point, EAST, shorter, cache)  # another config: old's memos made again
+    fresh, fresh_mask = lane_candidates(old, point, EAST, shorter)
     assert np.array_equal(mask, fresh_mask) and np.array_equal(paths, fresh)
+    assert mask[0].sum() == 1  # one path a start lane: B only, where CFG's memo holds B and C
+    paths, mask = lane_candidates(new, point, EAST, shorter, cache)
     assert len(cache) == 2 and cache.maps_held == 2
     del old
     gc.collect()

@@ -160,3 +160,4 @@ def test_nearest_first_orders_like_a_stable_sort() -> None:
         want = np.where(np.isfinite(np.take_along_axis(dist, order, axis=1)), order, -1)
         want = np.pad(want, ((0, 0), (0, count - want.shape[1])), constant_values=-1)
         np.testing.assert_array_equal(nearest_first(dist, count), want)
+    np.testing.assert_array_equal(nearest_first(np.array([[1.0, np.nan, np.nan, 0.5]]), 2), [[3, 0]])  # NaN: absent

@@ -67,6 +67,14 @@ class CandidateConfig:
     max_depth: int = 24  # lanes chained ahead of a start lane at most
     duplicate_m: float = 0.5
 
+    def __post_init__(self) -> None:
+        # the candidate points run forward along the path (lane_candidates relies on it)
+        for name in ("behind_m", "ahead_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0 m, got {getattr(self, name)}")
+        if self.num_points < 1:
+            raise ValueError(f"num_points must be >= 1, got {self.num_points}")
+
 
 @dataclass(frozen=True)
 class Cell:
@@ -379,7 +387,7 @@ class StartLanes:
 
 def start_lanes(lane_map: LaneMap, points: np.ndarray, headings: np.ndarray, cfg: CandidateConfig) -> StartLanes:
     """Start lanes and the projection arc on each of ``points`` [F, 2] travelling along
-    ``headings`` [F, 2] (see the module docstring), in one vectorised pass.
+    ``headings`` [F, 2] (see the module docstring), vectorised over the points.
 
     Two queries, the same result as one over ``fallback_radius_m``: the lanes within
     ``start_radius_m`` first (a few per agent, where the fallback radius holds dozens), then
@@ -434,13 +442,15 @@ def _choose_start_lanes(lane_map: LaneMap, hits: LaneHits, headings: np.ndarray,
 def lane_candidates(lane_map: LaneMap | None, points: np.ndarray, headings: np.ndarray,
                     cfg: CandidateConfig, cache: LaneGraphCache | None = None,
                     centred: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate paths of F agents: ([F, L, K, 2] float64 map frame, [F, L] bool mask).
+    """Candidate paths of F agents: ([F, L, K, 2] float64 map frame — float32 centred with
+    ``centred`` —, [F, L] bool mask).
 
     ``points`` [F, 2] float64 map frame; ``headings`` [F, 2] unit direction of travel, or
     zero rows for agents whose direction is unknown (standing still). ``cache``: memoised
     graph searches of this lane map (the result is identical); None searches from scratch.
     ``centred``: each agent's paths relative to its point, subtracted in float64, returned
-    as float32 (what the model reads); 0 where masked either way.
+    as float32 (what the model reads); 0 where masked either way. (Equal in value to the
+    map-frame paths minus the point; a -0.0 coordinate of a map may stay -0.0.)
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     headings = np.asarray(headings, dtype=np.float64).reshape(-1, 2)

@@ -256,7 +256,9 @@ class SceneBuilder:
 def nearest_first(dist: np.ndarray, count: int) -> np.ndarray:
     """Per row of ``dist`` [F, N], the columns of the ``count`` smallest finite values,
     smallest first and ties by column (as a stable sort orders them); -1 pads rows with fewer:
-    [F, count] int64. Only the candidates up to each row's count-th smallest value are sorted."""
+    [F, count] int64 (NaN counts as absent). Only the candidates up to each row's count-th
+    smallest value are sorted."""
+    dist = np.where(np.isnan(dist), np.inf, dist)
     n_rows, n_cols = dist.shape
     finite = np.isfinite(dist)
     if n_cols > count > 0:
