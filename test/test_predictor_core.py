@@ -140,6 +140,42 @@ def test_a_step_is_complete_once_every_track_of_the_previous_step_reported(core:
     assert core.prediction_time(base + 4 * step, wall_s=4.03, settle_s=0.02) == base + 4 * step
 
 
+
+def test_an_incomplete_burst_still_coming_after_settle_s_is_not_cut(core: PredictorCore) -> None:
+    """A step whose burst takes longer than settle_s (a slow tracker) and is incomplete (a
+    track vanished) waits while its observations keep coming less than ARRIVING_QUIET_S
+    apart, then ARRIVING_QUIET_S more -- at most one step after its first observation: a
+    cut at settle_s left the burst's last agents out of the cycle."""
+    from eqdrive_ros.core.predictor_core import ARRIVING_QUIET_S
+
+    base, step, settle = T0, NS // 10, 0.02
+    names = [f"t{i}" for i in range(8)]
+    for k in range(3):  # three complete steps of 8 agents
+        for i, name in enumerate(names):
+            core.on_track(name, base + k * step, 10.0 * k, 4.0 * i, "map", received_s=float(k))
+    now = base + 3 * step
+    gap = 0.6 * ARRIVING_QUIET_S
+    arrivals = [3.0 + gap * i for i in range(7)]  # "t7" vanished; the burst spans 6 gaps > settle
+    assert arrivals[-1] - arrivals[0] > settle
+    for name, at in zip(names, arrivals):
+        core.on_track(name, now, 30.0, 4.0 * names.index(name), "map", received_s=at)
+        assert core.ready_at_s(settle) == pytest.approx(max(3.0 + settle, at + ARRIVING_QUIET_S))
+    assert core.prediction_time(now, wall_s=3.0 + settle + 1e-3, settle_s=settle) == base + 2 * step
+    assert core.prediction_time(now, wall_s=arrivals[-1] + 0.5 * ARRIVING_QUIET_S, settle_s=settle) == base + 2 * step
+    ready = arrivals[-1] + ARRIVING_QUIET_S + 1e-6
+    assert core.prediction_time(now, wall_s=ready, settle_s=settle) == now
+    result = core.tick(now, wall_s=ready, settle_s=settle)
+    assert sorted(result.track_ids) == names[:7]  # every agent of the burst, none cut off
+    # a burst that never stops (a message every few ms): at most one step after its first
+    later = base + 4 * step
+    for i in range(40):  # "t0" does not report at step 4: incomplete; new tracks keep coming
+        assert core.on_track(f"new{i}", later, 40.0, 4.0 * i, "map", received_s=4.0 + 0.004 * i)
+    assert not core.newest_complete and core.ready_at_s(settle) == pytest.approx(4.0 + 0.1)
+    # a fast incomplete burst (done before settle_s) still waits only settle_s
+    for i, name in enumerate(names[:6]):
+        core.on_track(name, base + 5 * step, 50.0, 4.0 * i, "map", received_s=5.0 + 1e-4 * i)
+    assert core.ready_at_s(settle) == pytest.approx(5.0 + settle)
+
 def test_prepare_reads_a_snapshot_that_later_input_does_not_change(core: PredictorCore) -> None:
     t0 = _feed(core, 2)
     prepared = core.prepare(t0)

@@ -50,9 +50,10 @@ PARAMS = (
           "forecast first), and an agent left out of a cycle gets its model forecast of at most this age, "
           "re-based to t0 and marked 'prev' (else 'cv')", 0.0, 10.0),
     Param("lane_search_radius_m", 20.0, "lanes farther than this from an agent are never its candidates", 1.0, 1000.0),
-    Param("input_settle_ms", 20.0, "longest wait for a step's burst: a step is predicted once every track of the "
-          "previous step reported at it, or its first observation is this old (until then its burst may still be "
-          "arriving and a timer cycle predicts the previous step); 0 = always the newest", 0.0, 1000.0),
+    Param("input_settle_ms", 20.0, "wait for a step's burst: a step is predicted once every track of the previous "
+          "step reported at it, or its first observation is this old and its observations stopped coming (none for "
+          "10 ms; at most one step after the first); until then its burst may still be arriving and a timer cycle "
+          "predicts the previous step; 0 = always the newest", 0.0, 1000.0),
     Param("cycle_on_input", True, "run the cycle as soon as a step's burst is complete (every track of the previous "
           "step reported) instead of at the next timer tick; the timer still runs at rate_hz when input stops"),
     Param("backend", DEFAULT_BACKEND, "how the network runs: onnx (ONNX Runtime, the whole focal inference as one graph; "

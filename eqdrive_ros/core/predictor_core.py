@@ -40,6 +40,9 @@ WARM_UP_LANE_GAP_M = 3.5
 WARM_UP_SPEED_MPS = 10.0
 WARM_UP_SHORT_STEPS = 2  # every second warm-up car: seen at its last 2 steps only (the node's minimum)
 BURST_QUIET_S = 0.002  # a complete step is ready once no observation of it came for this long
+# an incomplete step (a track vanished, or its burst is still coming) waits past settle_s while
+# its observations keep arriving closer together than this, for at most one step after its first
+ARRIVING_QUIET_S = 0.010
 COST_EMA_ALPHA = 0.2  # weight of the newest cycle in the moving average of the cost per predicted agent
 MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents than this
 LIMIT_MAX_AGENTS = "max_agents"  # what capped a cycle (CycleInput.limited_by)
@@ -249,11 +252,23 @@ class PredictorCore:
 
     def ready_at_s(self, settle_s: float) -> float:
         """Wall time (monotonic) at which the newest step counts as complete (see
-        :meth:`prediction_time`); in the past when it already does."""
+        :meth:`prediction_time`); in the past when it already does.
+
+        Complete (every track of the previous step reported): once nothing more came for
+        BURST_QUIET_S, at the latest ``settle_s`` after its first observation. Incomplete:
+        ``settle_s`` after its first observation, or later while its burst is still coming
+        (observations less than ARRIVING_QUIET_S apart; a slow tracker's burst of 128
+        messages can take longer than settle_s), but at most one step after the first:
+        cutting a burst short would leave its last agents out of the cycle, every cycle."""
         if self._latest_ns is None:
             return -math.inf
         settled = self._latest_since_s + settle_s
-        return min(settled, self._latest_last_s + BURST_QUIET_S) if self.newest_complete else settled
+        if self.newest_complete:
+            return min(settled, self._latest_last_s + BURST_QUIET_S)
+        if settle_s <= 0:
+            return settled
+        arriving = min(self._latest_last_s + ARRIVING_QUIET_S, self._latest_since_s + self.cfg.step_s)
+        return max(settled, arriving)
 
     def set_lane(self, ns: str, lane_id: int, points: np.ndarray, frame_id: str) -> bool:
         """ADD/MODIFY a centerline (key = ns, id). Needs >= 2 finite points in our frame."""
@@ -310,7 +325,8 @@ class PredictorCore:
         With ``wall_s`` (monotonic now) and ``settle_s`` > 0, the newest step's burst may
         still be arriving until it is complete (every track seen at the previous step has
         reported, and nothing more came for BURST_QUIET_S) or its first observation is
-        ``settle_s`` old; until then t0 is the previous step (complete by then).
+        ``settle_s`` old and its observations have stopped coming (:meth:`ready_at_s`);
+        until then t0 is the previous step (complete by then).
         """
         self.buffer.expire(now_ns)
         newest = self.buffer.newest_stamp_ns
