@@ -14,6 +14,7 @@
     rate_hz: 10.0                # prediction cycles per second [0.1, 50]
     history_steps: 20            # 0.1 s steps of history; must match the model (20)
     track_timeout_s: 2.0         # forget tracks unseen this long [0.1, 60]
+    seen_within_ms: 90.0         # seen at t0: newest observation at most this old, extrapolated to t0 [0, 99]
     max_tracks: 512              # bounded memory: more ids evict the least recently seen
     max_agents: 128              # agents predicted by the model per cycle (nearest the ego first, else most recently
                                  # seen); the rest get a recent model forecast marked "prev" or constant velocity "cv"

@@ -487,3 +487,26 @@ def test_a_clock_reset_forgets_the_forecasts() -> None:
     core.step(t0)
     core.step(T0 - 60 * NS)
     assert core.clock_resets == 1 and not core._forecasts
+
+
+def test_a_tracker_stamping_each_object_at_its_own_time_has_every_agent_predicted() -> None:
+    """Each object stamped at its own detection time, spread over 85 ms of every step: every
+    agent is predicted each cycle (seen_within_s, 90 ms), from its position extrapolated to
+    t0; with seen_within_s 0 only those within half a step of the newest stamp were."""
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    cores = {w: PredictorCore(Forecaster(model), CoreConfig(max_agents=8, seen_within_s=w)) for w in (0.09, 0.0)}
+    offsets = np.linspace(0.0, 0.085, 6)  # [6] s into each step
+    step = NS // 10
+    for core in cores.values():
+        for k in range(20):
+            for a, off in enumerate(offsets):
+                t = k * 0.1 + off
+                core.on_track(f"a{a}", T0 + k * step + round(off * NS), 100.0 * a + 8.0 * t, 0.0, "map")
+    now = T0 + 19 * step + round(offsets[-1] * NS)
+    seen = cores[0.09].tick(now)
+    assert sorted(seen.track_ids) == [f"a{a}" for a in range(6)] and set(seen.kinds) == {"model"}
+    t0 = 1.9 + offsets[-1]
+    start = {tid: seen.xy[i, 0, 0, 0] for i, tid in enumerate(seen.track_ids)}  # poses[0] x: the t0 position
+    np.testing.assert_allclose([start[f"a{a}"] for a in range(6)], 100.0 * np.arange(6) + 8.0 * t0, atol=1e-6)
+    assert len(cores[0.0].tick(now).track_ids) == int((offsets[-1] - offsets <= 0.05).sum()) < 6

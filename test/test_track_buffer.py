@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eqdrive_ros.core.track_buffer import BufferConfig, Rejection, TrackBuffer, resample, resample_many
+from eqdrive_ros.core.track_buffer import (BufferConfig, Rejection, TrackBuffer, extrapolate_to_t0, resample,
+                                           resample_many)
 
 T0 = 1_700_000_000.0  # realistic epoch seconds
 NS = 1_000_000_000
@@ -169,6 +170,48 @@ def test_window_reads_only_the_recent_observations_and_equals_resampling_all_of_
         xy[i, :len(p)] = p
     stamps[stamps > grid[-1] + cfg.tolerance_s] = np.inf
     want_xy, want_valid = resample_many(stamps, xy, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
+    extrapolate_to_t0(stamps, xy, grid[-1], want_xy, want_valid, cfg.seen_within_s, cfg.max_interp_gap_s)
     assert w.valid.any() and not w.valid.all()  # gaps and late starts are there
     np.testing.assert_array_equal(w.valid, want_valid)
     np.testing.assert_array_equal(w.xy, want_xy)  # the same arithmetic on the same observations
+
+
+def test_a_tracker_that_stamps_each_object_at_its_own_time_is_seen_at_t0() -> None:
+    """Stamps spread over a step (each object at its own detection time): every track whose
+    newest observation is at most seen_within_s old counts as seen at t0, at the position its
+    last two observations extrapolate to; the rest of the window is as without it."""
+    on, off = TrackBuffer(BufferConfig(seen_within_s=0.09)), TrackBuffer(BufferConfig(seen_within_s=0.0))
+    offsets = np.linspace(0.0, 0.085, 8)  # [8] s after each step's start: the tracker's own stamps
+    for k in range(25):
+        for a, off_s in enumerate(offsets):
+            t = 0.1 * k + off_s
+            for buf in (on, off):
+                buf.add(f"a{a}", ns(t), 1000.0 + 12.0 * t, 500.0 + 3.0 * a - 0.5 * t)
+    t0 = 0.1 * 24 + offsets[-1]  # the newest stamp, as the node takes it
+    w_on, w_off = on.window(ns(t0)), off.window(ns(t0))
+    assert w_on.valid[:, -1].all()
+    assert w_off.valid[:, -1].sum() == int((t0 - (2.4 + offsets) <= 0.05).sum())  # half a step only
+    truth = np.stack([1000.0 + 12.0 * t0 + 0 * offsets, 500.0 + 3.0 * np.arange(8) - 0.5 * t0], axis=1)
+    np.testing.assert_allclose(w_on.xy[:, -1], truth, atol=1e-6)
+    np.testing.assert_array_equal(w_on.valid[:, :-1], w_off.valid[:, :-1])  # only t0 differs
+    np.testing.assert_array_equal(w_on.xy[:, :-1], w_off.xy[:, :-1])
+    assert len(w_on.eligible_focals(2)) == 8
+
+
+def test_a_previous_frame_a_single_observation_or_a_gap_is_not_seen_at_t0() -> None:
+    """Extrapolation to t0 never invents a track the tracker did not report this step: its
+    previous frame (a step old), a track seen once (no velocity), or one whose last two
+    observations are farther apart than max_interp_gap_s."""
+    buf = TrackBuffer(BufferConfig(seen_within_s=0.09))
+    for k in range(10):
+        buf.add("steady", ns(0.1 * k), 10.0 * k, 0.0)
+        if k < 9:
+            buf.add("gone", ns(0.1 * k), 10.0 * k, 5.0)  # not reported at the newest step
+    buf.add("once", ns(0.9 - 0.06), 0.0, 9.0)
+    buf.add("gap", ns(0.2), 0.0, 12.0)
+    buf.add("gap", ns(0.9 - 0.06), 6.0, 12.0)  # 0.64 s after the one before it
+    w = buf.window(ns(0.9))
+    seen = dict(zip(w.track_ids, w.valid[:, -1]))
+    assert seen == {"steady": True, "gone": False, "once": False, "gap": False}
+    with pytest.raises(ValueError, match="seen_within_s"):
+        BufferConfig(seen_within_s=0.1)

@@ -37,6 +37,10 @@ PARAMS = (
     Param("rate_hz", 10.0, "prediction cycles per second", 0.1, 50.0),
     Param("history_steps", 20, "observed 0.1 s steps fed to the model (must match the model's t_in)", 2, 200),
     Param("track_timeout_s", 2.0, "forget a track not seen for this long", 0.1, 60.0),
+    Param("seen_within_ms", 90.0, "a track counts as seen at t0 when its newest observation is at most this old "
+          "(beyond half a step its t0 position is extrapolated at the velocity of its last two observations): "
+          "trackers that stamp each object at its own detection time spread one step's stamps; below one step, "
+          "so that a tracker's previous frame does not count; 50 or less = within half a step only", 0.0, 99.0),
     Param("max_tracks", 512, "tracks buffered at most (a flood of ids evicts the least recently seen)", 2, 100_000),
     Param("max_agents", 128, "agents predicted by the model per cycle at most: the nearest to the ego "
           "(~/input/ego) first, without an ego the most recently seen (half of the slots rotate through the "
@@ -126,6 +130,7 @@ def load_params_file(path: Path, node_name: str = NODE_NAME) -> dict[str, Any]:
 def core_config(values: dict[str, Any]) -> CoreConfig:
     """The PredictorCore settings among the parameters."""
     return CoreConfig(frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
+                      seen_within_s=values["seen_within_ms"] / 1e3,
                       max_tracks=values["max_tracks"], max_agents=values["max_agents"],
                       lane_search_radius_m=values["lane_search_radius_m"],
                       cycle_budget_ms=values["cycle_budget_ms"], reuse_max_age_s=values["reuse_max_age_s"])

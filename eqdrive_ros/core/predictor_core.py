@@ -56,6 +56,7 @@ class CoreConfig:
     frame_id: str = "map"
     step_s: float = 0.1
     track_timeout_s: float = 2.0
+    seen_within_s: float = 0.09  # seen at t0: newest observation at most this old (TrackBuffer, extrapolated)
     max_tracks: int = 512
     max_agents: int = 128  # predicted by the model per cycle (nearest the ego first, else the most recently seen)
     lane_search_radius_m: float = 20.0
@@ -142,7 +143,8 @@ class PredictorCore:
         self.builder = SceneBuilder(self.scene_cfg)
         self.step_ns = int(round(self.cfg.step_s * NS_PER_S))  # the 0.1 s grid of observations and forecasts
         self.buffer = TrackBuffer(BufferConfig(step_s=self.cfg.step_s, history_steps=mc.t_in,
-                                               timeout_s=self.cfg.track_timeout_s, max_tracks=self.cfg.max_tracks))
+                                               timeout_s=self.cfg.track_timeout_s, max_tracks=self.cfg.max_tracks,
+                                               seen_within_s=self.cfg.seen_within_s))
         self._lanes: dict[tuple[str, int], Centerline] = {}
         self._lane_map: LaneMap | None = None
         self._lanes_version = 0  # bumped by every lane change

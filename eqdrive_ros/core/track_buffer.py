@@ -44,6 +44,12 @@ class BufferConfig:
     max_tracks: int = 512  # bound on live tracks; more evicts the least recently seen
     max_observations: int = 64  # per track (6.4 s at 10 Hz: more than the window needs)
     max_interp_gap_s: float = 0.35  # interpolate between observations at most this far apart
+    # a track whose newest observation lies before t0 by at most this counts as seen at t0,
+    # its t0 position extrapolated from its last two observations (trackers that stamp each
+    # object at its own detection time spread one step's stamps); <= half a step: off (an
+    # observation within half a step, at its own position). Below one step, so that a
+    # synchronous tracker's previous frame never counts.
+    seen_within_s: float = 0.09
 
     def __post_init__(self) -> None:
         for name in ("step_s", "timeout_s", "max_interp_gap_s"):
@@ -52,6 +58,8 @@ class BufferConfig:
         for name in ("history_steps", "max_tracks", "max_observations"):
             if getattr(self, name) < 2:
                 raise ValueError(f"{name} must be >= 2, got {getattr(self, name)}")
+        if not 0 <= self.seen_within_s < self.step_s:
+            raise ValueError(f"seen_within_s must be in [0, step_s = {self.step_s}), got {self.seen_within_s}")
 
     @property
     def tolerance_s(self) -> float:
@@ -176,7 +184,36 @@ class TrackBuffer:
         xy[row, col] = np.array(flat_xy, dtype=np.float64).reshape(-1, 2)
         stamps[stamps > t0 + cfg.tolerance_s] = np.inf  # observations after t0 do not count
         grid_xy, valid = resample_many(stamps, xy, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
+        if cfg.seen_within_s > cfg.tolerance_s:
+            extrapolate_to_t0(stamps, xy, t0, grid_xy, valid, cfg.seen_within_s, cfg.max_interp_gap_s)
         return AgentWindow(ids, grid_xy, valid)
+
+
+def extrapolate_to_t0(stamps: np.ndarray, xy: np.ndarray, t0: float, grid_xy: np.ndarray, valid: np.ndarray,
+                      within: float, max_gap: float) -> None:
+    """In place: every track whose newest observation lies before t0, at most ``within``
+    (grid_xy [N, T, 2], valid [N, T]; the last grid step is t0), and follows the one before
+    it by at most ``max_gap`` gets a t0 position extrapolated from those two at constant
+    velocity, and counts as seen at t0 -- also one within half a step, which the resampling
+    put at its last position (no observation after t0 to interpolate towards). stamps
+    [N, M] sorted, +inf padded (none after t0 + tolerance); xy [N, M, 2]. A track seen at
+    t0 (or just after) is left as resampled; one seen once has no velocity: left out."""
+    count = np.isfinite(stamps).sum(axis=1)  # [N]
+    rows = np.flatnonzero(count >= 2)
+    last = count[rows] - 1
+    t_last = stamps[rows, last]  # [R]
+    keep = t_last < t0
+    rows, last, t_last = rows[keep], last[keep], t_last[keep]
+    if not len(rows):
+        return
+    t_prev = stamps[rows, last - 1]
+    age, gap = t0 - t_last, t_last - t_prev
+    ok = (age <= within) & (gap > 0) & (gap <= max_gap)
+    rows, last, age, gap = rows[ok], last[ok], age[ok], gap[ok]
+    x_last = xy[rows, last]  # [R, 2]
+    velocity = (x_last - xy[rows, last - 1]) / gap[:, None]
+    grid_xy[rows, -1] = x_last + velocity * age[:, None]
+    valid[rows, -1] = True
 
 
 def resample_many(stamps: np.ndarray, xy: np.ndarray, grid: np.ndarray, tolerance: float,
