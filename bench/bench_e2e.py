@@ -141,6 +141,7 @@ def run_tracker(args: argparse.Namespace) -> int:
     first = (time.time_ns() // STEP_NS + 2) * STEP_NS
     print(f"START {first}", flush=True)
     late, code = 0, 0
+    spread_ns = int(round(args.stamp_spread_ms * 1e6))
     answer_ms: list[float] = []  # lockstep: /clock -> the step's prediction at the tracker
     msg = Odometry()
     for k in range(steps):
@@ -153,9 +154,10 @@ def run_tracker(args: argparse.Namespace) -> int:
         for a, track in enumerate(tracks):
             msg = Odometry()  # one message object per agent per step, as trackers do
             msg.header.frame_id = "map"
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, NS)
+            offset_ns = spread_ns * a // max(len(tracks), 1)  # each object at its own detection time
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns + offset_ns, NS)
             msg.child_frame_id = track_id(a, k, args.agents, args.churn)
-            msg.pose.pose.position.x, msg.pose.pose.position.y = position(track, k * 0.1)
+            msg.pose.pose.position.x, msg.pose.pose.position.y = position(track, k * 0.1 + offset_ns / NS)
             msg.pose.pose.orientation.w = 1.0
             pub.publish(msg)
         if args.lockstep:
@@ -426,7 +428,8 @@ def run_one(variant: str, mode: str, agents: int, args: argparse.Namespace, base
                                 *freeze])
     total = args.warmup + args.seconds
     tracker = subprocess.Popen([sys.executable, str(BENCH), "tracker", "--agents", str(agents), "--seconds",
-                                str(total + 0.5), "--seed", str(args.seed), "--churn", str(args.churn), *freeze],
+                                str(total + 0.5), "--seed", str(args.seed), "--churn", str(args.churn),
+                                "--stamp-spread-ms", str(args.stamp_spread_ms), *freeze],
                                stdout=subprocess.PIPE, text=True)
     try:
         line = tracker.stdout.readline()
@@ -495,7 +498,8 @@ def run_bench(args: argparse.Namespace) -> int:
         print(f"model {args.model}; max_agents {args.max_agents}; {args.warmup:g} s warm-up, {args.seconds:g} s "
               f"measured per row; baseline = node at {args.baseline_rev}; node parameters {args.param or 'defaults'}; "
               f"tracker and planner {'frozen after start-up' if args.clients_gc_freeze else 'as written'} (gc); "
-              f"{args.load} busy processes beside; tracker churn {args.churn:g} new ids per agent per s")
+              f"{args.load} busy processes beside; tracker churn {args.churn:g} new ids per agent per s"
+              + (f", stamps spread over {args.stamp_spread_ms:g} ms of each step" if args.stamp_spread_ms else ""))
         rows = []
         for agents in args.agents:
             for mode in args.modes:
@@ -541,6 +545,7 @@ def main(argv: list[str] | None = None) -> int:
         t.add_argument("--seconds", type=float, required=True)
         t.add_argument("--seed", type=int, default=0)
         t.add_argument("--churn", type=float, default=0.0)
+        t.add_argument("--stamp-spread-ms", type=float, default=0.0)
         t.add_argument("--lockstep", action="store_true",
                        help="publish /clock and wait for each step's prediction (a node on use_sim_time)")
         t.add_argument("--gc-freeze", action="store_true")
@@ -580,6 +585,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--churn", type=float, default=0.0, metavar="PER_S",
                     help="new tracker ids per agent per second (0 = every agent keeps its id): 0.1 gives ~20 %% "
                          "of the tracks a short history at any time, about what the Argoverse scenes have")
+    ap.add_argument("--stamp-spread-ms", type=float, default=0.0, metavar="MS",
+                    help="the tracker stamps each agent at its own detection time, spread over this much of "
+                         "each step (0 = every agent at the step's time), as a tracker of a spinning lidar does")
     ap.add_argument("--json", help="also write the rows here")
     return run_bench(ap.parse_args(argv))
 

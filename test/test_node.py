@@ -427,6 +427,39 @@ def test_timer_does_not_repeat_the_last_step_while_the_next_is_arriving(tiny_mod
         rclpy.shutdown(context=context)
 
 
+def test_timer_stands_by_for_a_newer_stamp_within_a_step_while_input_cycles_flow(tiny_model: Path) -> None:
+    """Objects stamped at their own detection times: while input-triggered cycles flow, a
+    timer tick whose newest stamp is less than INPUT_MIN_GAP periods after the last cycle's
+    t0 predicts nothing (it had doubled the rate: 12 cycles a second at 10 Hz); one a step
+    later is predicted, and so is the same t0 once the input has stopped (TIMER_QUIET)."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from eqdrive_ros.ros.node import INPUT_MIN_GAP, PredictorNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = PredictorNode(context=context, parameter_overrides=[Parameter("model_path", value=str(tiny_model))])
+    try:
+        node.timer.cancel()
+        node.worker.request = lambda reason, at=None: None
+        step, t0 = NS // 10, 1_000 * NS
+        for k in range(20):
+            for i, car in enumerate(("a", "b", "c")):  # stamps 0, 30, 60 ms into each step
+                node.core.on_track(car, t0 + k * step + i * 30_000_000, k * 1.0, 3.0 * i, "map", received_s=0.0)
+        last = t0 + 19 * step + 60_000_000
+        wall = time.monotonic() + 1.0  # every burst long over
+        assert node._plan(frozenset({"input"}), last, wall).t0_ns == last
+        node.core.on_track("a", last + 40_000_000, 20.0, 0.0, "map", received_s=0.0)  # 0.4 periods on
+        assert node._plan(frozenset({"timer"}), last + 40_000_000, wall) is False
+        assert 0.4 < INPUT_MIN_GAP
+        node.core.on_track("b", last + step, 20.0, 3.0, "map", received_s=0.0)
+        assert node._plan(frozenset({"timer"}), last + step, wall).t0_ns == last + step
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
 def test_shipped_params_file_and_latched_lanes_for_a_late_node(tiny_model: Path, tmp_path: Path) -> None:
     """Lanes published before the node starts reach it (transient_local), and the node
     starts with the shipped config/predictor.yaml."""

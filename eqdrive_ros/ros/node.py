@@ -385,8 +385,10 @@ class _Predictor:
             return False
         t0 = core.next_t0(now_ns, wall, self.settle_s)
         since_input = None if self._last_input_cycle_ns is None else now_ns - self._last_input_cycle_ns
-        if since_input is not None and 0 <= since_input < TIMER_QUIET * self.period_ns and t0 == self._last_t0:
-            return False  # input-triggered cycles are flowing and have this step already
+        if since_input is not None and 0 <= since_input < TIMER_QUIET * self.period_ns and self._soon_after_last(t0):
+            # input-triggered cycles are flowing and have this step already (or, stamps spread by
+            # a tracker of per-object detection times, one less than INPUT_MIN_GAP periods older)
+            return False
         newest = core.newest_step_ns
         if self.cycle_on_input and t0 is not None and t0 == self._last_t0 and newest is not None and newest > t0:
             # the next step's burst is still arriving (on sim time every cycle is the timer's: a
@@ -394,6 +396,12 @@ class _Predictor:
             self.worker.request("input", at=core.ready_at_s(self.settle_s))
             return False
         return None if t0 is None else self._prepare(t0)
+
+    def _soon_after_last(self, t0: int | None) -> bool:
+        """t0 is the last cycle's, or less than INPUT_MIN_GAP periods after it (never a
+        clock jump back: that one is predicted)."""
+        last = self._last_t0
+        return t0 is not None and last is not None and last <= t0 < last + INPUT_MIN_GAP * self.period_ns
 
     def _prepare(self, t0: int) -> CycleInput:
         self._last_t0 = t0
