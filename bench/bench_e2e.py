@@ -154,7 +154,8 @@ def run_tracker(args: argparse.Namespace) -> int:
         for a, track in enumerate(tracks):
             msg = Odometry()  # one message object per agent per step, as trackers do
             msg.header.frame_id = "map"
-            offset_ns = spread_ns * a // max(len(tracks), 1)  # each object at its own detection time
+            # each object at its own detection time within the step's sweep, published at its end
+            offset_ns = -(spread_ns * (len(tracks) - 1 - a) // max(len(tracks), 1))
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns + offset_ns, NS)
             msg.child_frame_id = track_id(a, k, args.agents, args.churn)
             msg.pose.pose.position.x, msg.pose.pose.position.y = position(track, k * 0.1 + offset_ns / NS)

@@ -455,6 +455,22 @@ def test_timer_stands_by_for_a_newer_stamp_within_a_step_while_input_cycles_flow
         assert 0.4 < INPUT_MIN_GAP
         node.core.on_track("b", last + step, 20.0, 3.0, "map", received_s=0.0)
         assert node._plan(frozenset({"timer"}), last + step, wall).t0_ns == last + step
+        # the next sweep's burst (stamps 0, 30, 60 ms into the step) still arriving: a timer tick
+        # inside it predicts nothing (not the part that came) and asks for the input cycle
+        node.core.on_track("c", last + step + 20_000_000, 20.0, 6.0, "map", received_s=0.0)
+        node._last_input_cycle_ns = last + step + 20_000_000  # input cycles flowing (as if it had taken that)
+        start = last + 2 * step  # the next sweep: its objects stamped 0, 30, 60 ms on
+        now = time.monotonic()
+        requests: list[tuple[str, float | None]] = []
+        node.worker.request = lambda reason, at=None: requests.append((reason, at))
+        for i, car in enumerate(("a", "b")):  # "c" still to come
+            node.core.on_track(car, start + i * 30_000_000, 30.0, 3.0 * i, "map", received_s=now + 1e-3 * i)
+        assert node.core.burst_continues and start >= last + step + INPUT_MIN_GAP * step  # not "soon"
+        assert node._plan(frozenset({"timer"}), start + 30_000_000, now + 2e-3) is False
+        assert node._plan(frozenset({"input"}), start + 30_000_000, now + 2e-3) is False  # not the part either
+        assert requests and {r for r, _ in requests} == {"input"}
+        node.core.on_track("c", start + 60_000_000, 30.0, 6.0, "map", received_s=now + 2e-3)
+        assert node._plan(frozenset({"input"}), start + 60_000_000, now + 1.0).t0_ns == start + 60_000_000
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)

@@ -171,6 +171,13 @@ def test_an_incomplete_burst_still_coming_after_settle_s_is_not_cut(core: Predic
     for i in range(40):  # "t0" does not report at step 4: incomplete; new tracks keep coming
         assert core.on_track(f"new{i}", later, 40.0, 4.0 * i, "map", received_s=4.0 + 0.004 * i)
     assert not core.newest_complete and core.ready_at_s(settle) == pytest.approx(4.0 + 0.1)
+    # a stream in which every message is a newer stamp (objects stamped at their own times):
+    # one burst, never waiting for ever -- at most one step after its first message
+    core.on_track("t1", base + 4 * step + 1, 41.0, 4.0, "map", received_s=4.5)
+    for i in range(2, 60):
+        core.on_track(f"t{i % 7}" if i < 7 else f"s{i}", base + 4 * step + i, 41.0, 4.0 * i, "map",
+                      received_s=4.5 + 0.004 * i)
+    assert core.burst_continues and core.ready_at_s(settle) == pytest.approx(4.5 + 0.1)
     # a fast incomplete burst (done before settle_s) still waits only settle_s
     for i, name in enumerate(names[:6]):
         core.on_track(name, base + 5 * step, 50.0, 4.0 * i, "map", received_s=5.0 + 1e-4 * i)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eqdrive_ros.core.track_buffer import (BufferConfig, Rejection, TrackBuffer, extrapolate_to_t0, resample,
-                                           resample_many)
+from eqdrive_ros.core.track_buffer import (ROUNDING_SLACK_S, BufferConfig, Rejection, TrackBuffer, extrapolate_to_t0,
+                                           resample, resample_many)
 
 T0 = 1_700_000_000.0  # realistic epoch seconds
 NS = 1_000_000_000
@@ -168,7 +168,7 @@ def test_window_reads_only_the_recent_observations_and_equals_resampling_all_of_
         s, p = history[tid]
         stamps[i, :len(s)] = [(v - epoch) * 1e-9 for v in s]
         xy[i, :len(p)] = p
-    stamps[stamps > grid[-1] + cfg.tolerance_s] = np.inf
+    stamps[stamps > grid[-1] + cfg.tolerance_s + ROUNDING_SLACK_S] = np.inf
     want_xy, want_valid = resample_many(stamps, xy, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
     extrapolate_to_t0(stamps, xy, grid[-1], want_xy, want_valid, cfg.seen_within_s, cfg.max_interp_gap_s)
     assert w.valid.any() and not w.valid.all()  # gaps and late starts are there
@@ -215,3 +215,14 @@ def test_a_previous_frame_a_single_observation_or_a_gap_is_not_seen_at_t0() -> N
     assert seen == {"steady": True, "gone": False, "once": False, "gap": False}
     with pytest.raises(ValueError, match="seen_within_s"):
         BufferConfig(seen_within_s=0.1)
+
+
+def test_an_observation_exactly_between_two_grid_steps_counts_for_both() -> None:
+    """Stamped half a step off the grid (a spread tracker's object in mid-sweep): every grid
+    step is observed, whatever the rounding of the seconds since the buffer's epoch."""
+    buf = TrackBuffer()
+    for k in range(30):
+        buf.add("mid", ns(0.1 * k + 0.05), 3.0 * k, 0.0)
+    for t0 in (2.45, 2.5, 2.55):  # t0 on, off and again on the half-step
+        w = buf.window(ns(t0))
+        assert w.valid.all(), (t0, w.valid.astype(int).tolist())

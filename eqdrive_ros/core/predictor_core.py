@@ -164,6 +164,10 @@ class PredictorCore:
         self._latest_ns: int | None = None
         self._latest_since_s = 0.0
         self._latest_last_s = 0.0
+        self._previous_last_s = -math.inf  # when the previous newest stamp's last observation arrived
+        # the burst: observations arriving less than ARRIVING_QUIET_S apart, whatever their stamps
+        self._burst_since_s = 0.0
+        self._burst_last_s = -math.inf
         self._previous_ns: int | None = None
         self._ids_latest: set[str] = set()
         self._pending: set[str] = set()
@@ -184,7 +188,11 @@ class PredictorCore:
         if reason is not None:
             self.drop(reason.value)
             return False
+        if received_s - self._burst_last_s >= ARRIVING_QUIET_S:
+            self._burst_since_s = received_s
+        self._burst_last_s = received_s
         if self._latest_ns is None or stamp_ns > self._latest_ns:
+            self._previous_last_s = self._latest_last_s if self._latest_ns is not None else -math.inf
             self._previous_ns, self._latest_ns, self._latest_since_s = self._latest_ns, stamp_ns, received_s
             self._had_previous = bool(self._ids_latest)
             self._pending = self._ids_latest
@@ -260,8 +268,11 @@ class PredictorCore:
         BURST_QUIET_S, at the latest ``settle_s`` after its first observation. Incomplete:
         ``settle_s`` after its first observation, or later while its burst is still coming
         (observations less than ARRIVING_QUIET_S apart; a slow tracker's burst of 128
-        messages can take longer than settle_s), but at most one step after the first:
-        cutting a burst short would leave its last agents out of the cycle, every cycle."""
+        messages can take longer than settle_s), but at most one step (or ``settle_s`` if
+        longer) after the burst began: cutting a burst short would leave its last agents out
+        of the cycle, every cycle. The burst is counted from its first observation whatever
+        its stamps (a tracker that stamps each object at its own time makes every message
+        a newer stamp: a stream of them is still one burst, and never waits for ever)."""
         if self._latest_ns is None:
             return -math.inf
         settled = self._latest_since_s + settle_s
@@ -269,8 +280,15 @@ class PredictorCore:
             return min(settled, self._latest_last_s + BURST_QUIET_S)
         if settle_s <= 0:
             return settled
-        arriving = min(self._latest_last_s + ARRIVING_QUIET_S, self._latest_since_s + self.cfg.step_s)
-        return max(settled, arriving)
+        began = min(self._burst_since_s, self._latest_since_s)
+        return min(max(settled, self._latest_last_s + ARRIVING_QUIET_S), began + max(self.cfg.step_s, settle_s))
+
+    @property
+    def burst_continues(self) -> bool:
+        """The newest stamp's first observation came less than ARRIVING_QUIET_S after the
+        previous stamp's last: one burst carries several stamps (a tracker that stamps each
+        object at its own detection time), so the previous stamp is no complete step either."""
+        return self._latest_ns is not None and self._latest_since_s - self._previous_last_s < ARRIVING_QUIET_S
 
     def set_lane(self, ns: str, lane_id: int, points: np.ndarray, frame_id: str) -> bool:
         """ADD/MODIFY a centerline (key = ns, id). Needs >= 2 finite points in our frame."""

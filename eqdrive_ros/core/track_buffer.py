@@ -26,6 +26,9 @@ import numpy as np
 from eqdrive_ros.core.scene_builder import AgentWindow
 
 
+ROUNDING_SLACK_S = 1e-9  # stamps within this of the half-step tolerance count as within it
+
+
 class Rejection(str, Enum):
     """Why an observation was not buffered (counted by reason in diagnostics)."""
 
@@ -182,7 +185,7 @@ class TrackBuffer:
         col = np.arange(len(row)) - np.repeat(np.cumsum(counts) - counts, counts)  # [O] its place in the track
         stamps[row, col] = flat_stamps
         xy[row, col] = np.array(flat_xy, dtype=np.float64).reshape(-1, 2)
-        stamps[stamps > t0 + cfg.tolerance_s] = np.inf  # observations after t0 do not count
+        stamps[stamps > t0 + cfg.tolerance_s + ROUNDING_SLACK_S] = np.inf  # observations after t0 do not count
         grid_xy, valid = resample_many(stamps, xy, grid, cfg.tolerance_s, cfg.max_interp_gap_s)
         if cfg.seen_within_s > cfg.tolerance_s:
             extrapolate_to_t0(stamps, xy, t0, grid_xy, valid, cfg.seen_within_s, cfg.max_interp_gap_s)
@@ -238,7 +241,9 @@ def resample_many(stamps: np.ndarray, xy: np.ndarray, grid: np.ndarray, toleranc
     with np.errstate(invalid="ignore"):
         d_left = np.abs(grid - s_left)
         d_right = np.abs(s_right - grid)
-        valid = (np.minimum(d_left, d_right) <= tolerance) & (count > 0)
+        # half a step on both sides (an observation stamped exactly between two grid steps)
+        # counts for both, whatever the float rounding of the seconds since the epoch
+        valid = (np.minimum(d_left, d_right) <= tolerance + ROUNDING_SLACK_S) & (count > 0)
         gap = s_right - s_left
         interp = (right > 0) & (right < count) & (gap > 0) & (gap <= max_gap)
         w = np.where(interp, (grid - s_left) / np.where(interp, gap, 1.0), 0.0)[..., None]  # [N, T, 1]

@@ -267,16 +267,18 @@ class _Predictor:
         wake-up per burst instead of one per message)."""
         if self.core is None:  # released (lifecycle cleanup) after the message was taken
             return
-        rejected = 0
         with self._lock:
-            rejected += not self._take_track(raw)
-            for queued in drain(self._tracks_sub):
-                rejected += not self._take_track(queued)
+            rejected = int(not self._take_track(raw)) + self._take_queued_tracks()
             newest = self.core.newest_step_ns
         if rejected:
             self._warn("tracks", f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
         if self.cycle_on_input and newest is not None and newest != self._last_t0:
             self.worker.request("input")
+
+    def _take_queued_tracks(self) -> int:
+        """Take every track message already queued on the subscription (hold the input lock);
+        returns how many were rejected."""
+        return sum(not self._take_track(queued) for queued in drain(self._tracks_sub))
 
     def _take_track(self, raw: bytes) -> bool:
         try:
@@ -350,6 +352,9 @@ class _Predictor:
         now_ns = self.get_clock().now().nanoseconds
         wall = time.monotonic()
         with self._lock:
+            # what DDS holds already counts: the executor thread may not have had the GIL to take
+            # it (a cycle's scene build holds it), and a burst half taken looks like one that ended
+            self._take_queued_tracks()
             prepared = self._plan(reasons, now_ns, wall)
         if prepared is False:
             return
@@ -371,6 +376,12 @@ class _Predictor:
         it does not predict the last step again while the next one is still arriving
         (with ``cycle_on_input``: the next is predicted once complete)."""
         core = self.core
+        # stamps spread over one burst (per-object detection times): what came before the newest
+        # stamp is part of the burst still arriving, not a complete step to predict
+        spread_arriving = self.cycle_on_input and core.burst_continues and wall < core.ready_at_s(self.settle_s)
+        if spread_arriving:
+            self.worker.request("input", at=core.ready_at_s(self.settle_s))
+            return False
         if "input" in reasons:
             t0 = core.prediction_time(now_ns, wall, self.settle_s)
             due = t0 is not None and (self._last_t0 is None or t0 >= self._last_t0 + INPUT_MIN_GAP * self.period_ns)
