@@ -22,6 +22,7 @@
     reuse_max_age_s: 0.5         # over the cap: half the model's slots rotate; left out = model forecast <= this old ("prev")
     lane_search_radius_m: 20.0   # lanes farther than this from an agent are never its candidates
     input_settle_ms: 20.0        # wait for an incomplete step's burst (longer while its messages keep coming, up to a step)
+    input_quiet_ms: 10.0         # a burst goes on while its messages come closer than this; 0 = cut at input_settle_ms
     cycle_on_input: true         # predict a step as soon as its burst is complete (else: at the next timer tick)
     backend: onnx                # onnx (ONNX Runtime, measured faster in the node; a new model's or release's first start exports it, ~30 s, cached) | torch
     torch_threads: 1             # 0 = torch's default; 1 leaves a core to the tracker and planner

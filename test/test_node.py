@@ -476,46 +476,6 @@ def test_timer_stands_by_for_a_newer_stamp_within_a_step_while_input_cycles_flow
         rclpy.shutdown(context=context)
 
 
-def test_a_cycle_plans_on_every_track_message_dds_holds(tiny_model: Path) -> None:
-    """Messages delivered while the executor thread did not run (a cycle's scene build
-    holds the GIL) are taken by the cycle itself before it chooses its step: a burst half
-    taken looked like one that had ended."""
-    import rclpy
-    from rclpy.parameter import Parameter
-
-    from eqdrive_ros.ros.node import PredictorNode
-
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = PredictorNode(context=context, parameter_overrides=[Parameter("model_path", value=str(tiny_model))])
-    tracker = rclpy.create_node("queued_tracker", context=context)
-    try:
-        node.timer.cancel()
-        pub = tracker.create_publisher(Odometry, f"{TOPIC}/input/tracks", RELIABLE)
-        deadline = time.monotonic() + START_TIMEOUT
-        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        stamp = node.get_clock().now().nanoseconds  # now: a cycle expires tracks older than track_timeout_s
-        for i in range(40):  # nobody spins the predictor: every message stays queued in DDS
-            m = Odometry()
-            m.header.frame_id = "map"
-            m.header.stamp = Time(sec=stamp // NS, nanosec=stamp % NS)
-            m.child_frame_id = f"car{i}"
-            m.pose.pose.position.x = float(i)
-            pub.publish(m)
-        assert len(node.core.buffer) == 0
-        node.worker.request = lambda reason, at=None: None
-        deadline = time.monotonic() + 10.0
-        while len(node.core.buffer) < 40 and time.monotonic() < deadline:  # delivery takes a moment
-            node._cycle(frozenset({"input"}))  # what the cycle thread runs
-            time.sleep(0.01)
-        assert len(node.core.buffer) == 40 and node.core.newest_step_ns == stamp
-    finally:
-        tracker.destroy_node()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
-
-
 def test_shipped_params_file_and_latched_lanes_for_a_late_node(tiny_model: Path, tmp_path: Path) -> None:
     """Lanes published before the node starts reach it (transient_local), and the node
     starts with the shipped config/predictor.yaml."""

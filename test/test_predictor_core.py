@@ -517,3 +517,46 @@ def test_a_tracker_stamping_each_object_at_its_own_time_has_every_agent_predicte
     start = {tid: seen.xy[i, 0, 0, 0] for i, tid in enumerate(seen.track_ids)}  # poses[0] x: the t0 position
     np.testing.assert_allclose([start[f"a{a}"] for a in range(6)], 100.0 * np.arange(6) + 8.0 * t0, atol=1e-6)
     assert len(cores[0.0].tick(now).track_ids) == int((offsets[-1] - offsets <= 0.05).sum()) < 6
+
+
+def test_input_quiet_zero_predicts_an_incomplete_step_settle_s_after_its_first_message() -> None:
+    """arriving_quiet_s 0 (input_quiet_ms: 0): the earlier rule, an incomplete step is due
+    settle_s after its first observation however many are still coming."""
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    core = PredictorCore(Forecaster(model), CoreConfig(arriving_quiet_s=0.0))
+    for k in range(3):
+        for i in range(4):
+            core.on_track(f"t{i}", T0 + k * NS // 10, 1.0 * k, 4.0 * i, "map", received_s=float(k))
+    for i in range(3):  # "t3" vanished; the burst keeps coming past settle_s
+        core.on_track(f"t{i}", T0 + 3 * NS // 10, 3.0, 4.0 * i, "map", received_s=3.0 + 0.015 * i)
+    assert not core.newest_complete and core.ready_at_s(0.02) == pytest.approx(3.02)
+    assert not core.burst_continues
+
+
+def test_a_step_with_a_few_vanished_tracks_is_due_once_its_burst_is_quiet() -> None:
+    """All but VANISHED_SHARE of the previous step's tracks reported (the rest vanished, as
+    with a tracker's churn): due BURST_QUIET_S after its last observation, before settle_s;
+    with more of them missing the burst is taken to be still coming."""
+    from eqdrive_ros.core.predictor_core import BURST_QUIET_S, VANISHED_SHARE
+
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    core = PredictorCore(Forecaster(model), CoreConfig())
+    n, settle = 40, 0.02
+    for k in range(3):
+        for i in range(n):
+            core.on_track(f"t{i}", T0 + k * NS // 10, 1.0 * k, 4.0 * i, "map", received_s=float(k))
+    vanished = int(VANISHED_SHARE * n)
+    assert vanished >= 1
+    for i in range(n - vanished):
+        core.on_track(f"t{i}", T0 + 3 * NS // 10, 3.0, 4.0 * i, "map", received_s=3.0 + 1e-4 * i)
+        if i < n - vanished - 1:
+            assert not core.newest_nearly_complete or i >= n - 2 * vanished - 1
+    last = 3.0 + 1e-4 * (n - vanished - 1)
+    assert core.newest_nearly_complete and not core.newest_complete
+    assert core.ready_at_s(settle) == pytest.approx(last + BURST_QUIET_S) and last + BURST_QUIET_S < 3.0 + settle
+    for i in range(n):  # the next step: only half of the burst so far
+        if i < n // 2:
+            core.on_track(f"t{i}", T0 + 4 * NS // 10, 4.0, 4.0 * i, "map", received_s=4.0 + 1e-4 * i)
+    assert not core.newest_nearly_complete and core.ready_at_s(settle) == pytest.approx(4.0 + settle)

@@ -58,6 +58,11 @@ PARAMS = (
           "step reported at it, or its first observation is this old and its observations stopped coming (none for "
           "10 ms; at most one step after the first); until then its burst may still be arriving and a timer cycle "
           "predicts the previous step; 0 = always the newest", 0.0, 1000.0),
+    Param("input_quiet_ms", 10.0, "a step's burst goes on while its observations come less than this apart: an "
+          "incomplete step waits input_settle_ms and then until its messages stop, at most one step (0.1 s) after "
+          "the burst began (a Python tracker on a loaded machine can take longer than input_settle_ms to publish "
+          "128 messages); 0 = an incomplete step is predicted input_settle_ms after its first message, however "
+          "many are still coming", 0.0, 100.0),
     Param("cycle_on_input", True, "run the cycle as soon as a step's burst is complete (every track of the previous "
           "step reported) instead of at the next timer tick; the timer still runs at rate_hz when input stops"),
     Param("backend", DEFAULT_BACKEND, "how the network runs: onnx (ONNX Runtime, the whole focal inference as one graph; "
@@ -130,7 +135,7 @@ def load_params_file(path: Path, node_name: str = NODE_NAME) -> dict[str, Any]:
 def core_config(values: dict[str, Any]) -> CoreConfig:
     """The PredictorCore settings among the parameters."""
     return CoreConfig(frame_id=values["frame_id"], step_s=0.1, track_timeout_s=values["track_timeout_s"],
-                      seen_within_s=values["seen_within_ms"] / 1e3,
+                      seen_within_s=values["seen_within_ms"] / 1e3, arriving_quiet_s=values["input_quiet_ms"] / 1e3,
                       max_tracks=values["max_tracks"], max_agents=values["max_agents"],
                       lane_search_radius_m=values["lane_search_radius_m"],
                       cycle_budget_ms=values["cycle_budget_ms"], reuse_max_age_s=values["reuse_max_age_s"])

@@ -41,8 +41,12 @@ WARM_UP_SPEED_MPS = 10.0
 WARM_UP_SHORT_STEPS = 2  # every second warm-up car: seen at its last 2 steps only (the node's minimum)
 BURST_QUIET_S = 0.002  # a complete step is ready once no observation of it came for this long
 # an incomplete step (a track vanished, or its burst is still coming) waits past settle_s while
-# its observations keep arriving closer together than this, for at most one step after its first
+# its observations keep arriving closer together than this (CoreConfig.arriving_quiet_s, the
+# node's input_quiet_ms), for at most one step after its burst began
 ARRIVING_QUIET_S = 0.010
+# a step whose burst holds all but this share of the previous step's tracks (those that vanished:
+# a tracker's churn) is as good as complete once quiet for BURST_QUIET_S
+VANISHED_SHARE = 0.05
 COST_EMA_ALPHA = 0.2  # weight of the newest cycle in the moving average of the cost per predicted agent
 MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents than this
 LIMIT_MAX_AGENTS = "max_agents"  # what capped a cycle (CycleInput.limited_by)
@@ -57,6 +61,7 @@ class CoreConfig:
     step_s: float = 0.1
     track_timeout_s: float = 2.0
     seen_within_s: float = 0.09  # seen at t0: newest observation at most this old (TrackBuffer, extrapolated)
+    arriving_quiet_s: float = ARRIVING_QUIET_S  # a burst goes on while observations come closer than this; 0 = off
     max_tracks: int = 512
     max_agents: int = 128  # predicted by the model per cycle (nearest the ego first, else the most recently seen)
     lane_search_radius_m: float = 20.0
@@ -171,6 +176,7 @@ class PredictorCore:
         self._previous_ns: int | None = None
         self._ids_latest: set[str] = set()
         self._pending: set[str] = set()
+        self._previous_count = 0  # tracks seen at the previous step
         self._had_previous = False
 
     # --- inputs ------------------------------------------------------------------
@@ -188,13 +194,14 @@ class PredictorCore:
         if reason is not None:
             self.drop(reason.value)
             return False
-        if received_s - self._burst_last_s >= ARRIVING_QUIET_S:
+        if received_s - self._burst_last_s >= self.cfg.arriving_quiet_s:
             self._burst_since_s = received_s
         self._burst_last_s = received_s
         if self._latest_ns is None or stamp_ns > self._latest_ns:
             self._previous_last_s = self._latest_last_s if self._latest_ns is not None else -math.inf
             self._previous_ns, self._latest_ns, self._latest_since_s = self._latest_ns, stamp_ns, received_s
             self._had_previous = bool(self._ids_latest)
+            self._previous_count = len(self._ids_latest)
             self._pending = self._ids_latest
             self._pending.discard(track_id)
             self._ids_latest = {track_id}
@@ -260,14 +267,22 @@ class PredictorCore:
         """Every track seen at the previous step has reported at the newest step."""
         return self._had_previous and not self._pending
 
+    @property
+    def newest_nearly_complete(self) -> bool:
+        """All but VANISHED_SHARE of the previous step's tracks have reported at the newest
+        (at least one of them pending: churn, not a burst half through)."""
+        return self._had_previous and len(self._pending) <= math.floor(VANISHED_SHARE * self._previous_count)
+
     def ready_at_s(self, settle_s: float) -> float:
         """Wall time (monotonic) at which the newest step counts as complete (see
         :meth:`prediction_time`); in the past when it already does.
 
         Complete (every track of the previous step reported): once nothing more came for
-        BURST_QUIET_S, at the latest ``settle_s`` after its first observation. Incomplete:
+        BURST_QUIET_S, at the latest ``settle_s`` after its first observation. Nearly complete
+        (all but VANISHED_SHARE of them: the rest vanished, as with a tracker's churn): once
+        nothing more came for BURST_QUIET_S, before ``settle_s`` too. Otherwise:
         ``settle_s`` after its first observation, or later while its burst is still coming
-        (observations less than ARRIVING_QUIET_S apart; a slow tracker's burst of 128
+        (observations less than ``arriving_quiet_s`` apart; a slow tracker's burst of 128
         messages can take longer than settle_s), but at most one step (or ``settle_s`` if
         longer) after the burst began: cutting a burst short would leave its last agents out
         of the cycle, every cycle. The burst is counted from its first observation whatever
@@ -278,17 +293,21 @@ class PredictorCore:
         settled = self._latest_since_s + settle_s
         if self.newest_complete:
             return min(settled, self._latest_last_s + BURST_QUIET_S)
-        if settle_s <= 0:
+        quiet = self.cfg.arriving_quiet_s
+        if settle_s <= 0 or quiet <= 0:
             return settled
         began = min(self._burst_since_s, self._latest_since_s)
-        return min(max(settled, self._latest_last_s + ARRIVING_QUIET_S), began + max(self.cfg.step_s, settle_s))
+        cap = began + max(self.cfg.step_s, settle_s)
+        if self.newest_nearly_complete:  # the few missing vanished: due once the burst is quiet
+            return min(self._latest_last_s + BURST_QUIET_S, cap)
+        return min(max(settled, self._latest_last_s + quiet), cap)
 
     @property
     def burst_continues(self) -> bool:
-        """The newest stamp's first observation came less than ARRIVING_QUIET_S after the
+        """The newest stamp's first observation came less than ``arriving_quiet_s`` after the
         previous stamp's last: one burst carries several stamps (a tracker that stamps each
         object at its own detection time), so the previous stamp is no complete step either."""
-        return self._latest_ns is not None and self._latest_since_s - self._previous_last_s < ARRIVING_QUIET_S
+        return self._latest_ns is not None and self._latest_since_s - self._previous_last_s < self.cfg.arriving_quiet_s
 
     def set_lane(self, ns: str, lane_id: int, points: np.ndarray, frame_id: str) -> bool:
         """ADD/MODIFY a centerline (key = ns, id). Needs >= 2 finite points in our frame."""

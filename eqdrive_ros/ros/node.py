@@ -352,9 +352,6 @@ class _Predictor:
         now_ns = self.get_clock().now().nanoseconds
         wall = time.monotonic()
         with self._lock:
-            # what DDS holds already counts: the executor thread may not have had the GIL to take
-            # it (a cycle's scene build holds it), and a burst half taken looks like one that ended
-            self._take_queued_tracks()
             prepared = self._plan(reasons, now_ns, wall)
         if prepared is False:
             return
