@@ -55,9 +55,9 @@ PARAMS = (
           "re-based to t0 and marked 'prev' (else 'cv')", 0.0, 10.0),
     Param("lane_search_radius_m", 20.0, "lanes farther than this from an agent are never its candidates", 1.0, 1000.0),
     Param("input_settle_ms", 20.0, "wait for a step's burst: a step is predicted once every track of the previous "
-          "step reported at it, or its first observation is this old and its observations stopped coming (none for "
-          "10 ms; at most one step after the first); until then its burst may still be arriving and a timer cycle "
-          "predicts the previous step; 0 = always the newest", 0.0, 1000.0),
+          "step reported at it (all but 5 %: the rest vanished), or its first observation is this old and its "
+          "observations stopped coming (input_quiet_ms); until then its burst may still be arriving and a timer "
+          "cycle predicts the previous step; 0 = always the newest", 0.0, 1000.0),
     Param("input_quiet_ms", 10.0, "a step's burst goes on while its observations come less than this apart: an "
           "incomplete step waits input_settle_ms and then until its messages stop, at most one step (0.1 s) after "
           "the burst began (a Python tracker on a loaded machine can take longer than input_settle_ms to publish "

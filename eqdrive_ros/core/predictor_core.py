@@ -270,7 +270,7 @@ class PredictorCore:
     @property
     def newest_nearly_complete(self) -> bool:
         """All but VANISHED_SHARE of the previous step's tracks have reported at the newest
-        (at least one of them pending: churn, not a burst half through)."""
+        (complete ones too): those still missing vanished (churn), the burst is not half through."""
         return self._had_previous and len(self._pending) <= math.floor(VANISHED_SHARE * self._previous_count)
 
     def ready_at_s(self, settle_s: float) -> float:
