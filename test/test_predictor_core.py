@@ -536,9 +536,10 @@ def test_input_quiet_zero_predicts_an_incomplete_step_settle_s_after_its_first_m
 
 def test_a_step_with_a_few_vanished_tracks_is_due_once_its_burst_is_quiet() -> None:
     """All but VANISHED_SHARE of the previous step's tracks reported (the rest vanished, as
-    with a tracker's churn): due BURST_QUIET_S after its last observation, before settle_s;
-    with more of them missing the burst is taken to be still coming."""
-    from eqdrive_ros.core.predictor_core import BURST_QUIET_S, VANISHED_SHARE
+    with a tracker's churn): due arriving_quiet_s after its last observation, before settle_s
+    (a shorter pause inside the burst does not cut it); with more of them missing the burst
+    is taken to be still coming."""
+    from eqdrive_ros.core.predictor_core import VANISHED_SHARE
 
     torch.manual_seed(0)
     model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
@@ -555,8 +556,55 @@ def test_a_step_with_a_few_vanished_tracks_is_due_once_its_burst_is_quiet() -> N
             assert not core.newest_nearly_complete or i >= n - 2 * vanished - 1
     last = 3.0 + 1e-4 * (n - vanished - 1)
     assert core.newest_nearly_complete and not core.newest_complete
-    assert core.ready_at_s(settle) == pytest.approx(last + BURST_QUIET_S) and last + BURST_QUIET_S < 3.0 + settle
+    quiet = core.cfg.arriving_quiet_s
+    assert core.ready_at_s(settle) == pytest.approx(last + quiet) and last + quiet < 3.0 + settle
     for i in range(n):  # the next step: only half of the burst so far
         if i < n // 2:
             core.on_track(f"t{i}", T0 + 4 * NS // 10, 4.0, 4.0 * i, "map", received_s=4.0 + 1e-4 * i)
     assert not core.newest_nearly_complete and core.ready_at_s(settle) == pytest.approx(4.0 + settle)
+
+
+def _valid_at_ready(core: PredictorCore, msgs: list[tuple[float, str, int]], settle: float = 0.02) -> list[int]:
+    """Feed (arrival s, id, stamp ns) in arrival order; whenever the newest step becomes due
+    (as the node's input cycle asks: ready_at_s, not inside a burst of many stamps), the
+    number of tracks valid at that t0 -- once per step."""
+    counts, last_t0 = [], None
+
+    def check(wall: float) -> None:
+        nonlocal last_t0
+        if core.burst_continues and wall < core.ready_at_s(settle):
+            return
+        t0 = core.prediction_time(core.newest_step_ns, wall, settle)
+        if t0 is not None and (last_t0 is None or t0 >= last_t0 + 0.9 * NS // 10):
+            counts.append(int(core.buffer.window(t0).valid[:, -1].sum()))
+            last_t0 = t0
+
+    for i, (at, tid, stamp) in enumerate(msgs):
+        if core.newest_step_ns is not None and core.ready_at_s(settle) <= at:
+            check(max(core.ready_at_s(settle), msgs[i - 1][0]))
+        core.on_track(tid, stamp, stamp / NS, float(hash(tid) % 1000), "map", received_s=at)
+        check(at)
+    check(msgs[-1][0] + 1.0)
+    return counts
+
+
+def test_every_agent_is_due_with_slow_back_to_back_bursts_and_with_shuffled_per_object_stamps() -> None:
+    """A synchronous tracker whose 128-message bursts fill 91.5 % of the step (8.5 ms apart:
+    closer than arriving_quiet_s) and, every step, one track vanished; and a tracker that
+    stamps each object at its own time within the step but publishes in id order: every
+    agent of each step is valid when the step is due (a review found 1 and 90 of 128)."""
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    rng = np.random.default_rng(0)
+    step = NS // 10
+    back_to_back, shuffled = [], []
+    offsets = rng.uniform(0.0, 0.085, 128)  # [128] s: each object's own stamp within the step
+    for k in range(25):
+        for i in range(128):
+            if not (i == k % 128 and k > 20):  # churn: one track missing from each of the last steps
+                back_to_back.append((0.1 * k + 0.0915 * i / 127, f"c{i}", T0 + k * step))
+            shuffled.append((0.1 * k + 0.090 + 0.04 * i / 127, f"o{i}", T0 + k * step + round(offsets[i] * NS)))
+    for msgs, want in ((back_to_back, 127), (shuffled, 128)):
+        core = PredictorCore(Forecaster(model), CoreConfig(max_agents=128))
+        counts = _valid_at_ready(core, msgs)
+        assert counts[-3:] and min(counts[-3:]) >= want, counts[-5:]

@@ -226,3 +226,14 @@ def test_an_observation_exactly_between_two_grid_steps_counts_for_both() -> None
     for t0 in (2.45, 2.5, 2.55):  # t0 on, off and again on the half-step
         w = buf.window(ns(t0))
         assert w.valid.all(), (t0, w.valid.astype(int).tolist())
+
+
+def test_two_detections_a_moment_apart_give_no_velocity_to_extrapolate() -> None:
+    """Two near-duplicate detections (0.1 ms apart, 5 cm of noise) would extrapolate to tens
+    of metres: such a pair gives no velocity, and the track is not seen at t0 60 ms later."""
+    buf = TrackBuffer(BufferConfig(seen_within_s=0.09))
+    for k in range(5):
+        buf.add("car", ns(0.1 * k), 1.0 * k, 0.0)
+    buf.add("car", ns(0.4001), 4.05, 0.0)
+    w = buf.window(ns(0.46))
+    assert not w.valid[0, -1]

@@ -45,7 +45,7 @@ BURST_QUIET_S = 0.002  # a complete step is ready once no observation of it came
 # node's input_quiet_ms), for at most one step after its burst began
 ARRIVING_QUIET_S = 0.010
 # a step whose burst holds all but this share of the previous step's tracks (those that vanished:
-# a tracker's churn) is as good as complete once quiet for BURST_QUIET_S
+# a tracker's churn) is as good as complete once quiet for arriving_quiet_s
 VANISHED_SHARE = 0.05
 COST_EMA_ALPHA = 0.2  # weight of the newest cycle in the moving average of the cost per predicted agent
 MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents than this
@@ -280,7 +280,7 @@ class PredictorCore:
         Complete (every track of the previous step reported): once nothing more came for
         BURST_QUIET_S, at the latest ``settle_s`` after its first observation. Nearly complete
         (all but VANISHED_SHARE of them: the rest vanished, as with a tracker's churn): once
-        nothing more came for BURST_QUIET_S, before ``settle_s`` too. Otherwise:
+        nothing more came for ``arriving_quiet_s``, before ``settle_s`` too. Otherwise:
         ``settle_s`` after its first observation, or later while its burst is still coming
         (observations less than ``arriving_quiet_s`` apart; a slow tracker's burst of 128
         messages can take longer than settle_s), but at most one step (or ``settle_s`` if
@@ -296,18 +296,25 @@ class PredictorCore:
         quiet = self.cfg.arriving_quiet_s
         if settle_s <= 0 or quiet <= 0:
             return settled
-        began = min(self._burst_since_s, self._latest_since_s)
+        spread = self.burst_continues  # one burst of many stamps: its own start and last message count
+        began = self._burst_since_s if spread else self._latest_since_s
+        last = self._burst_last_s if spread else self._latest_last_s
         cap = began + max(self.cfg.step_s, settle_s)
-        if self.newest_nearly_complete:  # the few missing vanished: due once the burst is quiet
-            return min(self._latest_last_s + BURST_QUIET_S, cap)
-        return min(max(settled, self._latest_last_s + quiet), cap)
+        if self.newest_nearly_complete and not spread:  # the few missing vanished: due once the burst is quiet
+            return min(last + quiet, cap)
+        return min(max(settled, last + quiet), cap)
 
     @property
     def burst_continues(self) -> bool:
-        """The newest stamp's first observation came less than ``arriving_quiet_s`` after the
-        previous stamp's last: one burst carries several stamps (a tracker that stamps each
-        object at its own detection time), so the previous stamp is no complete step either."""
-        return self._latest_ns is not None and self._latest_since_s - self._previous_last_s < self.cfg.arriving_quiet_s
+        """The newest stamp is less than half a step after the previous one and its first
+        observation came less than ``arriving_quiet_s`` after the previous stamp's last: one
+        burst carries several stamps (a tracker that stamps each object at its own detection
+        time), so the previous stamp is no complete step either. A synchronous tracker's
+        stamps are a step apart: never, however close its bursts come."""
+        if self._latest_ns is None or self._previous_ns is None:
+            return False
+        close_stamps = self._latest_ns - self._previous_ns < self.step_ns // 2  # a synchronous tracker's: a step
+        return close_stamps and self._latest_since_s - self._previous_last_s < self.cfg.arriving_quiet_s
 
     def set_lane(self, ns: str, lane_id: int, points: np.ndarray, frame_id: str) -> bool:
         """ADD/MODIFY a centerline (key = ns, id). Needs >= 2 finite points in our frame."""

@@ -27,6 +27,7 @@ from eqdrive_ros.core.scene_builder import AgentWindow
 
 
 ROUNDING_SLACK_S = 1e-9  # stamps within this of the half-step tolerance count as within it
+MIN_VELOCITY_GAP_S = 0.02  # extrapolate from two observations at least this far apart (noise / dt)
 
 
 class Rejection(str, Enum):
@@ -196,7 +197,8 @@ def extrapolate_to_t0(stamps: np.ndarray, xy: np.ndarray, t0: float, grid_xy: np
                       within: float, max_gap: float) -> None:
     """In place: every track whose newest observation lies before t0, at most ``within``
     (grid_xy [N, T, 2], valid [N, T]; the last grid step is t0), and follows the one before
-    it by at most ``max_gap`` gets a t0 position extrapolated from those two at constant
+    it by at least MIN_VELOCITY_GAP_S (two detections a moment apart: their noise over the
+    gap is no velocity) and at most ``max_gap`` gets a t0 position extrapolated from those two at constant
     velocity, and counts as seen at t0 -- also one within half a step, which the resampling
     put at its last position (no observation after t0 to interpolate towards). stamps
     [N, M] sorted, +inf padded (none after t0 + tolerance); xy [N, M, 2]. A track seen at
@@ -211,7 +213,7 @@ def extrapolate_to_t0(stamps: np.ndarray, xy: np.ndarray, t0: float, grid_xy: np
         return
     t_prev = stamps[rows, last - 1]
     age, gap = t0 - t_last, t_last - t_prev
-    ok = (age <= within) & (gap > 0) & (gap <= max_gap)
+    ok = (age <= within) & (gap >= MIN_VELOCITY_GAP_S) & (gap <= max_gap)
     rows, last, age, gap = rows[ok], last[ok], age[ok], gap[ok]
     x_last = xy[rows, last]  # [R, 2]
     velocity = (x_last - xy[rows, last - 1]) / gap[:, None]
