@@ -51,6 +51,10 @@ def test_dds_lockstep_replay_into_spawned_predictor_scores_like_offline(tmp_path
     live = tmp_path / "live"
     out = bag_tool("replay", SAMPLE, "--spawn", "--lockstep", "--record", live, "--record-paths", "--no-progress")
     assert "recorded" in out.stdout
+    # a scoring replay: the spawned node runs without the default cycle budget (which agents the
+    # model takes would otherwise depend on this machine's speed)
+    start = (tmp_path / "live.predictor.log").read_text()
+    assert "no cycle budget" in start and "cycle_budget_ms 60" not in start
     with SceneBag(live) as rec:
         counts = {topic: sum(1 for _ in rec.messages([topic])) for topic in (PREDICTIONS, PATHS)}
         # every cycle's MarkerArray holds DELETEALL + 6 strips per agent; as many Paths were sent

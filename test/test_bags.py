@@ -290,6 +290,29 @@ def test_offline_replay_is_deterministic_and_plots(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "no-such-scene" in proc.stderr
 
 
+def test_offline_replay_runs_without_the_cycle_budget(tmp_path: Path) -> None:
+    """The node's cycle_budget_ms (on by default) has no deadline to keep offline: a replay
+    with a budget no cycle could meet still predicts every agent by the model, byte for byte
+    as with the budget off (else the demo bag's scenes with more than MIN_BUDGET_AGENTS
+    agents at t0 would answer the rest with 'prev'/'cv' forecasts)."""
+    from eqdrive_ros.client import decode_predictions
+    from eqdrive_ros.core.params import NODE_NAME
+    from eqdrive_ros.core.predictor_core import MIN_BUDGET_AGENTS
+
+    records = {}
+    for name, budget in (("tight", 0.001), ("off", 0.0)):
+        params = tmp_path / f"{name}.yaml"
+        params.write_text(yaml.safe_dump({NODE_NAME: {"ros__parameters": {"cycle_budget_ms": budget}}}))
+        proc = run("eqdrive-bag", "replay", DEMO_BAG, "--offline", "--ticks", "scored", "--params-file", params,
+                   "--record", tmp_path / name, "--no-progress")
+        assert "more agents than" not in proc.stdout
+        records[name] = [raw for topic, _, _, raw in mcap_messages(tmp_path / name)]
+    preds = [decode_predictions(raw) for raw in records["tight"]]
+    assert max(len(p.track_ids) for p in preds) > MIN_BUDGET_AGENTS  # a budget would have capped these
+    assert all(kind == "model" for p in preds for kind in p.kinds)
+    assert records["tight"] == records["off"]
+
+
 def test_cli_help_and_user_errors(tmp_path: Path) -> None:
     out = run("eqdrive-bag", "--help").stdout
     assert all(cmd in out for cmd in ("convert", "replay", "score", "plot"))

@@ -316,35 +316,42 @@ def test_a_stopped_or_jittery_history_gives_a_finite_cv_forecast(core: Predictor
 
 
 def test_cycle_budget_caps_the_count_with_the_moving_average() -> None:
-    from eqdrive_ros.core.predictor_core import COST_EMA_ALPHA
+    from eqdrive_ros.core.predictor_core import COST_EMA_ALPHA, MIN_BUDGET_AGENTS
 
     torch.manual_seed(0)
     model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
-    core = PredictorCore(Forecaster(model), CoreConfig(max_agents=8, cycle_budget_ms=10.0))
-    assert core.agent_limit() == (8, "max_agents")  # no cost measured yet: max_agents only
-    core.observe_cost(20.0, 4)  # 5 ms an agent -> 10 / 5 = 2 agents
-    assert core.cost_per_agent_ms == 5.0 and core.agent_limit() == (2, "cycle_budget_ms")
-    core.observe_cost(4.0, 2)  # 2 ms an agent: the average moves by COST_EMA_ALPHA
+    core = PredictorCore(Forecaster(model), CoreConfig(max_agents=64, cycle_budget_ms=100.0))
+    assert core.agent_limit() == (64, "max_agents")  # no cost measured yet: max_agents only
+    core.observe_cost(200.0, 40)  # 5 ms an agent -> 100 / 5 = 20 agents
+    assert core.cost_per_agent_ms == 5.0 and core.agent_limit() == (20, "cycle_budget_ms")
+    core.observe_cost(80.0, 40)  # 2 ms an agent: the average moves by COST_EMA_ALPHA
     expected = (1 - COST_EMA_ALPHA) * 5.0 + COST_EMA_ALPHA * 2.0
     assert core.cost_per_agent_ms == pytest.approx(expected)
-    assert core.agent_limit() == (math.floor(10.0 / expected), "cycle_budget_ms")
+    assert core.agent_limit() == (math.floor(100.0 / expected), "cycle_budget_ms")
     core.observe_cost(0.0, 0)  # a cycle without agents says nothing about the cost
     assert core.cost_per_agent_ms == pytest.approx(expected)
 
-    t0 = _feed(core, 5)
+    agents = 30
+    t0 = _feed(core, agents)
     core.on_ego(t0, 0.0, 0.0, "map")
     limit = core.agent_limit()[0]
+    assert MIN_BUDGET_AGENTS < limit < agents
     result = core.step(t0)
-    assert result.model_agents == limit and result.cheap_agents == 5 - limit
+    assert result.model_agents == limit and result.cheap_agents == agents - limit
     assert result.track_ids[:limit] == [f"a{a}" for a in range(limit)]  # the nearest the ego
-    assert result.selection.limited_by == "cycle_budget_ms" and result.selection.capped == 5 - limit
+    assert result.selection.limited_by == "cycle_budget_ms" and result.selection.capped == agents - limit
     # the cycle's own timings went into the average: (scene + model) ms / agents by the model
     t = result.timings_ms
     measured = (t["scene_ms"] + t["model_ms"]) / limit
     assert core.cost_per_agent_ms == pytest.approx((1 - COST_EMA_ALPHA) * expected + COST_EMA_ALPHA * measured)
 
-    core.observe_cost(1e6, 1)  # far over budget: still at least one agent by the model
-    assert core.agent_limit() == (1, "cycle_budget_ms")
+    # far over budget: still MIN_BUDGET_AGENTS by the model (below that a cycle's cost is mostly its
+    # fixed part, which fewer agents would not save)
+    core.observe_cost(1e6, 1)
+    assert core.agent_limit() == (MIN_BUDGET_AGENTS, "cycle_budget_ms")
+    few = PredictorCore(core.forecaster, CoreConfig(max_agents=2, cycle_budget_ms=10.0))
+    few.observe_cost(1e6, 1)  # the floor never lifts the count above max_agents
+    assert few.agent_limit() == (2, "max_agents")
     cheap = PredictorCore(core.forecaster, CoreConfig(max_agents=2, cycle_budget_ms=1000.0))
     cheap.observe_cost(1.0, 1)  # the budget would allow 1000: max_agents caps
     assert cheap.agent_limit() == (2, "max_agents")

@@ -64,6 +64,8 @@ def _replay(args: argparse.Namespace) -> int:
     ros_args = ["--params-file", str(args.params_file)] if args.params_file else []
     if args.model:
         ros_args += ["-p", f"model_path:={args.model}"]
+    if args.spawn and args.lockstep:  # a scoring replay: every agent by the model, whatever this machine's speed
+        ros_args += ["-p", "cycle_budget_ms:=0.0"]
     if (args.params_file or args.model) and not args.spawn:
         raise UsageError("--params-file/--model configure a spawned predictor: add --spawn")
     log = record.parent / f"{record.name}.predictor.log" if args.spawn else None
@@ -96,10 +98,11 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
         torch.set_num_threads(int(values["torch_threads"]))
     forecaster, model = forecaster_from_params(values, args.model)
     check_model(values, forecaster.model.cfg.t_in, model)
+    if values["cycle_budget_ms"] > 0:  # no deadline offline: a budget would only make the output depend on the CPU
+        LOG.info("--offline runs without cycle_budget_ms (%g): every agent up to max_agents by the model",
+                 values["cycle_budget_ms"])
+        values = {**values, "cycle_budget_ms": 0.0}
     core = PredictorCore(forecaster, core_config(values))
-    if values["cycle_budget_ms"] > 0:
-        LOG.warning("cycle_budget_ms=%g: which agents the model predicts depends on this machine's timing, so the "
-                    "replay is not deterministic; set cycle_budget_ms: 0.0 for scoring", values["cycle_budget_ms"])
     t0 = time.perf_counter()
     topics = [PREDICTIONS] + ([PATHS] if args.record_paths else [])
     with SceneBag(args.bag) as bag, BagWriter(record, topics, recording=True) as writer:
@@ -167,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("bag", type=Path, metavar="BAG")
     r.add_argument("--record", type=Path, metavar="OUT", help="recording to write (default: BAG.predictions beside BAG)")
     r.add_argument("--record-paths", action="store_true", help="also record ~/output/paths (6 per agent and cycle)")
-    r.add_argument("--offline", action="store_true", help="no DDS: run the node logic in-process")
+    r.add_argument("--offline", action="store_true",
+                   help="no DDS: run the node logic in-process (without cycle_budget_ms: no deadline here)")
     r.add_argument("--ticks", choices=("all", "scored"), default="all",
                    help="--offline: a cycle every 0.1 s (all) or only at each scene's observation end (scored; "
                    "same scores, much faster)")
@@ -175,7 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--lockstep", action="store_true",
                    help="DDS: advance bag time as soon as the predictor answered each step (instead of real time): "
                    "every step predicted on its complete input whatever the machine's speed, so the recording "
-                   "scores like --offline")
+                   "scores like --offline (a --spawn'ed predictor runs without cycle_budget_ms for it; start a "
+                   "running one with -p cycle_budget_ms:=0.0)")
     r.add_argument("--spawn", action="store_true", help="DDS: start a predictor for the replay (stopped after)")
     r.add_argument("--params-file", type=Path, help="predictor parameters (YAML, as for the node)")
     r.add_argument("--model", type=Path, help="checkpoint (default: the shipped model)")

@@ -48,7 +48,9 @@ ARRIVING_QUIET_S = 0.010
 # a tracker's churn) is as good as complete once quiet for arriving_quiet_s
 VANISHED_SHARE = 0.05
 COST_EMA_ALPHA = 0.2  # weight of the newest cycle in the moving average of the cost per predicted agent
-MIN_BUDGET_AGENTS = 1  # a cycle budget never leaves the model with fewer agents than this
+# a cycle budget never leaves the model fewer agents than this (at most max_agents): below it a cycle's cost is
+# mostly its fixed part, which fewer agents would not save (an ONNX call for 1 agent takes a quarter of one for 16)
+MIN_BUDGET_AGENTS = 16
 LIMIT_MAX_AGENTS = "max_agents"  # what capped a cycle (CycleInput.limited_by)
 LIMIT_BUDGET = "cycle_budget_ms"
 NEAREST_SHARE = 0.5  # with reuse: this share of the model's slots always goes to the nearest agents
@@ -248,7 +250,8 @@ class PredictorCore:
 
     def agent_limit(self) -> tuple[int, str]:
         """(agents the model can take this cycle, what set it): max_agents, or fewer when
-        the cycle budget over the estimated cost per agent allows fewer (at least 1)."""
+        the cycle budget over the estimated cost per agent allows fewer (at least
+        ``MIN_BUDGET_AGENTS``)."""
         limit, by = self.cfg.max_agents, LIMIT_MAX_AGENTS
         cost = self.cost_per_agent_ms
         if self.cfg.cycle_budget_ms > 0 and cost is not None and cost > 0:
