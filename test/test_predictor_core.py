@@ -340,9 +340,11 @@ def test_cycle_budget_caps_the_count_with_the_moving_average() -> None:
     assert result.model_agents == limit and result.cheap_agents == agents - limit
     assert result.track_ids[:limit] == [f"a{a}" for a in range(limit)]  # the nearest the ego
     assert result.selection.limited_by == "cycle_budget_ms" and result.selection.capped == agents - limit
-    # the cycle's own timings went into the average: (scene + model) ms / agents by the model
+    # the cycle's own timings went into the average: (their scenes + model) ms / agents by the model; the
+    # track window of every track (in scene_ms) is not theirs
     t = result.timings_ms
-    measured = (t["scene_ms"] + t["model_ms"]) / limit
+    assert 0 < t["build_ms"] <= t["scene_ms"]
+    measured = (t["build_ms"] + t["model_ms"]) / limit
     assert core.cost_per_agent_ms == pytest.approx((1 - COST_EMA_ALPHA) * expected + COST_EMA_ALPHA * measured)
 
     # far over budget: still MIN_BUDGET_AGENTS by the model (below that a cycle's cost is mostly its

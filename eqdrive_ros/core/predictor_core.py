@@ -240,8 +240,8 @@ class PredictorCore:
         return ego
 
     def observe_cost(self, model_ms: float, agents: int) -> None:
-        """Fold one cycle's scene + model time for ``agents`` agents into the moving
-        average of the cost per agent (what ``cycle_budget_ms`` is divided by)."""
+        """Fold one cycle's time for the scenes and forward of ``agents`` agents into the
+        moving average of the cost per agent (what ``cycle_budget_ms`` is divided by)."""
         if agents <= 0 or not math.isfinite(model_ms) or model_ms < 0:
             return
         cost = model_ms / agents
@@ -453,6 +453,7 @@ class PredictorCore:
 
     def compute(self, inp: CycleInput) -> CycleResult:
         """Scene and forward of a prepared cycle (touches no buffer: no lock needed)."""
+        start = time.perf_counter()
         batch = self.builder.build(inp.window, inp.focal, inp.lane_map)
         built = time.perf_counter()
         fc = self.forecaster.predict(batch)
@@ -464,8 +465,11 @@ class PredictorCore:
         probs = fc.probs.astype(np.float64)
         track_ids = list(fc.focal_ids)
         kinds = [MODEL] * len(track_ids)
-        timings = {"scene_ms": (built - inp.started_s) * 1e3, "model_ms": (predicted - built) * 1e3}
-        self.observe_cost(timings["scene_ms"] + timings["model_ms"], len(track_ids))
+        timings = {"scene_ms": (built - inp.started_s) * 1e3, "model_ms": (predicted - built) * 1e3,
+                   "build_ms": (built - start) * 1e3}  # scene_ms = the track window of all tracks (prepare) + build_ms
+        # the cost of the model's agents: their scenes and forward; the track window, the selection and the wait
+        # between prepare and compute do not shrink with fewer agents by the model, so they are not charged to them
+        self.observe_cost(timings["build_ms"] + timings["model_ms"], len(track_ids))
         if self.cfg.reuse_max_age_s > 0:
             for a, tid in enumerate(track_ids):
                 self._forecasts[tid] = ModelForecast(inp.t0_ns, xy[a].copy(), probs[a].copy())  # not views of xy
