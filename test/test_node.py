@@ -579,7 +579,7 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
 
 def test_over_the_cap_the_slots_rotate_and_left_out_agents_get_their_recent_forecast(
         tiny_model: Path, tmp_path: Path) -> None:
-    """The default (reuse_max_age_s 0.5), max_agents 3, 6 agents and an ego beside car0:
+    """The default (reuse_max_age_s 2.0), max_agents 3, 6 agents and an ego beside car0:
     2 slots stay with the nearest (car0, car1), the third rotates through the others, and
     an agent left out of a cycle gets its model forecast of a recent cycle, re-based to t0
     and marked "prev" in the marker text; /diagnostics counts them."""
@@ -607,6 +607,6 @@ def test_over_the_cap_the_slots_rotate_and_left_out_agents_get_their_recent_fore
 
         assert client.h.spin_until(reported, 5.0), client.last_diagnostics()
         d = client.last_diagnostics()
-        assert d["reuse_max_age_s"] == "0.5" and int(d["reused_agents_last_cycle"]) >= 1
+        assert d["reuse_max_age_s"] == "2" and int(d["reused_agents_last_cycle"]) >= 1
         assert "recent model forecast (prev)" in client.diagnostics[-1].status[0].message
         assert proc.alive()

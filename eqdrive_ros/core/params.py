@@ -55,7 +55,7 @@ PARAMS = (
           "to the ego first, the rest as over max_agents: a cycle that would overrun the period is cut to fit "
           "(about 0.6 of the period; the default is for rate_hz 10); 0 = off, every agent up to max_agents by "
           "the model however long it takes; scoring replays (--offline, --lockstep) run without it", 0.0, 1000.0),
-    Param("reuse_max_age_s", 0.5, "0 = off (over the cap the nearest get the model, the rest constant velocity); "
+    Param("reuse_max_age_s", 2.0, "0 = off (over the cap the nearest get the model, the rest constant velocity); "
           "> 0: half of the model's slots go to the nearest, the other half rotate through the rest (oldest "
           "forecast first), and an agent left out of a cycle gets its model forecast of at most this age, "
           "re-based to t0 and marked 'prev' (else 'cv')", 0.0, 10.0),

@@ -69,8 +69,10 @@ class CoreConfig:
     lane_search_radius_m: float = 20.0
     cycle_budget_ms: float = 0.0  # > 0: at most budget / (EMA of the cost per agent) agents by the model
     # > 0: over the cap, half of the model's slots rotate through the agents beyond the
-    # nearest, and an agent left out gets its model forecast of at most this age ("prev")
-    reuse_max_age_s: float = 0.5
+    # nearest, and an agent left out gets its model forecast of at most this age ("prev"); on real scenes a
+    # re-based forecast 2 s old misses far less than constant velocity (bench/bench_reuse.py: moving vehicles
+    # minFDE +0.51 m against +2.92 m over the fresh one)
+    reuse_max_age_s: float = 2.0
 
 
 @dataclass(frozen=True)
