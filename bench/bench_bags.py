@@ -23,7 +23,7 @@ from eqdrive_ros.bags.reader import SceneBag
 from eqdrive_ros.bags.scoring import METHOD, score
 from eqdrive_ros.bags.topics import PREDICTIONS
 from eqdrive_ros.bags.writer import BagWriter
-from eqdrive_ros.core.params import core_config, defaults
+from eqdrive_ros.core.params import defaults, offline_core_config
 from eqdrive_ros.core.predictor_core import PredictorCore
 from eqdrive_ros.data.directory import list_scene_sources
 from eqdrive_ros.history_routing import forecaster_from_params
@@ -54,7 +54,7 @@ def main() -> int:
         result = convert([scenes], bag, args.data / "navmap", concat=True, progress=False)
         t1 = time.perf_counter()
         values = defaults()  # as `eqdrive-bag replay --offline` with the node's defaults (short-history routing)
-        core = PredictorCore(forecaster_from_params(values)[0], core_config(values))
+        core = PredictorCore(forecaster_from_params(values)[0], offline_core_config(values))
         with SceneBag(bag) as b, BagWriter(rec, [PREDICTIONS]) as w:
             stats = replay_offline(b, core, w, ticks=args.ticks, progress=False)
         t2 = time.perf_counter()

@@ -98,6 +98,10 @@ class RoutedForecaster:
     def backend_name(self) -> str:
         return self.main.backend_name
 
+    @property
+    def parallel_rows(self) -> int:  # a batch of main rows only runs as the main model's split
+        return self.main.parallel_rows
+
     def predict(self, batch: SceneBatch) -> Forecast:
         is_short = observed_steps(batch) < self.below_steps  # [B]
         count = int(is_short.sum())

@@ -164,6 +164,12 @@ class Forecaster:
         that schedules the parts itself (history_routing.py)."""
         return self._predict(batch)
 
+    @property
+    def parallel_rows(self) -> int:
+        """The smallest batch that runs on all ``split`` threads (1 without a split): below
+        it a batch costs about ``split`` times as much per row."""
+        return 1 if self.split == 1 else self.split * MIN_SPLIT_ROWS
+
     def predict(self, batch: SceneBatch) -> Forecast:
         if self.split == 1 or len(batch) < self.split * MIN_SPLIT_ROWS:
             return self._predict(batch)

@@ -140,6 +140,9 @@ def test_a_split_forward_answers_the_same() -> None:
     small = batch.select(np.arange(MIN_SPLIT_ROWS))  # too small to split: one call, no thread
     split.predict(small)
     assert split._executor is None
+    # the smallest batch on all 3 threads (the cycle budget's floor): the routed pair reports its main model's
+    assert (split.parallel_rows, whole.parallel_rows) == (3 * MIN_SPLIT_ROWS, 1)
+    assert RoutedForecaster(split, whole, below_steps=20).parallel_rows == 3 * MIN_SPLIT_ROWS
 
 
 def test_the_threshold_decides_and_one_model_alone_takes_one_call() -> None:

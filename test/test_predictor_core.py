@@ -349,14 +349,38 @@ def test_cycle_budget_caps_the_count_with_the_moving_average() -> None:
 
     # far over budget: still MIN_BUDGET_AGENTS by the model (below that a cycle's cost is mostly its
     # fixed part, which fewer agents would not save)
-    core.observe_cost(1e6, 1)
+    core.observe_cost(1e6, 40)
     assert core.agent_limit() == (MIN_BUDGET_AGENTS, "cycle_budget_ms")
     few = PredictorCore(core.forecaster, CoreConfig(max_agents=2, cycle_budget_ms=10.0))
-    few.observe_cost(1e6, 1)  # the floor never lifts the count above max_agents
+    few.observe_cost(1e6, MIN_BUDGET_AGENTS)  # the floor never lifts the count above max_agents
     assert few.agent_limit() == (2, "max_agents")
     cheap = PredictorCore(core.forecaster, CoreConfig(max_agents=2, cycle_budget_ms=1000.0))
-    cheap.observe_cost(1.0, 1)  # the budget would allow 1000: max_agents caps
+    cheap.observe_cost(16.0, MIN_BUDGET_AGENTS)  # the budget would allow 1000: max_agents caps
     assert cheap.agent_limit() == (2, "max_agents")
+
+
+def test_the_cost_average_ignores_cycles_below_the_floor_and_a_split_raises_it() -> None:
+    """A cycle of a few agents costs mostly its fixed part: it says nothing about what 128
+    would cost, and the budget never goes below the floor anyway. With model_split 2 the
+    floor is the batch that runs on both threads (below it a row costs about twice as much:
+    an average measured there would keep the count there)."""
+    from eqdrive_ros.core.predictor_core import MIN_BUDGET_AGENTS
+    from eqdrive_ros.inference import MIN_SPLIT_ROWS
+
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    core = PredictorCore(Forecaster(model), CoreConfig(max_agents=128, cycle_budget_ms=60.0))
+    assert core.min_budget_agents == MIN_BUDGET_AGENTS
+    core.observe_cost(100.0, 2)  # 50 ms an agent at 2 agents: left out
+    assert core.cost_per_agent_ms is None and core.agent_limit() == (128, "max_agents")
+    core.observe_cost(32.0, 64)
+    core.observe_cost(1000.0, MIN_BUDGET_AGENTS - 1)
+    assert core.cost_per_agent_ms == 0.5 and core.agent_limit() == (120, "cycle_budget_ms")
+
+    split = PredictorCore(Forecaster(model, split=2), CoreConfig(max_agents=128, cycle_budget_ms=60.0))
+    assert split.min_budget_agents == 2 * MIN_SPLIT_ROWS > MIN_BUDGET_AGENTS
+    split.observe_cost(1e6, 40)
+    assert split.agent_limit() == (2 * MIN_SPLIT_ROWS, "cycle_budget_ms")
 
 
 def test_budget_off_never_caps_below_max_agents(core: PredictorCore) -> None:

@@ -64,8 +64,6 @@ def _replay(args: argparse.Namespace) -> int:
     ros_args = ["--params-file", str(args.params_file)] if args.params_file else []
     if args.model:
         ros_args += ["-p", f"model_path:={args.model}"]
-    if args.spawn and args.lockstep:  # a scoring replay: every agent by the model, whatever this machine's speed
-        ros_args += ["-p", "cycle_budget_ms:=0.0"]
     if (args.params_file or args.model) and not args.spawn:
         raise UsageError("--params-file/--model configure a spawned predictor: add --spawn")
     log = record.parent / f"{record.name}.predictor.log" if args.spawn else None
@@ -84,7 +82,7 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
     from eqdrive_ros.bags.reader import SceneBag
     from eqdrive_ros.bags.topics import PATHS, PREDICTIONS
     from eqdrive_ros.bags.writer import BagWriter
-    from eqdrive_ros.core.params import check_model, core_config, defaults, load_params_file
+    from eqdrive_ros.core.params import check_model, defaults, load_params_file, offline_core_config
     from eqdrive_ros.core.predictor_core import PredictorCore
     from eqdrive_ros.history_routing import forecaster_from_params
 
@@ -98,11 +96,10 @@ def _replay_offline(args: argparse.Namespace, record: Path) -> int:
         torch.set_num_threads(int(values["torch_threads"]))
     forecaster, model = forecaster_from_params(values, args.model)
     check_model(values, forecaster.model.cfg.t_in, model)
-    if values["cycle_budget_ms"] > 0:  # no deadline offline: a budget would only make the output depend on the CPU
+    if values["cycle_budget_ms"] > 0:
         LOG.info("--offline runs without cycle_budget_ms (%g): every agent up to max_agents by the model",
                  values["cycle_budget_ms"])
-        values = {**values, "cycle_budget_ms": 0.0}
-    core = PredictorCore(forecaster, core_config(values))
+    core = PredictorCore(forecaster, offline_core_config(values))
     t0 = time.perf_counter()
     topics = [PREDICTIONS] + ([PATHS] if args.record_paths else [])
     with SceneBag(args.bag) as bag, BagWriter(record, topics, recording=True) as writer:

@@ -19,7 +19,8 @@ from eqdrive_ros.param_spec import Param
 NODE_NAME = "eqdrive_predictor"
 # The node's default model share of a cycle at rate_hz 10 (docs/performance.md, "Which cycle_budget_ms"):
 # at 256 agents it held 10.00 Hz, p99 120 ms, where 80 ms overran (p99 255 ms); at 128 agents in a good
-# spell it never caps. The library's CoreConfig keeps 0 (off): offline replays are deterministic.
+# spell it did not cap (measured with the earlier cost, which also charged the track window). The
+# library's CoreConfig keeps 0 (off), and offline replays run without it (offline_core_config).
 DEFAULT_CYCLE_BUDGET_MS = 60.0
 
 
@@ -51,8 +52,8 @@ PARAMS = (
           "others with reuse_max_age_s > 0); the other agents seen at t0 get their recent model forecast "
           "('prev') or a constant-velocity one ('cv')", 1, 4096),
     Param("cycle_budget_ms", DEFAULT_CYCLE_BUDGET_MS, "> 0: the model predicts at most budget / (moving "
-          "average of the scene + model ms per agent) agents a cycle (at least 1, at most max_agents), the nearest "
-          "to the ego first, the rest as over max_agents: a cycle that would overrun the period is cut to fit "
+          "average of its agents' scene build + forward ms per agent) agents a cycle (at least 16, or the rows "
+          "that run on all model_split threads: 32 at 2; at most max_agents), the nearest to the ego first, the rest as over max_agents: a cycle that would overrun the period is cut to fit "
           "(about 0.6 of the period; the default is for rate_hz 10); 0 = off, every agent up to max_agents by "
           "the model however long it takes; scoring replays (--offline, --lockstep) run without it", 0.0, 1000.0),
     Param("reuse_max_age_s", 2.0, "0 = off (over the cap the nearest get the model, the rest constant velocity); "
@@ -145,6 +146,13 @@ def core_config(values: dict[str, Any]) -> CoreConfig:
                       max_tracks=values["max_tracks"], max_agents=values["max_agents"],
                       lane_search_radius_m=values["lane_search_radius_m"],
                       cycle_budget_ms=values["cycle_budget_ms"], reuse_max_age_s=values["reuse_max_age_s"])
+
+
+def offline_core_config(values: dict[str, Any]) -> CoreConfig:
+    """:func:`core_config` for a replay off the clock (``eqdrive-bag replay --offline``, benchmarks
+    that score one): without ``cycle_budget_ms``. There is no deadline to keep, and a budget would
+    only make which agents the model takes depend on this machine's speed."""
+    return core_config({**values, "cycle_budget_ms": 0.0})
 
 
 def check_model(values: dict[str, Any], t_in: int, model_path: Path) -> None:

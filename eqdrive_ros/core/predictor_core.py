@@ -164,7 +164,11 @@ class PredictorCore:
         self.reused_forecasts = 0  # of those, answered with a recent model forecast ("prev"), all cycles
         self._forecasts: dict[str, ModelForecast] = {}  # each track's newest model forecast
         self._ego: EgoState | None = None
-        self.cost_per_agent_ms: float | None = None  # EMA of (scene + model ms) / agents predicted by the model
+        self.cost_per_agent_ms: float | None = None  # EMA of (build + model ms) / agents predicted by the model
+        # the fewest agents a budget leaves the model; with a split forecaster at least the rows that run on
+        # all its threads (below them a row costs about twice as much, and an average measured there would
+        # keep the count below them)
+        self.min_budget_agents = max(MIN_BUDGET_AGENTS, int(getattr(forecaster, "parallel_rows", 1)))
         self.settled_cycles = 0  # cycles that predicted the previous step (newest still arriving)
         # The two newest distinct observation stamps, when (wall time) the newest's first
         # and last observations arrived, and which tracks seen at the previous step have
@@ -243,8 +247,11 @@ class PredictorCore:
 
     def observe_cost(self, model_ms: float, agents: int) -> None:
         """Fold one cycle's time for the scenes and forward of ``agents`` agents into the
-        moving average of the cost per agent (what ``cycle_budget_ms`` is divided by)."""
-        if agents <= 0 or not math.isfinite(model_ms) or model_ms < 0:
+        moving average of the cost per agent (what ``cycle_budget_ms`` is divided by).
+        Cycles with fewer agents than ``min_budget_agents`` are left out: their cost per
+        agent is mostly the cycle's fixed part (5 x at 1 agent), and a budget never goes
+        below that count anyway."""
+        if agents < self.min_budget_agents or not math.isfinite(model_ms) or model_ms < 0:
             return
         cost = model_ms / agents
         prev = self.cost_per_agent_ms
@@ -253,11 +260,11 @@ class PredictorCore:
     def agent_limit(self) -> tuple[int, str]:
         """(agents the model can take this cycle, what set it): max_agents, or fewer when
         the cycle budget over the estimated cost per agent allows fewer (at least
-        ``MIN_BUDGET_AGENTS``)."""
+        ``min_budget_agents``)."""
         limit, by = self.cfg.max_agents, LIMIT_MAX_AGENTS
         cost = self.cost_per_agent_ms
         if self.cfg.cycle_budget_ms > 0 and cost is not None and cost > 0:
-            budget = max(MIN_BUDGET_AGENTS, math.floor(self.cfg.cycle_budget_ms / cost))
+            budget = max(self.min_budget_agents, math.floor(self.cfg.cycle_budget_ms / cost))
             if budget < limit:
                 limit, by = budget, LIMIT_BUDGET
         return limit, by

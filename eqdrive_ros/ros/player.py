@@ -253,7 +253,10 @@ def play(bag_path: Path, record: Path | None = None, record_paths: bool = False,
         bag = stack.enter_context(SceneBag(bag_path))
         bag.require(TRACKS, CLOCK)
         writer = stack.enter_context(BagWriter(record, out_topics, recording=True)) if record else None
-        proc = spawn_predictor(predictor_args or [], predictor_log) if spawn else None
+        args = list(predictor_args or [])
+        if cfg.lockstep:  # a scoring replay: every agent by the model, whatever this machine's speed (last: it wins)
+            args += ["-p", "cycle_budget_ms:=0.0"]
+        proc = spawn_predictor(args, predictor_log) if spawn else None
         if proc is not None:
             stack.callback(stop_predictor, proc)
         context = rclpy.Context()
