@@ -53,7 +53,8 @@ PARAMS = (
           "('prev') or a constant-velocity one ('cv')", 1, 4096),
     Param("cycle_budget_ms", DEFAULT_CYCLE_BUDGET_MS, "> 0: the model predicts at most budget / (moving "
           "average of its agents' scene build + forward ms per agent) agents a cycle (at least 16, or the rows "
-          "that run on all model_split threads: 32 at 2; at most max_agents), the nearest to the ego first, the rest as over max_agents: a cycle that would overrun the period is cut to fit "
+          "that run on all model_split threads: 32 at 2; at most max_agents), the nearest to the ego first, "
+          "the rest as over max_agents: a cycle that would overrun the period is cut to fit "
           "(about 0.6 of the period; the default is for rate_hz 10); 0 = off, every agent up to max_agents by "
           "the model however long it takes; scoring replays (--offline, --lockstep) run without it", 0.0, 1000.0),
     Param("reuse_max_age_s", 2.0, "0 = off (over the cap the nearest get the model, the rest constant velocity); "
