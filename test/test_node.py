@@ -567,7 +567,8 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
         assert client.h.spin_until(reported, 5.0), client.last_diagnostics()
         d = client.last_diagnostics()
         assert d["priority"] == "ego distance" and d["predicted_agents"] == "3"
-        assert float(d["cost_per_agent_ms"]) > 0 and d["cycle_budget_ms"] == "60"  # the default
+        assert d["cycle_budget_ms"] == "60"  # the default
+        assert d["cost_per_agent_ms"] == "n/a"  # 3 agents a cycle: below the budget's floor, no estimate from them
         assert int(d["gc_frozen_objects"]) > 10_000  # gc_freeze (default): torch, rclpy, the model
         assert len(d["gc_collections"].split("/")) == 3 and float(d["gc_pause_ms_max"]) >= 0
         assert int(d["dropped_wrong_frame"]) >= 1 and int(d["dropped_non_finite"]) >= 1
