@@ -271,17 +271,13 @@ class _Predictor:
         if self.core is None:  # released (lifecycle cleanup) after the message was taken
             return
         with self._lock:
-            rejected = int(not self._take_track(raw)) + self._take_queued_tracks()
+            rejected = int(not self._take_track(raw))
+            rejected += sum(not self._take_track(queued) for queued in drain(self._tracks_sub))
             newest = self.core.newest_step_ns
         if rejected:
             self._warn("tracks", f"dropping track messages (counts by reason: {dict(self.core.dropped)})")
         if self.cycle_on_input and newest is not None and newest != self._last_t0:
             self.worker.request("input")
-
-    def _take_queued_tracks(self) -> int:
-        """Take every track message already queued on the subscription (hold the input lock);
-        returns how many were rejected."""
-        return sum(not self._take_track(queued) for queued in drain(self._tracks_sub))
 
     def _take_track(self, raw: bytes) -> bool:
         try:
@@ -378,10 +374,11 @@ class _Predictor:
         core = self.core
         # stamps spread over one burst (per-object detection times): what came before the newest
         # stamp is part of the burst still arriving, not a complete step to predict
-        spread_arriving = self.cycle_on_input and core.burst_continues and wall < core.ready_at_s(self.settle_s)
-        if spread_arriving:
-            self.worker.request("input", at=core.ready_at_s(self.settle_s))
-            return False
+        if self.cycle_on_input and core.burst_continues:
+            ready = core.ready_at_s(self.settle_s)
+            if wall < ready:
+                self.worker.request("input", at=ready)
+                return False
         if "input" in reasons:
             t0 = core.prediction_time(now_ns, wall, self.settle_s)
             due = t0 is not None and (self._last_t0 is None or t0 >= self._last_t0 + INPUT_MIN_GAP * self.period_ns)
