@@ -18,8 +18,8 @@
     max_tracks: 512              # bounded memory: more ids evict the least recently seen
     max_agents: 128              # agents predicted by the model per cycle (nearest the ego first, else most recently
                                  # seen); the rest get a recent model forecast marked "prev" or constant velocity "cv"
-    cycle_budget_ms: 60.0        # the model's share of a cycle: fewer agents by the model (the rest "prev"/"cv") when
-                                 # their measured cost exceeds it (~0.6 of the period); 0 = off [0, 1000]
+    cycle_budget_ms: 60.0        # the whole cycle's time: fewer agents by the model (the rest "prev"/"cv") when the
+                                 # measured fixed part + their cost exceeds it (~0.6 of the period); 0 = off [0, 1000]
     reuse_max_age_s: 2.0         # over the cap: half the model's slots rotate; left out = model forecast <= this old ("prev")
     lane_search_radius_m: 20.0   # lanes farther than this from an agent are never its candidates
     input_settle_ms: 20.0        # wait for an incomplete step's burst (longer while its messages keep coming, up to a step)

@@ -267,6 +267,7 @@ def test_remapping_and_params_file(tiny_model: Path, tmp_path: Path) -> None:
         (["-p", "track_timeout_s:=-1.0"], "track_timeout_s"),
         (["-p", "model_path:=/nonexistent/model.pt"], "cannot load the model"),
         (["-p", "history_steps:=30"], "history_steps"),
+        (["-p", "cycle_budget_ms:=60"], "write a decimal number, e.g. cycle_budget_ms:=60.0"),  # an integer to ROS
     ],
 )
 def test_invalid_start_up_is_a_clear_error(args: list[str], expect: str, tiny_model: Path, tmp_path: Path) -> None:
@@ -569,6 +570,7 @@ def test_agents_nearest_the_ego_are_predicted_by_the_model(tiny_model: Path, tmp
         assert d["priority"] == "ego distance" and d["predicted_agents"] == "3"
         assert d["cycle_budget_ms"] == "60"  # the default
         assert d["cost_per_agent_ms"] == "n/a"  # 3 agents a cycle: below the budget's floor, no estimate from them
+        assert float(d["cycle_fixed_ms"]) > 0  # but every whole cycle (its track window, output) is measured
         assert int(d["gc_frozen_objects"]) > 10_000  # gc_freeze (default): torch, rclpy, the model
         assert len(d["gc_collections"].split("/")) == 3 and float(d["gc_pause_ms_max"]) >= 0
         assert int(d["dropped_wrong_frame"]) >= 1 and int(d["dropped_non_finite"]) >= 1

@@ -383,6 +383,39 @@ def test_the_cost_average_ignores_cycles_below_the_floor_and_a_split_raises_it()
     assert split.agent_limit() == (2 * MIN_SPLIT_ROWS, "cycle_budget_ms")
 
 
+def test_the_budget_is_the_whole_cycle_s_its_fixed_part_is_not_left_to_the_model() -> None:
+    """cycle_budget_ms is the whole cycle (input to output published): what the cycle spends
+    beyond its model agents' scenes and forward (the track window of every track, re-based
+    forecasts, serialising: more with more tracks) is taken off the budget before it is
+    divided by the cost per agent. Before the node measured a whole cycle, nothing is."""
+    from eqdrive_ros.core.predictor_core import COST_EMA_ALPHA, MIN_BUDGET_AGENTS
+
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    core = PredictorCore(Forecaster(model), CoreConfig(max_agents=256, cycle_budget_ms=60.0))
+    core.observe_cost(20.0, 40)  # 0.5 ms an agent
+    assert core.fixed_ms is None and core.agent_limit() == (120, "cycle_budget_ms")
+    core.observe_cycle(45.0, {"build_ms": 5.0, "model_ms": 20.0})  # 20 ms beyond the model's agents
+    assert core.fixed_ms == 20.0 and core.agent_limit() == (80, "cycle_budget_ms")  # (60 - 20) / 0.5
+    core.observe_cycle(35.0, {"build_ms": 5.0, "model_ms": 20.0})  # 10 ms: the average moves by alpha
+    fixed = (1 - COST_EMA_ALPHA) * 20.0 + COST_EMA_ALPHA * 10.0
+    assert core.fixed_ms == pytest.approx(fixed)
+    assert core.agent_limit() == (math.floor((60.0 - fixed) / 0.5), "cycle_budget_ms")
+    core.observe_cycle(float("nan"), {"build_ms": 5.0})  # says nothing
+    assert core.fixed_ms == pytest.approx(fixed)
+    core.observe_cycle(10.0, {"build_ms": 5.0, "model_ms": 20.0})  # clock noise: never a negative fixed part
+    assert core.fixed_ms == pytest.approx((1 - COST_EMA_ALPHA) * fixed)
+    for _ in range(40):  # a fixed part over the whole budget: the floor, not zero agents
+        core.observe_cycle(1000.0, {})
+    assert core.agent_limit() == (MIN_BUDGET_AGENTS, "cycle_budget_ms")
+
+    agents = 30  # the selection a cycle reports carries the estimate it used
+    t0 = _feed(core, agents)
+    result = core.step(t0)
+    assert result.selection.fixed_ms == pytest.approx(core.fixed_ms)
+    assert result.model_agents == MIN_BUDGET_AGENTS
+
+
 def test_budget_off_never_caps_below_max_agents(core: PredictorCore) -> None:
     core.observe_cost(1e6, 1)
     assert core.cfg.cycle_budget_ms == 0 and core.agent_limit() == (3, "max_agents")

@@ -17,10 +17,10 @@ from eqdrive_ros.errors import UsageError
 from eqdrive_ros.param_spec import Param
 
 NODE_NAME = "eqdrive_predictor"
-# The node's default model share of a cycle at rate_hz 10 (docs/performance.md, "Which cycle_budget_ms"):
-# at 256 agents it held 10.00 Hz, p99 120 ms, where 80 ms overran (p99 255 ms); at 128 agents in a good
-# spell it did not cap (measured with the earlier cost, which also charged the track window). The
-# library's CoreConfig keeps 0 (off), and offline replays run without it (offline_core_config).
+# The node's default budget for a whole cycle at rate_hz 10 (docs/performance.md): on a fast day it does not cap
+# 128 agents (p99 97-114 ms at the planner) and cuts 256 to ~75 by the model (p99 156-162 against 188 with the
+# model's share alone at 60, in one run). The library's CoreConfig keeps 0 (off), and offline replays run
+# without it (offline_core_config).
 DEFAULT_CYCLE_BUDGET_MS = 60.0
 
 
@@ -51,12 +51,14 @@ PARAMS = (
           "(~/input/ego) first, without an ego the most recently seen (half of the slots rotate through the "
           "others with reuse_max_age_s > 0); the other agents seen at t0 get their recent model forecast "
           "('prev') or a constant-velocity one ('cv')", 1, 4096),
-    Param("cycle_budget_ms", DEFAULT_CYCLE_BUDGET_MS, "> 0: the model predicts at most budget / (moving "
-          "average of its agents' scene build + forward ms per agent) agents a cycle (at least 16, or the rows "
-          "that run on all model_split threads: 32 at 2; at most max_agents), the nearest to the ego first, "
-          "the rest as over max_agents: a cycle that would overrun the period is cut to fit "
-          "(about 0.6 of the period; the default is for rate_hz 10); 0 = off, every agent up to max_agents by "
-          "the model however long it takes; scoring replays (--offline, --lockstep) run without it", 0.0, 1000.0),
+    Param("cycle_budget_ms", DEFAULT_CYCLE_BUDGET_MS, "> 0: the whole cycle's time, input to output "
+          "published: the model predicts at most (budget - moving average of the cycle's fixed part: track "
+          "window, re-based and cv forecasts, serialising, publishing) / (moving average of its agents' scene "
+          "build + forward ms per agent) agents a cycle (at least 16, or the rows that run on all model_split "
+          "threads: 32 at 2; at most max_agents), the nearest to the ego first, the rest as over max_agents: a "
+          "cycle that would overrun the period is cut to fit (about 0.6 of the period; the default is for "
+          "rate_hz 10); 0 = off, every agent up to max_agents by the model however long it takes; scoring "
+          "replays (--offline, --lockstep) run without it", 0.0, 1000.0),
     Param("reuse_max_age_s", 2.0, "0 = off (over the cap the nearest get the model, the rest constant velocity); "
           "> 0: half of the model's slots go to the nearest, the other half rotate through the rest (oldest "
           "forecast first), and an agent left out of a cycle gets its model forecast of at most this age, "

@@ -5,8 +5,8 @@ result to CDR bytes; the offline replay drives the very same object at exact sim
 ticks. Inputs are validated here and every rejection is counted by reason.
 
 Agents that matter first: when more agents are eligible at t0 than a cycle can predict
-(``max_agents``, and with ``cycle_budget_ms`` the budget over the measured cost per
-agent), the model predicts those nearest the ego (``on_ego``; the most recently seen
+(``max_agents``, and with ``cycle_budget_ms`` what of the budget the cycle's measured fixed
+part leaves, over the measured cost per agent), the model predicts those nearest the ego (``on_ego``; the most recently seen
 without one). With ``reuse_max_age_s`` > 0 (the default) only half of the model's slots
 go to the nearest; the other half rotate through the rest, those whose model forecast is
 oldest first, and an agent left out of a cycle is answered with its own model forecast of
@@ -67,7 +67,9 @@ class CoreConfig:
     max_tracks: int = 512
     max_agents: int = 128  # predicted by the model per cycle (nearest the ego first, else the most recently seen)
     lane_search_radius_m: float = 20.0
-    cycle_budget_ms: float = 0.0  # > 0: at most budget / (EMA of the cost per agent) agents by the model
+    # > 0: the whole cycle's time (input to output published): at most (budget - EMA of the cycle's fixed part)
+    # / (EMA of the cost per agent) agents by the model
+    cycle_budget_ms: float = 0.0
     # > 0: over the cap, half of the model's slots rotate through the agents beyond the
     # nearest, and an agent left out gets its model forecast of at most this age ("prev"); on real scenes a
     # re-based forecast 2 s old misses far less than constant velocity (bench/bench_reuse.py: moving vehicles
@@ -94,6 +96,7 @@ class Selection:
     limited_by: str  # LIMIT_MAX_AGENTS or LIMIT_BUDGET: which of the two set ``limit``
     eligible: int  # agents seen at t0 with enough history
     cost_per_agent_ms: float | None  # the estimate ``limit`` used (None: no cycle measured yet)
+    fixed_ms: float | None = None  # the cycle's fixed part ``limit`` used (None: no whole cycle measured yet)
 
     @property
     def capped(self) -> int:
@@ -165,6 +168,10 @@ class PredictorCore:
         self._forecasts: dict[str, ModelForecast] = {}  # each track's newest model forecast
         self._ego: EgoState | None = None
         self.cost_per_agent_ms: float | None = None  # EMA of (build + model ms) / agents predicted by the model
+        # EMA of the rest of a whole cycle (observe_cycle): the track window of every track, the selection, the
+        # re-based and constant-velocity forecasts, serialising and publishing; it grows with the tracks, not
+        # with the agents by the model
+        self.fixed_ms: float | None = None
         # the fewest agents a budget leaves the model; with a split forecaster at least the rows that run on
         # all its threads (below them a row costs about twice as much, and an average measured there would
         # keep the count below them)
@@ -257,14 +264,29 @@ class PredictorCore:
         prev = self.cost_per_agent_ms
         self.cost_per_agent_ms = cost if prev is None else (1 - COST_EMA_ALPHA) * prev + COST_EMA_ALPHA * cost
 
+    def observe_cycle(self, cycle_ms: float, timings_ms: dict[str, float]) -> None:
+        """Fold a whole cycle's time (``cycle_ms``: from its start to its output published)
+        into the moving average of its fixed part: what is left after its model agents'
+        scene build and forward (``build_ms`` + ``model_ms`` of ``timings_ms``). The budget
+        is the whole cycle's, so what the fixed part takes (more with more tracks: at 256
+        tracks about twice what it takes at 128) is not left to the model."""
+        fixed = cycle_ms - timings_ms.get("build_ms", 0.0) - timings_ms.get("model_ms", 0.0)
+        if not math.isfinite(fixed):
+            return
+        fixed = max(fixed, 0.0)
+        prev = self.fixed_ms
+        self.fixed_ms = fixed if prev is None else (1 - COST_EMA_ALPHA) * prev + COST_EMA_ALPHA * fixed
+
     def agent_limit(self) -> tuple[int, str]:
         """(agents the model can take this cycle, what set it): max_agents, or fewer when
-        the cycle budget over the estimated cost per agent allows fewer (at least
+        what the cycle budget leaves beyond the cycle's fixed part (``observe_cycle``; 0
+        before one is measured), over the estimated cost per agent, allows fewer (at least
         ``min_budget_agents``)."""
         limit, by = self.cfg.max_agents, LIMIT_MAX_AGENTS
         cost = self.cost_per_agent_ms
         if self.cfg.cycle_budget_ms > 0 and cost is not None and cost > 0:
-            budget = max(self.min_budget_agents, math.floor(self.cfg.cycle_budget_ms / cost))
+            room = max(self.cfg.cycle_budget_ms - (self.fixed_ms or 0.0), 0.0)
+            budget = max(self.min_budget_agents, math.floor(room / cost))
             if budget < limit:
                 limit, by = budget, LIMIT_BUDGET
         return limit, by
@@ -441,7 +463,8 @@ class PredictorCore:
         limit, limited_by = self.agent_limit()
         selection = Selection(priority=PRIORITY_EGO if ego is not None else PRIORITY_RECENT,
                               ego_known=ego is not None, limit=limit, limited_by=limited_by,
-                              eligible=len(eligible), cost_per_agent_ms=self.cost_per_agent_ms)
+                              eligible=len(eligible), cost_per_agent_ms=self.cost_per_agent_ms,
+                              fixed_ms=self.fixed_ms)
         known: dict[int, ModelForecast] = {}  # eligible rows with a model forecast of an earlier cycle
         ages = None
         if self.cfg.reuse_max_age_s > 0:

@@ -6,6 +6,7 @@ and the executables' quick process exit after it (:func:`exit_process`)."""
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 from typing import Callable, NoReturn, TypeVar
@@ -17,6 +18,7 @@ from rclpy.node import Node
 
 from eqdrive_ros.param_spec import Param
 
+DECIMAL_EXAMPLE = 49.0  # how to write a double whose default is unset (nan)
 LOG_FORMAT = "[%(levelname)s] [%(name)s]: %(message)s"
 N = TypeVar("N", bound=Node)
 
@@ -41,6 +43,15 @@ def descriptor(p: Param) -> ParameterDescriptor:
     else:
         d.type = ParameterType.PARAMETER_STRING
     return d
+
+
+def declare_error(p: Param, exc: Exception) -> str:
+    """A user's message for a parameter override rclpy would not declare (``exc``): for a
+    double, how to write one (``-p name:=60`` is an integer to ROS, and rejected)."""
+    if not isinstance(p.default, float):
+        return f"parameter {p.name}: {exc}"
+    example = p.default if math.isfinite(p.default) else DECIMAL_EXAMPLE  # a default of nan: unset
+    return f"parameter {p.name}: {exc} (write a decimal number, e.g. {p.name}:={example!r})"
 
 
 def run_executable(node_name: str, make_node: Callable[[], N], spin: Callable[[N, Executor], None],

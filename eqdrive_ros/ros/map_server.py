@@ -34,7 +34,7 @@ from visualization_msgs.msg import MarkerArray
 from eqdrive_ros.maps import FORMAT_AUTO, FORMAT_CHOICES, LaneSelector, LoadOptions, MapError, ServedMap, load_lane_map
 from eqdrive_ros.param_spec import Param
 from eqdrive_ros.ros.encoders import encode_line_strips
-from eqdrive_ros.ros.executable import StartupError, descriptor, exit_process, run_executable
+from eqdrive_ros.ros.executable import StartupError, declare_error, descriptor, exit_process, run_executable
 
 NODE_NAME = "eqdrive_map_server"
 DEFAULT_CENTERLINES_TOPIC = "/eqdrive_predictor/input/centerlines"  # the predictor's input with its defaults
@@ -78,8 +78,7 @@ class MapServerNode(Node):
             try:
                 self.declare_parameter(p.name, p.default, descriptor(p))
             except Exception as exc:  # rclpy raises several types for bad overrides
-                hint = " (write a decimal number, e.g. 49.0)" if isinstance(p.default, float) else ""
-                raise StartupError(f"parameter {p.name}: {exc}{hint}") from None
+                raise StartupError(declare_error(p, exc)) from None
             values[p.name] = self.get_parameter(p.name).value
             if p.choices and values[p.name] not in p.choices:
                 raise StartupError(f"parameter {p.name}: {values[p.name]!r} is not one of {', '.join(p.choices)}")

@@ -57,7 +57,7 @@ from eqdrive_ros.history_routing import RoutedForecaster, forecaster_from_params
 from eqdrive_ros.model.checkpoint import CheckpointError
 from eqdrive_ros.model.runtime import configure_cpu, tune_malloc
 from eqdrive_ros.ros.encoders import encode_result
-from eqdrive_ros.ros.executable import StartupError, descriptor, exit_process, run_executable
+from eqdrive_ros.ros.executable import StartupError, declare_error, descriptor, exit_process, run_executable
 from eqdrive_ros.ros.decoders import DecodeError, decode_odometry
 from eqdrive_ros.ros.drain import drain
 from eqdrive_ros.ros.inputs import apply_centerlines
@@ -121,7 +121,7 @@ class _Predictor:
                 try:
                     self.declare_parameter(p.name, p.default, descriptor(p))
                 except Exception as exc:  # rclpy raises several types for bad overrides
-                    error = error or f"parameter {p.name}: {exc}"
+                    error = error or declare_error(p, exc)
                     continue
             values[p.name] = self.get_parameter(p.name).value
         if error is not None:
@@ -357,6 +357,8 @@ class _Predictor:
         result = None if prepared is None else self.core.compute(prepared)
         self._publish(result, now_ns)
         elapsed = time.perf_counter() - start
+        if result is not None:  # the whole cycle: its fixed part is the budget's too (prepare runs on this thread)
+            self.core.observe_cycle(elapsed * 1e3, result.timings_ms)
         self._latencies.append(elapsed * 1e3)
         self._cycle_walls.append(time.monotonic())
         self.cycles += 1
@@ -456,7 +458,8 @@ class _Predictor:
         if self.last_truncated:
             if selection is not None and selection.limited_by == LIMIT_BUDGET:
                 cap = (f"capped by cycle_budget_ms={self.core.cfg.cycle_budget_ms:g} "
-                       f"(~{selection.cost_per_agent_ms or 0.0:.2f} ms an agent: {selection.limit} agents)")
+                       f"(~{selection.fixed_ms or 0.0:.0f} ms fixed + ~{selection.cost_per_agent_ms or 0.0:.2f} "
+                       f"ms an agent: {selection.limit} agents)")
             else:
                 cap = f"capped at max_agents={self.core.cfg.max_agents}"
             order = "nearest the ego" if selection is not None and selection.ego_known else "most recently seen"
@@ -488,6 +491,7 @@ class _Predictor:
             "priority": selection.priority if selection is not None else PRIORITY_RECENT,
             "cycle_budget_ms": f"{self.core.cfg.cycle_budget_ms:g}",
             "cost_per_agent_ms": "n/a" if cost is None else f"{cost:.3f}",
+            "cycle_fixed_ms": "n/a" if self.core.fixed_ms is None else f"{self.core.fixed_ms:.2f}",
             "tracks": str(len(self.core.buffer)), "lanes": str(self.core.num_lanes),
             "predicted_agents": str(self.last_agents), "evicted_tracks": str(self.core.buffer.evicted),
             "clock_resets": str(self.core.clock_resets), "settled_cycles": str(self.core.settled_cycles),
