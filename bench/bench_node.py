@@ -21,6 +21,7 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
+from eqdrive_ros.backends import BACKENDS, DEFAULT_BACKEND
 from eqdrive_ros.core.predictor_core import CoreConfig, PredictorCore
 from eqdrive_ros.inference import Forecaster
 from eqdrive_ros.model.config import EqDriveConfig
@@ -59,9 +60,10 @@ def bench_lanes() -> tuple[str, list[np.ndarray]]:
     return "generated lane grid (no ../shared)", lanes
 
 
-def make_core(model: Path | None, agents: int, rng: np.random.Generator) -> tuple[PredictorCore, int]:
+def make_core(model: Path | None, agents: int, rng: np.random.Generator, backend: str = "torch",
+              threads: int = 1) -> tuple[PredictorCore, int]:
     if model is not None and model.exists():
-        fc = Forecaster.from_checkpoint(model)
+        fc = Forecaster.from_checkpoint(model, backend=backend, threads=threads)
     else:
         torch.manual_seed(0)
         fc = Forecaster(EqDrive(EqDriveConfig()))
@@ -93,6 +95,9 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=default_model_path())
     ap.add_argument("--cycles", type=int, default=60)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
+                    help="how the network runs (default: the node's, %(default)s); the node's model_split and "
+                         "short-history routing are not used here: one forward of the main model per cycle")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -107,7 +112,7 @@ def main() -> None:
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(sink)
     model_name = args.model if args.model.exists() else "random paper-config model (no shipped weights found)"
-    print(f"model: {model_name}; torch threads {args.threads}; {args.cycles} cycles per size")
+    print(f"model: {model_name}; backend {args.backend}, {args.threads} threads; {args.cycles} cycles per size")
     print(f"lanes: {bench_lanes()[0]}")
     print()
     print("ms, p50 / p99:")
@@ -116,7 +121,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     encoder_rows = []
     for agents in (16, 64, 128):
-        core, _ = make_core(args.model, agents, rng)
+        core, _ = make_core(args.model, agents, rng, args.backend, args.threads)
         t0 = T0 + 19 * NS // 10
         rows: dict[str, list[float]] = {k: [] for k in ("cycle", "scene", "model", "serialize", "publish")}
         for c in range(args.cycles + 3):
