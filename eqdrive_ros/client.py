@@ -19,7 +19,7 @@ Example (in a planner node)::
                              raw=True)
 
 ``raw=True`` hands the callback the CDR bytes, which are decoded here straight into
-arrays (128 agents: ~7 ms instead of ~93 ms for rclpy building ~24k Point objects). A deserialized
+arrays (128 agents: ~3.5–5 ms instead of ~93 ms for rclpy building ~24k Point objects). A deserialized
 MarkerArray works too (rclpy, mcap_ros2, rosbags: anything with the standard field
 names) — no ROS import needed here.
 """
@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from eqdrive_ros.core.forecast_kinds import KINDS, MODEL
-from eqdrive_ros.ros.decoders import DecodeError, MarkerFields, decode_marker_array
+from eqdrive_ros.ros.decoders import DecodeError, MarkerFields, marker_records, points_of
 
 MARKER_ADD = 0
 MARKER_DELETEALL = 3
@@ -89,12 +89,15 @@ def decode_predictions(msg: Any) -> Predictions:
     subscription (``create_subscription(..., raw=True)``) delivers them: the fast path
     (no Python object per point)."""
     if isinstance(msg, (bytes, bytearray, memoryview)):
+        raw = bytes(msg)
         try:
-            markers = decode_marker_array(bytes(msg))
+            markers = marker_records(raw)
         except DecodeError as exc:
             raise PredictionFormatError(f"not a serialized MarkerArray: {exc}") from None
+        gather = lambda rows: points_of(raw, rows)  # noqa: E731  every Point of the result in one numpy pass
     else:
         markers = [_fields(m) for m in msg.markers]
+        gather = lambda rows: np.stack([m.points for m in rows])  # noqa: E731
     if not markers or markers[0].action != MARKER_DELETEALL:
         raise PredictionFormatError("a prediction MarkerArray starts with a DELETEALL marker")
     strips = [m for m in markers[1:] if m.action == MARKER_ADD and m.type == MARKER_LINE_STRIP]
@@ -102,26 +105,26 @@ def decode_predictions(msg: Any) -> Predictions:
     if not strips:
         return Predictions(0, frame, [], np.zeros((0, 0, 0, 2)), np.zeros((0, 0)))
     ids: list[str] = []
-    by_agent: dict[str, dict[int, MarkerFields]] = {}
+    by_agent: dict[str, dict[int, Any]] = {}
     for m in strips:
         if m.ns not in by_agent:
             ids.append(m.ns)
             by_agent[m.ns] = {}
         by_agent[m.ns][m.id] = m
     modes = len(by_agent[ids[0]])
-    points = len(strips[0].points)
-    xy = np.zeros((len(ids), modes, points, 2))
+    points = strips[0].n_points
     probs = np.zeros((len(ids), modes))
     kinds: list[str] = []
+    ordered = []  # [A * H] the markers by agent, then rank
     for a, tid in enumerate(ids):
         ranks = by_agent[tid]
         if sorted(ranks) != list(range(modes)):
             raise PredictionFormatError(f"agent {tid!r} has ranks {sorted(ranks)}, expected 0..{modes - 1}")
         for h in range(modes):
             m = ranks[h]
-            if len(m.points) != points:
-                raise PredictionFormatError(f"agent {tid!r} rank {h}: {len(m.points)} points, expected {points}")
-            xy[a, h] = m.points[:, :2]
+            if m.n_points != points:
+                raise PredictionFormatError(f"agent {tid!r} rank {h}: {m.n_points} points, expected {points}")
+            ordered.append(m)
             try:
                 probs[a, h], kind = parse_marker_text(m.text)
             except ValueError:
@@ -131,4 +134,5 @@ def decode_predictions(msg: Any) -> Predictions:
                 kinds.append(kind)
             elif kind != kinds[a]:
                 raise PredictionFormatError(f"agent {tid!r}: rank 0 is a {kinds[a]} forecast but rank {h} a {kind} one")
+    xy = gather(ordered).reshape(len(ids), modes, points, 3)[..., :2].copy()  # [A, H, P, 2]
     return Predictions(strips[0].stamp_ns, frame, ids, xy, probs, kinds)

@@ -15,7 +15,8 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray, UVCoordinate
 
 from eqdrive_ros.client import PredictionFormatError, decode_predictions
-from eqdrive_ros.ros.decoders import DecodeError, decode_marker_array, decode_odometry
+from eqdrive_ros.ros import decoders
+from eqdrive_ros.ros.decoders import DecodeError, decode_marker_array, decode_odometry, marker_records, points_of
 from eqdrive_ros.ros.encoders import encode_prediction_markers
 
 NS = 1_000_000_000
@@ -91,6 +92,45 @@ def test_marker_array_decoder_equals_rclpy_on_fuzzed_markers() -> None:
     assert decode_marker_array(serialize_message(MarkerArray())) == []
     with pytest.raises(DecodeError):
         decode_marker_array(raw[: len(raw) // 2])
+
+
+def test_markers_with_empty_tails_take_the_short_read_and_equal_rclpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Markers whose colors, texture, uv coordinates and mesh are empty (what the node
+    writes) are read without the field-by-field walk: every alignment of frame, ns and text,
+    0-9 points, mixed in one array with markers that have one tail field set (which must
+    take the walk: a mesh file name, a texture stamp only, a colour). points_of gathers the
+    same points in one pass."""
+    rng = np.random.default_rng(3)
+    markers = []
+    for k in range(48):
+        m = Marker(ns="n" * (k % 5 + 1), id=k, type=4, action=k % 4, text="0." + "5" * (k % 7))
+        m.header.frame_id = "map"[: k % 4]
+        m.header.stamp.sec, m.header.stamp.nanosec = k, 11 * k
+        m.points = [Point(x=float(v), y=float(2 * v), z=0.0) for v in rng.normal(size=k % 10)]
+        if k % 12 == 5:
+            m.mesh_file.filename = "x"
+        elif k % 12 == 7:
+            m.texture.header.stamp.sec = 3  # not a count: the short read ignores it
+        elif k % 12 == 9:
+            m.colors = [ColorRGBA(g=1.0)]
+        markers.append(m)
+    raw = serialize_message(MarkerArray(markers=markers))
+    walked = []  # the field-by-field walk reads 4 sequences a marker (colors, texture data, uv, mesh data)
+    skip = decoders._skip_sequence
+    monkeypatch.setattr(decoders, "_skip_sequence", lambda *a: walked.append(a[1]) or skip(*a))
+    got = decode_marker_array(raw)
+    assert len(walked) == 4 * 8  # only the 8 with a mesh file name or a colour (a texture stamp is no count)
+    ref = deserialize_message(raw, MarkerArray).markers
+    assert len(got) == len(ref) == 48
+    for g, m in zip(got, ref):
+        assert (g.ns, g.id, g.action, g.text, g.frame_id) == (m.ns, m.id, m.action, m.text, m.header.frame_id)
+        assert g.stamp_ns == m.header.stamp.sec * NS + m.header.stamp.nanosec
+        np.testing.assert_array_equal(g.points, np.array([(p.x, p.y, p.z) for p in m.points]).reshape(-1, 3))
+    records = marker_records(raw)
+    four = [r for r in records if r.n_points == 4]
+    np.testing.assert_array_equal(points_of(raw, four), np.stack([g.points for g in got if len(g.points) == 4]))
+    with pytest.raises(ValueError, match="one point count"):
+        points_of(raw, records)
 
 
 def test_raw_predictions_decode_like_the_deserialized_message() -> None:
