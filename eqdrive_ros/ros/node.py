@@ -202,8 +202,8 @@ class _Predictor:
         self.timer = self._own(self.destroy_timer, self.create_timer(self.period_s, self._on_tick))
         self.diag_timer = self._own(self.destroy_timer, self.create_timer(DIAGNOSTICS_PERIOD_S,
                                                                           self._publish_diagnostics))
-        budget = (f"fewer if they would take over cycle_budget_ms {cfg.cycle_budget_ms:g}" if cfg.cycle_budget_ms > 0
-                  else "no cycle budget")
+        budget = (f"fewer if the whole cycle would take over cycle_budget_ms {cfg.cycle_budget_ms:g}"
+                  if cfg.cycle_budget_ms > 0 else "no cycle budget")
         self.get_logger().info(f"model {model_path} ({sum(p.numel() for p in forecaster.model.parameters()):,} "
                                f"parameters); frame '{self.frame_id}', {values['rate_hz']} Hz, up to {cfg.max_agents} "
                                f"agents by the model, {budget}; warm-up cycle "
