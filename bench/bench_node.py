@@ -112,7 +112,7 @@ def main() -> None:
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(sink)
     model_name = args.model if args.model.exists() else "random paper-config model (no shipped weights found)"
-    print(f"model: {model_name}; backend {args.backend}, {args.threads} threads; {args.cycles} cycles per size")
+    print(f"model: {model_name}; backend {args.backend} asked for, {args.threads} threads; {args.cycles} cycles per size")
     print(f"lanes: {bench_lanes()[0]}")
     print()
     print("ms, p50 / p99:")
@@ -160,6 +160,7 @@ def main() -> None:
             reference_markers(result.track_ids, result.xy, result.probs, result.stamp_ns, "map")
         theirs = (time.perf_counter() - a) / reps * 1e3
         encoder_rows.append((agents, ours, theirs))
+    print(f"(the network ran in {core.forecaster.backend_name})")
     print()
     print("| agents | CDR encoder ms | rclpy objects + serialize_message ms | speed-up |")
     print("|---|---|---|---|")

@@ -127,6 +127,7 @@ def test_markers_with_empty_tails_take_the_short_read_and_equal_rclpy(monkeypatc
         assert g.stamp_ns == m.header.stamp.sec * NS + m.header.stamp.nanosec
         np.testing.assert_array_equal(g.points, np.array([(p.x, p.y, p.z) for p in m.points]).reshape(-1, 3))
     records = marker_records(raw)
+    assert marker_records(bytearray(raw)) == marker_records(memoryview(raw)) == records  # what a callback may hold
     four = [r for r in records if r.n_points == 4]
     np.testing.assert_array_equal(points_of(raw, four), np.stack([g.points for g in got if len(g.points) == 4]))
     with pytest.raises(ValueError, match="one point count"):

@@ -264,7 +264,7 @@ def test_remapping_and_params_file(tiny_model: Path, tmp_path: Path) -> None:
     "args, expect",
     [
         (["-p", "rate_hz:=500.0"], "rate_hz"),
-        (["-p", "track_timeout_s:=-1.0"], "track_timeout_s"),
+        (["-p", "track_timeout_s:=-1.0"], "track_timeout_s"),  # out of range: no hint on how to write a double
         (["-p", "model_path:=/nonexistent/model.pt"], "cannot load the model"),
         (["-p", "history_steps:=30"], "history_steps"),
         (["-p", "cycle_budget_ms:=60"], "write a decimal number, e.g. cycle_budget_ms:=60.0"),  # an integer to ROS
@@ -277,6 +277,8 @@ def test_invalid_start_up_is_a_clear_error(args: list[str], expect: str, tiny_mo
     assert proc.returncode != 0
     assert expect in proc.stderr + proc.stdout
     assert "Traceback" not in proc.stderr
+    if expect == "track_timeout_s":
+        assert "write a decimal number" not in proc.stderr + proc.stdout
 
 
 def test_corrupt_model_file_is_a_clear_error(tmp_path: Path) -> None:

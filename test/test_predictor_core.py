@@ -405,8 +405,11 @@ def test_the_budget_is_the_whole_cycle_s_its_fixed_part_is_not_left_to_the_model
     assert core.fixed_ms == pytest.approx(fixed)
     core.observe_cycle(10.0, {"build_ms": 5.0, "model_ms": 20.0})  # clock noise: never a negative fixed part
     assert core.fixed_ms == pytest.approx((1 - COST_EMA_ALPHA) * fixed)
+    core.observe_cycle(1e6, {})  # one stalled cycle counts as the whole budget, not 1000 s
+    assert core.fixed_ms == pytest.approx((1 - COST_EMA_ALPHA) ** 2 * fixed + COST_EMA_ALPHA * 60.0)
     for _ in range(40):  # a fixed part over the whole budget: the floor, not zero agents
         core.observe_cycle(1000.0, {})
+    assert core.fixed_ms == pytest.approx(60.0, abs=0.01)  # never above the budget
     assert core.agent_limit() == (MIN_BUDGET_AGENTS, "cycle_budget_ms")
 
     agents = 30  # the selection a cycle reports carries the estimate it used

@@ -274,6 +274,8 @@ class PredictorCore:
         if not math.isfinite(fixed):
             return
         fixed = max(fixed, 0.0)
+        if self.cfg.cycle_budget_ms > 0:  # one stalled cycle (a lane map, a first publish) floors the cap, but
+            fixed = min(fixed, self.cfg.cycle_budget_ms)  # the average recovers within a few cycles
         prev = self.fixed_ms
         self.fixed_ms = fixed if prev is None else (1 - COST_EMA_ALPHA) * prev + COST_EMA_ALPHA * fixed
 

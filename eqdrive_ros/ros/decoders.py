@@ -165,7 +165,7 @@ _EMPTY_MESH_COUNTS = (1, 1, 0)
 _EMPTY_MESH_SIZE = _EMPTY_MESH.size + 1  # + the bool
 
 
-def _text(raw: bytes, start: int, size: int, names: dict[bytes, str]) -> tuple[str, int]:
+def _text(raw: bytes, start: int, size: int, names: dict[bytes, str] | None = None) -> tuple[str, int]:
     """The CDR string body of ``size`` bytes (NUL included) at ``start``: (text, offset after
     it); ``names`` memoises the decoded texts (a MarkerArray repeats its frame and each ns)."""
     end = start + size
@@ -174,6 +174,8 @@ def _text(raw: bytes, start: int, size: int, names: dict[bytes, str]) -> tuple[s
     if raw[end - 1] != 0:
         raise DecodeError("string is not NUL-terminated")
     key = raw[start : end - 1]
+    if names is None:
+        return key.decode("utf-8", errors="replace"), end
     text = names.get(key)
     if text is None:
         text = names[key] = key.decode("utf-8", errors="replace")
@@ -205,7 +207,7 @@ def _marker(raw: bytes, at: int, names: dict[bytes, str]) -> tuple[MarkerRecord,
     if at + _EMPTY_TAIL.size <= len(raw):
         *counts, text_size = _EMPTY_TAIL.unpack_from(raw, at)
         if tuple(counts) == _EMPTY_TAIL_COUNTS:
-            text, end = _text(raw, at + _EMPTY_TAIL.size, text_size, names)
+            text, end = _text(raw, at + _EMPTY_TAIL.size, text_size)  # one per marker: not memoised
             mesh = end + (HEADER_SIZE - end) % 4
             if mesh + _EMPTY_MESH_SIZE <= len(raw) and _EMPTY_MESH.unpack_from(raw, mesh) == _EMPTY_MESH_COUNTS:
                 return MarkerRecord(sec * 1_000_000_000 + nsec, frame, ns, marker_id, kind, action, count,
@@ -229,6 +231,7 @@ def _marker(raw: bytes, at: int, names: dict[bytes, str]) -> tuple[MarkerRecord,
 def marker_records(raw: bytes) -> list[MarkerRecord]:
     """Every marker of a serialized visualization_msgs/MarkerArray, its points left in
     ``raw`` (:func:`points_of` reads them in one pass for many markers)."""
+    raw = bytes(raw)  # a bytearray or memoryview too (a no-op for bytes)
     if len(raw) < 8 or raw[:2] != CDR_LE:
         raise DecodeError("not a little-endian CDR MarkerArray")
     (count,) = _U32.unpack_from(raw, 4)

@@ -12,6 +12,7 @@ import sys
 from typing import Callable, NoReturn, TypeVar
 
 import rclpy
+from rclpy.exceptions import InvalidParameterTypeException
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -48,8 +49,8 @@ def descriptor(p: Param) -> ParameterDescriptor:
 def declare_error(p: Param, exc: Exception) -> str:
     """A user's message for a parameter override rclpy would not declare (``exc``): for a
     double, how to write one (``-p name:=60`` is an integer to ROS, and rejected)."""
-    if not isinstance(p.default, float):
-        return f"parameter {p.name}: {exc}"
+    if not isinstance(p.default, float) or not isinstance(exc, InvalidParameterTypeException):
+        return f"parameter {p.name}: {exc}"  # e.g. out of its range: the message says so
     example = p.default if math.isfinite(p.default) else DECIMAL_EXAMPLE  # a default of nan: unset
     return f"parameter {p.name}: {exc} (write a decimal number, e.g. {p.name}:={example!r})"
 
