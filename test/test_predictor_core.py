@@ -633,6 +633,37 @@ def test_a_step_with_a_few_vanished_tracks_is_due_once_its_burst_is_quiet() -> N
     assert not core.newest_nearly_complete and core.ready_at_s(settle) == pytest.approx(4.0 + settle)
 
 
+def test_a_step_whose_few_missing_tracks_were_replaced_by_new_ids_is_due_as_complete() -> None:
+    """A tracker's churn: the few tracks of the previous step missing now (at most
+    VANISHED_SHARE) were replaced by new ids, so the step holds as many tracks as the last:
+    due BURST_QUIET_S after its last observation, as a complete one, not arriving_quiet_s.
+    One track fewer than the last step (a track that vanished, none born): the quiet wait."""
+    from eqdrive_ros.core.predictor_core import BURST_QUIET_S, VANISHED_SHARE
+
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    core = PredictorCore(Forecaster(model), CoreConfig())
+    n, settle = 40, 0.02
+    for k in range(3):
+        for i in range(n):
+            core.on_track(f"t{i}", T0 + k * NS // 10, 1.0 * k, 4.0 * i, "map", received_s=float(k))
+    replaced = int(VANISHED_SHARE * n)
+    assert replaced >= 1
+    for i in range(n):  # the last `replaced` ids are new ones
+        tid = f"t{i}" if i < n - replaced else f"new{i}"
+        core.on_track(tid, T0 + 3 * NS // 10, 3.0, 4.0 * i, "map", received_s=3.0 + 1e-4 * i)
+        if i < n - 1:
+            assert not core.newest_replaced  # fewer tracks than the last step so far: maybe still coming
+    last = 3.0 + 1e-4 * (n - 1)
+    assert core.newest_replaced and not core.newest_complete
+    assert core.ready_at_s(settle) == pytest.approx(last + BURST_QUIET_S)
+    for i in range(n - 1):  # the next step: one of the last step's tracks missing, no new one
+        tid = f"t{i}" if i < n - replaced else f"new{i}"
+        core.on_track(tid, T0 + 4 * NS // 10, 4.0, 4.0 * i, "map", received_s=4.0 + 1e-4 * i)
+    assert core.newest_nearly_complete and not core.newest_replaced
+    assert core.ready_at_s(settle) == pytest.approx(4.0 + 1e-4 * (n - 2) + core.cfg.arriving_quiet_s)
+
+
 def _valid_at_ready(core: PredictorCore, msgs: list[tuple[float, str, int]], settle: float = 0.02) -> list[int]:
     """Feed (arrival s, id, stamp ns) in arrival order; whenever the newest step becomes due
     (as the node's input cycle asks: ready_at_s, not inside a burst of many stamps), the

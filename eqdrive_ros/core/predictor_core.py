@@ -309,14 +309,24 @@ class PredictorCore:
         (complete ones too): those still missing vanished (churn), the burst is not half through."""
         return self._had_previous and len(self._pending) <= math.floor(VANISHED_SHARE * self._previous_count)
 
+    @property
+    def newest_replaced(self) -> bool:
+        """Nearly complete, and the newest step already holds as many tracks as the previous
+        one: the few previous tracks missing were replaced by new ones (a tracker's churn:
+        an id lost, a new one born), so nothing of this burst is still to come unless the
+        scene grew."""
+        return self.newest_nearly_complete and len(self._ids_latest) >= self._previous_count
+
     def ready_at_s(self, settle_s: float) -> float:
         """Wall time (monotonic) at which the newest step counts as complete (see
         :meth:`prediction_time`); in the past when it already does.
 
-        Complete (every track of the previous step reported): once nothing more came for
-        BURST_QUIET_S, at the latest ``settle_s`` after its first observation. Nearly complete
-        (all but VANISHED_SHARE of them: the rest vanished, as with a tracker's churn): once
-        nothing more came for ``arriving_quiet_s``, before ``settle_s`` too. Otherwise:
+        Complete (every track of the previous step reported), or nearly complete with as
+        many tracks as the previous step (the missing ones replaced by new ids:
+        :attr:`newest_replaced`): once nothing more came for BURST_QUIET_S, at the latest
+        ``settle_s`` after its first observation. Nearly complete (all but VANISHED_SHARE of
+        them: the rest vanished, as with a tracker's churn): once nothing more came for
+        ``arriving_quiet_s``, before ``settle_s`` too. Otherwise:
         ``settle_s`` after its first observation, or later while its burst is still coming
         (observations less than ``arriving_quiet_s`` apart; a slow tracker's burst of 128
         messages can take longer than settle_s), but at most one step (or ``settle_s`` if
@@ -336,6 +346,8 @@ class PredictorCore:
         began = self._burst_since_s if spread else self._latest_since_s
         last = self._burst_last_s if spread else self._latest_last_s
         cap = began + max(self.cfg.step_s, settle_s)
+        if self.newest_replaced and not spread:  # the few missing were replaced by new ids: as complete
+            return min(settled, last + BURST_QUIET_S)
         if self.newest_nearly_complete and not spread:  # the few missing vanished: due once the burst is quiet
             return min(last + quiet, cap)
         return min(max(settled, last + quiet), cap)
