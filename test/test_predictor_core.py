@@ -603,6 +603,18 @@ def test_input_quiet_zero_predicts_an_incomplete_step_settle_s_after_its_first_m
     assert not core.burst_continues
 
 
+def _core_with_complete_steps(n: int, steps: int = 3) -> PredictorCore:
+    """A small model's core that has seen ``steps`` complete steps of ``n`` tracks t0..t{n-1},
+    each step's burst at second k (wall time)."""
+    torch.manual_seed(0)
+    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
+    core = PredictorCore(Forecaster(model), CoreConfig())
+    for k in range(steps):
+        for i in range(n):
+            core.on_track(f"t{i}", T0 + k * NS // 10, 1.0 * k, 4.0 * i, "map", received_s=float(k))
+    return core
+
+
 def test_a_step_with_a_few_vanished_tracks_is_due_once_its_burst_is_quiet() -> None:
     """All but VANISHED_SHARE of the previous step's tracks reported (the rest vanished, as
     with a tracker's churn): due arriving_quiet_s after its last observation, before settle_s
@@ -610,13 +622,8 @@ def test_a_step_with_a_few_vanished_tracks_is_due_once_its_burst_is_quiet() -> N
     is taken to be still coming."""
     from eqdrive_ros.core.predictor_core import VANISHED_SHARE
 
-    torch.manual_seed(0)
-    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
-    core = PredictorCore(Forecaster(model), CoreConfig())
     n, settle = 40, 0.02
-    for k in range(3):
-        for i in range(n):
-            core.on_track(f"t{i}", T0 + k * NS // 10, 1.0 * k, 4.0 * i, "map", received_s=float(k))
+    core = _core_with_complete_steps(n)
     vanished = int(VANISHED_SHARE * n)
     assert vanished >= 1
     for i in range(n - vanished):
@@ -640,13 +647,8 @@ def test_a_step_whose_few_missing_tracks_were_replaced_by_new_ids_is_due_as_comp
     One track fewer than the last step (a track that vanished, none born): the quiet wait."""
     from eqdrive_ros.core.predictor_core import BURST_QUIET_S, VANISHED_SHARE
 
-    torch.manual_seed(0)
-    model = EqDrive(EqDriveConfig(hidden=16, channels=16, num_shared_layers=1, map_layers=1))
-    core = PredictorCore(Forecaster(model), CoreConfig())
     n, settle = 40, 0.02
-    for k in range(3):
-        for i in range(n):
-            core.on_track(f"t{i}", T0 + k * NS // 10, 1.0 * k, 4.0 * i, "map", received_s=float(k))
+    core = _core_with_complete_steps(n)
     replaced = int(VANISHED_SHARE * n)
     assert replaced >= 1
     for i in range(n):  # the last `replaced` ids are new ones
