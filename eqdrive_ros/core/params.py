@@ -17,10 +17,10 @@ from eqdrive_ros.errors import UsageError
 from eqdrive_ros.param_spec import Param
 
 NODE_NAME = "eqdrive_predictor"
-# The node's default budget for a whole cycle at rate_hz 10 (docs/performance.md): on a fast day it does not cap
-# 128 agents (p99 97-114 ms at the planner) and cuts 256 to ~75 by the model (p99 156-162 against 188 with the
-# model's share alone at 60, in one run). The library's CoreConfig keeps 0 (off), and offline replays run
-# without it (offline_core_config).
+# The node's default budget for a whole cycle at rate_hz 10 (docs/performance.md): on a fast day it hardly caps
+# 128 agents (124-127 of 127 by the model) and cuts 256 to ~70-110 (cycle 57 ms p50 against 83 ms with the
+# model's share alone at 60, in one run); 50 was level within the runs' spread. The library's CoreConfig keeps
+# 0 (off), and offline replays run without it (offline_core_config).
 DEFAULT_CYCLE_BUDGET_MS = 60.0
 
 

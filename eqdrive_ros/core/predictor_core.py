@@ -6,8 +6,8 @@ ticks. Inputs are validated here and every rejection is counted by reason.
 
 Agents that matter first: when more agents are eligible at t0 than a cycle can predict
 (``max_agents``, and with ``cycle_budget_ms`` what of the budget the cycle's measured fixed
-part leaves, over the measured cost per agent), the model predicts those nearest the ego (``on_ego``; the most recently seen
-without one). With ``reuse_max_age_s`` > 0 (the default) only half of the model's slots
+part leaves, over the measured cost per agent), the model predicts those nearest the ego
+(``on_ego``; the most recently seen without one). With ``reuse_max_age_s`` > 0 (the default) only half of the model's slots
 go to the nearest; the other half rotate through the rest, those whose model forecast is
 oldest first, and an agent left out of a cycle is answered with its own model forecast of
 a recent cycle re-based to t0 (forecast_reuse.py), marked "prev". The rest get a cheap
@@ -261,8 +261,7 @@ class PredictorCore:
         if agents < self.min_budget_agents or not math.isfinite(model_ms) or model_ms < 0:
             return
         cost = model_ms / agents
-        prev = self.cost_per_agent_ms
-        self.cost_per_agent_ms = cost if prev is None else (1 - COST_EMA_ALPHA) * prev + COST_EMA_ALPHA * cost
+        self.cost_per_agent_ms = moving_average(self.cost_per_agent_ms, cost)
 
     def observe_cycle(self, cycle_ms: float, timings_ms: dict[str, float]) -> None:
         """Fold a whole cycle's time (``cycle_ms``: from its start to its output published)
@@ -276,8 +275,7 @@ class PredictorCore:
         fixed = max(fixed, 0.0)
         if self.cfg.cycle_budget_ms > 0:  # one stalled cycle (a lane map, a first publish) floors the cap, but
             fixed = min(fixed, self.cfg.cycle_budget_ms)  # the average recovers within a few cycles
-        prev = self.fixed_ms
-        self.fixed_ms = fixed if prev is None else (1 - COST_EMA_ALPHA) * prev + COST_EMA_ALPHA * fixed
+        self.fixed_ms = moving_average(self.fixed_ms, fixed)
 
     def agent_limit(self) -> tuple[int, str]:
         """(agents the model can take this cycle, what set it): max_agents, or fewer when
@@ -546,6 +544,11 @@ class PredictorCore:
         probs = np.zeros((len(rows), modes))
         probs[:, 0] = 1.0
         return xy, probs
+
+
+def moving_average(prev: float | None, value: float) -> float:
+    """The cycle averages' update: ``value`` first, then weight COST_EMA_ALPHA for the newest."""
+    return value if prev is None else (1 - COST_EMA_ALPHA) * prev + COST_EMA_ALPHA * value
 
 
 def select_agents(window: AgentWindow, eligible: np.ndarray, limit: int, ego: EgoState | None,

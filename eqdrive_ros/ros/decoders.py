@@ -43,13 +43,24 @@ class OdometryFields:
 def _string(raw: bytes, at: int) -> tuple[str, int]:
     """A CDR string at ``at`` (4-aligned): (text, offset after it)."""
     (size,) = _U32.unpack_from(raw, at)
-    start = at + 4
+    return _text(raw, at + 4, size)
+
+
+def _text(raw: bytes, start: int, size: int, names: dict[bytes, str] | None = None) -> tuple[str, int]:
+    """The CDR string body of ``size`` bytes (NUL included) at ``start``: (text, offset after
+    it); ``names`` memoises the decoded texts (a MarkerArray repeats its frame and each ns)."""
     end = start + size
     if size < 1 or end > len(raw):
         raise DecodeError("string runs past the end of the message")
     if raw[end - 1] != 0:
         raise DecodeError("string is not NUL-terminated")
-    return raw[start : end - 1].decode("utf-8", errors="replace"), end
+    key = raw[start : end - 1]
+    if names is None:
+        return key.decode("utf-8", errors="replace"), end
+    text = names.get(key)
+    if text is None:
+        text = names[key] = key.decode("utf-8", errors="replace")
+    return text, end
 
 
 def _skip_string(raw: bytes, at: int) -> int:
@@ -163,23 +174,6 @@ _EMPTY_TAIL_COUNTS = (0, 1, 1, 1, 0, 0)
 _EMPTY_MESH = struct.Struct("<I4xI4xI")
 _EMPTY_MESH_COUNTS = (1, 1, 0)
 _EMPTY_MESH_SIZE = _EMPTY_MESH.size + 1  # + the bool
-
-
-def _text(raw: bytes, start: int, size: int, names: dict[bytes, str] | None = None) -> tuple[str, int]:
-    """The CDR string body of ``size`` bytes (NUL included) at ``start``: (text, offset after
-    it); ``names`` memoises the decoded texts (a MarkerArray repeats its frame and each ns)."""
-    end = start + size
-    if size < 1 or end > len(raw):
-        raise DecodeError("string runs past the end of the message")
-    if raw[end - 1] != 0:
-        raise DecodeError("string is not NUL-terminated")
-    key = raw[start : end - 1]
-    if names is None:
-        return key.decode("utf-8", errors="replace"), end
-    text = names.get(key)
-    if text is None:
-        text = names[key] = key.decode("utf-8", errors="replace")
-    return text, end
 
 
 def _marker(raw: bytes, at: int, names: dict[bytes, str]) -> tuple[MarkerRecord, int]:
