@@ -116,12 +116,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.baselines} is cut into other folds than {args.cv}", file=sys.stderr)
             return 2
         mlp_lanes = load_fold_models(args.baselines, only=args.folds).mlp_lanes
+    ref = None
     if any(m is None for m, f in zip(mlp_lanes, folds.model) if f is not None):
-        print("no MLP with lanes in every fold (train them, or take another run's: --baselines RUN)", file=sys.stderr)
-        return 2
-    ref = forecast_errors(*out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in mlp_lanes])(batch), gt)
+        print("no MLP with lanes in every fold (train them, or take another run's: --baselines RUN): every row "
+              "is paired against row 1 only", file=sys.stderr)
+    else:
+        ref = forecast_errors(*out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in mlp_lanes])(batch),
+                              gt)
     print(f"{len(rows)} scenes, folds {sorted(set(fold_of_row.tolist()))} of {folds.folds}; MLP with lanes: "
-          f"minFDE {mean_se(ref['minFDE']).fmt()}, MR {mean_se(ref['MR']).fmt()}")
+          + (f"minFDE {mean_se(ref['minFDE']).fmt()}, MR {mean_se(ref['MR']).fmt()}" if ref is not None else "none"))
     names = speed_band_names()
     if args.bands:
         print("speed bands (m/s): " + ", ".join(f"{n} ({int((band == b).sum())})" for b, n in enumerate(names)))
@@ -144,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         err = forecast_errors(*out_of_fold(fold_of_row, [model_method(f) if f is not None else None
                                                          for f in folds.model])(batch), gt)
         first_err = first_err if first_err is not None else err
-        d_fde, d_mr = paired_difference(err["minFDE"], ref["minFDE"]), paired_difference(err["MR"], ref["MR"])
+        vs = ref if ref is not None else first_err  # no MLP with lanes: row 1 is the reference
+        d_fde, d_mr = paired_difference(err["minFDE"], vs["minFDE"]), paired_difference(err["MR"], vs["MR"])
         s_fde, s_mr = (paired_difference(err[k], first_err[k]) for k in ("minFDE", "MR"))
         by_band = [float(err["MR"][band == b].mean()) if (band == b).any() else float("nan") for b in range(len(names))]
         row = {"midpoints": mid, "r": r, "cover_m": cover, "refine": refine, "temperature": temp, "blur_m": blur,
@@ -160,14 +164,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {'on' if mid else 'off'} | {r:g} | {cover:g} | {refine} | {temp:g} | {blur:g} | "
               + "".join(f"{v} | " for v in values)
               + f"{mean_se(err['minFDE']).fmt()} | {mean_se(err['MR']).fmt()} | {row['brier_minFDE']:.3f} | "
-              f"{d_fde.fmt()} | {d_mr.fmt()} | {s_fde.fmt()} | {s_mr.fmt()} | "
+              + (f"{d_fde.fmt()} | {d_mr.fmt()} | " if ref is not None else "– | – | ")
+              + f"{s_fde.fmt()} | {s_mr.fmt()} | "
               + (" / ".join(f"{v:.3f}" for v in by_band) + " | " if args.bands else "")
               + f"{time.perf_counter() - t0:.0f} |", flush=True)
     if args.json:
         args.json.write_text(json.dumps({"scenes": int(len(rows)), "folds": sorted(set(fold_of_row.tolist())), "mlp_lanes": {
-            "minFDE": float(ref["minFDE"].mean()), "MR": float(ref["MR"].mean())}, "rows": out}, indent=2) + "\n")
+            "minFDE": float(ref["minFDE"].mean()), "MR": float(ref["MR"].mean())} if ref is not None else None,
+            "rows": out}, indent=2) + "\n")
     if args.png:
-        plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows), extra)
+        if ref is None:
+            print("no plot without the MLP with lanes (its point is the plot's reference)", file=sys.stderr)
+        else:
+            plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows), extra)
     return 0
 
 
