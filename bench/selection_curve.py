@@ -4,23 +4,28 @@ For every setting of the selection objective -- r from minFDE-optimal (0) to MR-
 (1), the disc radius ``goal_cover_m``, the refinement rounds, the heatmap temperature and
 the lane midpoints (``goal_select_midpoints``) -- every scene of a cross-validation run is
 forecast by the fold model that never trained on its place (out of fold), and scored
-paired against the fold's MLP with lanes:
+paired against the fold's MLP with lanes (``--baselines RUN``: another run's, cut into the
+same folds):
 
     PYTHONPATH=. .venv/bin/python bench/selection_curve.py --cv runs/cv_goal \\
         --data ../shared/data/argoverse1/forecasting --map ../shared/data/argoverse1/hd_map \\
         --r 0,0.25,0.5,0.75,0.9,1 --cover 2.0 --refine 2 --temperature 1.25 --midpoints 0,1 \\
-        --set goal_select_moves=64 --set goal_reach_m=30 --set goal_max_candidates=4 \
+        --set goal_select_moves=64 --set goal_reach_m=30 --set goal_max_candidates=4 \\
         --png models/selection_curve.png
 
-Selection is inference only: no retraining, ~10 s per setting for 4,000 scenes here.
+Selection is inference only: no retraining, 1-10 s per setting for 4,000 scenes here.
+A run with no MLP with lanes (``eqdrive-train --no-baselines``, no ``--baselines``) is
+scored paired against row 1 only -- the first value of every axis, so put the reference
+setting first; its JSON then says ``"reference": "row 1"``, the MLP fields are null and
+there is no plot (``--png`` is refused).
 Any other inference key varies with ``--vary KEY=V1,V2`` (repeatable, YAML values); the
 settings are the product of every axis. ``--folds 0,1,2`` scores only those folds' scenes
 (choose on some folds, confirm on the others). Each row is also paired against the first
 row (``Δ vs row 1``: the same scenes, so much tighter than against the MLP), and
 ``--bands`` adds the miss rate by speed band (eqdrive-eval's bands):
 
-    PYTHONPATH=. .venv/bin/python bench/selection_curve.py --cv runs/cv_goal --data ... --map ... \
-        --r 0.25 --cover 2 --refine 2 --temperature 1.25 --midpoints 1 --set goal_select_moves=64 \
+    PYTHONPATH=. .venv/bin/python bench/selection_curve.py --cv runs/cv_goal --data ... --map ... \\
+        --r 0.25 --cover 2 --refine 2 --temperature 1.25 --midpoints 1 --set goal_select_moves=64 \\
         --vary goal_fast_cv_m=0,45 --vary goal_fast_temperature=0,1.5 --folds 0,1,2 --bands
 """
 
@@ -118,8 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         mlp_lanes = load_fold_models(args.baselines, only=args.folds).mlp_lanes
     ref = None
     if any(m is None for m, f in zip(mlp_lanes, folds.model) if f is not None):
-        print("no MLP with lanes in every fold (train them, or take another run's: --baselines RUN): every row "
-              "is paired against row 1 only", file=sys.stderr)
+        where = f"{args.baselines} has" if args.baselines is not None else "the run has"
+        if args.png:
+            print(f"{where} no MLP with lanes in every fold, and --png plots against it: drop --png, or take "
+                  "another run's with --baselines RUN", file=sys.stderr)
+            return 2
+        print(f"{where} no MLP with lanes in every fold (train them, or take another run's: --baselines RUN): "
+              "every row is paired against row 1 only", file=sys.stderr)
     else:
         ref = forecast_errors(*out_of_fold(fold_of_row, [(lambda b, m=m: predict_mlp(m, b)) for m in mlp_lanes])(batch),
                               gt)
@@ -147,16 +157,17 @@ def main(argv: list[str] | None = None) -> int:
         err = forecast_errors(*out_of_fold(fold_of_row, [model_method(f) if f is not None else None
                                                          for f in folds.model])(batch), gt)
         first_err = first_err if first_err is not None else err
-        vs = ref if ref is not None else first_err  # no MLP with lanes: row 1 is the reference
-        d_fde, d_mr = paired_difference(err["minFDE"], vs["minFDE"]), paired_difference(err["MR"], vs["MR"])
+        d_fde = d_mr = None  # against the MLP with lanes, when there is one
+        if ref is not None:
+            d_fde, d_mr = paired_difference(err["minFDE"], ref["minFDE"]), paired_difference(err["MR"], ref["MR"])
         s_fde, s_mr = (paired_difference(err[k], first_err[k]) for k in ("minFDE", "MR"))
         by_band = [float(err["MR"][band == b].mean()) if (band == b).any() else float("nan") for b in range(len(names))]
         row = {"midpoints": mid, "r": r, "cover_m": cover, "refine": refine, "temperature": temp, "blur_m": blur,
                **chosen_extra,
                "minFDE": mean_se(err["minFDE"]).mean, "minFDE_se": mean_se(err["minFDE"]).se,
                "MR": mean_se(err["MR"]).mean, "MR_se": mean_se(err["MR"]).se, "brier_minFDE": float(err["brier_minFDE"].mean()),
-               "minFDE_rel": d_fde.relative, "minFDE_rel_se": d_fde.relative_se,
-               "MR_rel": d_mr.relative, "MR_rel_se": d_mr.relative_se,
+               "minFDE_rel": d_fde.relative if d_fde else None, "minFDE_rel_se": d_fde.relative_se if d_fde else None,
+               "MR_rel": d_mr.relative if d_mr else None, "MR_rel_se": d_mr.relative_se if d_mr else None,
                "minFDE_vs_first": s_fde.relative, "minFDE_vs_first_se": s_fde.relative_se,
                "MR_vs_first": s_mr.relative, "MR_vs_first_se": s_mr.relative_se,
                "MR_by_band": dict(zip(names, by_band))}
@@ -164,19 +175,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {'on' if mid else 'off'} | {r:g} | {cover:g} | {refine} | {temp:g} | {blur:g} | "
               + "".join(f"{v} | " for v in values)
               + f"{mean_se(err['minFDE']).fmt()} | {mean_se(err['MR']).fmt()} | {row['brier_minFDE']:.3f} | "
-              + (f"{d_fde.fmt()} | {d_mr.fmt()} | " if ref is not None else "– | – | ")
+              + (f"{d_fde.fmt()} | {d_mr.fmt()} | " if d_fde and d_mr else "– | – | ")
               + f"{s_fde.fmt()} | {s_mr.fmt()} | "
               + (" / ".join(f"{v:.3f}" for v in by_band) + " | " if args.bands else "")
               + f"{time.perf_counter() - t0:.0f} |", flush=True)
     if args.json:
         args.json.write_text(json.dumps({"scenes": int(len(rows)), "folds": sorted(set(fold_of_row.tolist())), "mlp_lanes": {
             "minFDE": float(ref["minFDE"].mean()), "MR": float(ref["MR"].mean())} if ref is not None else None,
-            "rows": out}, indent=2) + "\n")
-    if args.png:
-        if ref is None:
-            print("no plot without the MLP with lanes (its point is the plot's reference)", file=sys.stderr)
-        else:
-            plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows), extra)
+            "reference": "mlp_lanes" if ref is not None else "row 1", "rows": out}, indent=2) + "\n")
+    if args.png and ref is not None:
+        plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows), extra)
     return 0
 
 
