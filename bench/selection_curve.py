@@ -44,7 +44,7 @@ import yaml
 from eqdrive_ros.baselines.mlp import predict_mlp
 from eqdrive_ros.evaluation.attribution import focal_speed, speed_band, speed_band_names
 from eqdrive_ros.evaluation.evaluator import model_method, out_of_fold
-from eqdrive_ros.evaluation.statistics import mean_se, paired_difference
+from eqdrive_ros.evaluation.statistics import PairedDiff, mean_se, paired_difference
 from eqdrive_ros.inference import scene_config_for
 from eqdrive_ros.metrics import forecast_errors
 from eqdrive_ros.overrides import parse_settings
@@ -157,17 +157,16 @@ def main(argv: list[str] | None = None) -> int:
         err = forecast_errors(*out_of_fold(fold_of_row, [model_method(f) if f is not None else None
                                                          for f in folds.model])(batch), gt)
         first_err = first_err if first_err is not None else err
-        d_fde = d_mr = None  # against the MLP with lanes, when there is one
-        if ref is not None:
-            d_fde, d_mr = paired_difference(err["minFDE"], ref["minFDE"]), paired_difference(err["MR"], ref["MR"])
+        # against the MLP with lanes, when there is one
+        d_fde, d_mr = ((paired_difference(err[k], ref[k]) if ref is not None else None) for k in ("minFDE", "MR"))
         s_fde, s_mr = (paired_difference(err[k], first_err[k]) for k in ("minFDE", "MR"))
         by_band = [float(err["MR"][band == b].mean()) if (band == b).any() else float("nan") for b in range(len(names))]
         row = {"midpoints": mid, "r": r, "cover_m": cover, "refine": refine, "temperature": temp, "blur_m": blur,
                **chosen_extra,
                "minFDE": mean_se(err["minFDE"]).mean, "minFDE_se": mean_se(err["minFDE"]).se,
                "MR": mean_se(err["MR"]).mean, "MR_se": mean_se(err["MR"]).se, "brier_minFDE": float(err["brier_minFDE"].mean()),
-               "minFDE_rel": d_fde.relative if d_fde else None, "minFDE_rel_se": d_fde.relative_se if d_fde else None,
-               "MR_rel": d_mr.relative if d_mr else None, "MR_rel_se": d_mr.relative_se if d_mr else None,
+               "minFDE_rel": relative(d_fde)[0], "minFDE_rel_se": relative(d_fde)[1],
+               "MR_rel": relative(d_mr)[0], "MR_rel_se": relative(d_mr)[1],
                "minFDE_vs_first": s_fde.relative, "minFDE_vs_first_se": s_fde.relative_se,
                "MR_vs_first": s_mr.relative, "MR_vs_first_se": s_mr.relative_se,
                "MR_by_band": dict(zip(names, by_band))}
@@ -175,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {'on' if mid else 'off'} | {r:g} | {cover:g} | {refine} | {temp:g} | {blur:g} | "
               + "".join(f"{v} | " for v in values)
               + f"{mean_se(err['minFDE']).fmt()} | {mean_se(err['MR']).fmt()} | {row['brier_minFDE']:.3f} | "
-              + (f"{d_fde.fmt()} | {d_mr.fmt()} | " if d_fde and d_mr else "– | – | ")
+              + (f"{d_fde.fmt()} | {d_mr.fmt()} | " if ref is not None else "– | – | ")
               + f"{s_fde.fmt()} | {s_mr.fmt()} | "
               + (" / ".join(f"{v:.3f}" for v in by_band) + " | " if args.bands else "")
               + f"{time.perf_counter() - t0:.0f} |", flush=True)
@@ -186,6 +185,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.png and ref is not None:
         plot(out, float(ref["minFDE"].mean()), float(ref["MR"].mean()), args.png, len(rows), extra)
     return 0
+
+
+def relative(d: PairedDiff | None) -> tuple[float | None, float | None]:
+    """(relative difference, its SE) of a paired difference; (None, None) without one."""
+    return (d.relative, d.relative_se) if d is not None else (None, None)
 
 
 def ignored(key: str, settings: dict[str, object]) -> bool:
